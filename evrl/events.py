@@ -1,0 +1,268 @@
+"""Ragged event batches: the layout every evrl part reads and writes.
+
+Events of a batch of envs (or of the steps of a trajectory) are a flat CSR table: ``values`` ``[E, 4]``
+float32 with columns ``(x, y, t, p)`` and ``offsets`` ``[N + 1]`` int64, segment ``i`` holding the
+events ``values[offsets[i]:offsets[i + 1]]`` sorted by ``t``. ``x`` is the column, ``y`` the row,
+``t`` seconds since episode start, ``p`` in ``{-1, +1}``.
+
+Inside a TensorDict the table is carried as
+
+* a jagged nested tensor ``[B, j, 4]`` for a batch of one dimension (built zero-copy);
+* a dense ``[E, 4]`` tensor for an unbatched TensorDict (one env, one window);
+* a lazy stack over the leading dims for batches of two or more dims (``td[b]["events"]`` is ragged).
+
+:func:`to_padded` / :func:`from_padded` give the fixed-capacity export that every TorchRL path accepts,
+and :func:`to_numpy` / :func:`from_numpy` speak tonic's structured dtype.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+X, Y, T, P = 0, 1, 2, 3
+NUM_COLUMNS = 4
+
+#: tonic's structured dtype for events (time in microseconds, polarity as bool: True = ON).
+NUMPY_DTYPE = np.dtype([("x", np.int16), ("y", np.int16), ("t", np.int64), ("p", bool)])
+
+
+def _check_csr(values: torch.Tensor, offsets: torch.Tensor) -> None:
+    if values.ndim != 2 or values.shape[-1] != NUM_COLUMNS:
+        raise ValueError(
+            f"values must have shape [E, {NUM_COLUMNS}] (columns x, y, t, p), got shape {tuple(values.shape)}."
+        )
+    if offsets.ndim != 1 or offsets.dtype != torch.int64 or offsets.numel() < 1:
+        raise ValueError(
+            f"offsets must be a 1-d int64 tensor [N + 1], got shape {tuple(offsets.shape)} and dtype {offsets.dtype}."
+        )
+    if int(offsets[0]) != 0 or int(offsets[-1]) != values.shape[0]:
+        raise ValueError(
+            f"offsets must start at 0 and end at the number of events ({values.shape[0]}), "
+            f"got {int(offsets[0])} ... {int(offsets[-1])}."
+        )
+
+
+def counts_to_offsets(counts: torch.Tensor) -> torch.Tensor:
+    """Turn per-segment event counts ``[N]`` into CSR offsets ``[N + 1]``."""
+    offsets = torch.zeros(counts.numel() + 1, dtype=torch.int64, device=counts.device)
+    torch.cumsum(counts.reshape(-1), 0, out=offsets[1:])
+    return offsets
+
+
+def segment_ids(offsets: torch.Tensor) -> torch.Tensor:
+    """The segment index of every event, ``[E]`` int64."""
+    counts = offsets.diff()
+    return torch.repeat_interleave(torch.arange(counts.numel(), device=offsets.device), counts)
+
+
+def empty(num_segments: int, device: torch.device | str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """An empty table with ``num_segments`` segments."""
+    return (
+        torch.zeros(0, NUM_COLUMNS, dtype=torch.float32, device=device),
+        torch.zeros(num_segments + 1, dtype=torch.int64, device=device),
+    )
+
+
+def from_csr(values: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+    """Build the jagged nested tensor ``[N, j, 4]`` that views ``values`` (no copy).
+
+    Examples:
+        >>> import torch
+        >>> from evrl.events import from_csr, to_csr
+        >>> nt = from_csr(torch.zeros(5, 4), torch.tensor([0, 2, 2, 5]))
+        >>> nt.shape[0], to_csr(nt)[1].tolist()
+        (3, [0, 2, 2, 5])
+    """
+    _check_csr(values, offsets)
+    return torch.nested.nested_tensor_from_jagged(values, offsets)
+
+
+def to_csr(events: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(values, offsets)`` of a carrier: a jagged nested tensor ``[N, j, 4]`` or a dense ``[E, 4]``."""
+    if events.is_nested:
+        offsets = events.offsets()
+        return events.values(), offsets.to(torch.int64)
+    if events.ndim != 2 or events.shape[-1] != NUM_COLUMNS:
+        raise ValueError(
+            f"events must be a nested tensor [N, j, 4] or a dense tensor [E, 4], got shape {tuple(events.shape)}."
+        )
+    return events, torch.tensor([0, events.shape[0]], dtype=torch.int64, device=events.device)
+
+
+def pack(values: torch.Tensor, offsets: torch.Tensor, batch_shape: Sequence[int]) -> torch.Tensor:
+    """The TensorDict carrier for a batch of shape ``batch_shape`` (0 or 1 dims; see :func:`pack_into`)."""
+    batch_shape = tuple(batch_shape)
+    _check_csr(values, offsets)
+    n = offsets.numel() - 1
+    if len(batch_shape) == 0:
+        if n != 1:
+            raise ValueError(f"an unbatched carrier needs exactly one segment, got {n}.")
+        return values
+    if len(batch_shape) == 1:
+        if n != batch_shape[0]:
+            raise ValueError(f"batch_shape {batch_shape} does not match the {n} segments of offsets.")
+        return from_csr(values, offsets)
+    raise ValueError(
+        f"a single tensor cannot carry ragged events for batch_shape {batch_shape} (2 or more dims); "
+        "use evrl.events.pack_into, which builds a lazy stack, or export padded events (PadEvents)."
+    )
+
+
+def pack_into(td, key, values: torch.Tensor, offsets: torch.Tensor, extra: dict | None = None):
+    """Write ragged events (one segment per batch element, row-major) and ``extra`` tensors into ``td``.
+
+    For batches of two or more dims the result is a ``LazyStackedTensorDict`` over the first dim (returned;
+    ``td`` itself is not modified then). For 0- or 1-dim batches ``td`` is updated in place and returned.
+    """
+    extra = extra or {}
+    if td.batch_dims <= 1:
+        td.set(key, pack(values, offsets, td.batch_size))
+        for k, v in extra.items():
+            td.set(k, v)
+        return td
+    from tensordict import LazyStackedTensorDict
+
+    n0 = td.batch_size[0]
+    per = offsets.numel() - 1
+    if per % n0:
+        raise ValueError(f"{per} segments do not split over the first batch dim of size {n0}.")
+    per //= n0
+    parts = []
+    for i, sub in enumerate(td.unbind(0)):
+        sub_off = offsets[i * per : (i + 1) * per + 1]
+        sub_vals = values[int(sub_off[0]) : int(sub_off[-1])]
+        sub_extra = {k: v[i] for k, v in extra.items()}
+        parts.append(pack_into(sub.copy(), key, sub_vals, sub_off - sub_off[0], sub_extra))
+    return LazyStackedTensorDict(*parts, stack_dim=0)
+
+
+def unpack_from(td, key) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(values, offsets)`` of the ragged events under ``key``, one segment per batch element (row-major)."""
+    if td.batch_dims <= 1:
+        return to_csr(td.get(key))
+    vals, offs = zip(*(unpack_from(sub, key) for sub in td.unbind(0)))
+    return concat_segments(list(vals), list(offs))
+
+
+def concat_segments(values: list[torch.Tensor], offsets: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Chain tables one after the other (their segments follow each other)."""
+    shift = 0
+    out = []
+    for i, (v, o) in enumerate(zip(values, offsets)):
+        out.append((o if i == 0 else o[1:]) + shift)
+        shift += v.shape[0]
+    return torch.cat(values), torch.cat(out)
+
+
+def sort_segments(values: torch.Tensor, offsets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sort events by time inside each segment (stable: ties keep their order)."""
+    if values.shape[0] == 0:
+        return values, offsets
+    seg = segment_ids(offsets)
+    order = torch.argsort(values[:, T].double(), stable=True)
+    order = order[torch.argsort(seg[order], stable=True)]
+    return values[order], offsets
+
+
+def filter_events(values: torch.Tensor, offsets: torch.Tensor, keep: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Keep the events where ``keep`` ``[E]`` (bool) is true; segments and time order are kept."""
+    if keep.shape != values.shape[:1] or keep.dtype != torch.bool:
+        raise ValueError(f"keep must be a bool tensor of shape [{values.shape[0]}], got {tuple(keep.shape)} {keep.dtype}.")
+    seg = segment_ids(offsets)
+    counts = torch.bincount(seg[keep], minlength=offsets.numel() - 1)
+    return values[keep], counts_to_offsets(counts)
+
+
+def select_segments(values: torch.Tensor, offsets: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Keep whole segments where ``rows`` ``[N]`` is true; the other segments become empty."""
+    keep = rows.to(torch.bool)[segment_ids(offsets)]
+    return filter_events(values, offsets, keep)
+
+
+def merge(
+    a_values: torch.Tensor, a_offsets: torch.Tensor, b_values: torch.Tensor, b_offsets: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Merge two tables segment by segment, keeping each segment sorted by time (``a`` first on ties)."""
+    if a_offsets.numel() != b_offsets.numel():
+        raise ValueError(f"cannot merge {a_offsets.numel() - 1} segments with {b_offsets.numel() - 1} segments.")
+    values = torch.cat([a_values, b_values])
+    seg = torch.cat([segment_ids(a_offsets), segment_ids(b_offsets)])
+    order = torch.argsort(values[:, T].double(), stable=True)
+    order = order[torch.argsort(seg[order], stable=True)]
+    return values[order], a_offsets + b_offsets
+
+
+def to_padded(
+    values: torch.Tensor, offsets: torch.Tensor, capacity: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Fixed-capacity export: ``(xytp [N, capacity, 4], count [N], overflow [N])``.
+
+    The first ``capacity`` events of each segment (the earliest) are kept; ``overflow`` counts the ones
+    that did not fit, so nothing is dropped silently. Unused slots are zero.
+    """
+    if capacity < 1:
+        raise ValueError(f"capacity must be a positive number of events, got {capacity}.")
+    n = offsets.numel() - 1
+    counts = offsets.diff()
+    seg = segment_ids(offsets)
+    rank = torch.arange(values.shape[0], device=values.device) - offsets[:-1][seg]
+    fits = rank < capacity
+    out = torch.zeros(n, capacity, NUM_COLUMNS, dtype=values.dtype, device=values.device)
+    out[seg[fits], rank[fits]] = values[fits]
+    kept = counts.clamp(max=capacity)
+    return out, kept, counts - kept
+
+
+def from_padded(xytp: torch.Tensor, count: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inverse of :func:`to_padded` (over any leading batch shape, flattened row-major)."""
+    if xytp.shape[-1] != NUM_COLUMNS or xytp.shape[:-2] != count.shape:
+        raise ValueError(
+            f"xytp must be [*B, N, 4] and count [*B]; got {tuple(xytp.shape)} and {tuple(count.shape)}."
+        )
+    flat = xytp.reshape(-1, *xytp.shape[-2:])
+    cnt = count.reshape(-1).to(torch.int64)
+    if (cnt < 0).any() or (cnt > flat.shape[1]).any():
+        raise ValueError(f"count must lie in [0, {flat.shape[1]}], got values in [{int(cnt.min())}, {int(cnt.max())}].")
+    mask = torch.arange(flat.shape[1], device=flat.device) < cnt[:, None]
+    return flat[mask], counts_to_offsets(cnt)
+
+
+def to_numpy(values: torch.Tensor) -> np.ndarray:
+    """One table ``[E, 4]`` as a tonic structured array (``x, y`` int16, ``t`` int64 us, ``p`` bool)."""
+    if values.ndim != 2 or values.shape[-1] != NUM_COLUMNS:
+        raise ValueError(f"values must be [E, 4], got shape {tuple(values.shape)}.")
+    v = values.detach().cpu().double().numpy()
+    out = np.empty(v.shape[0], dtype=NUMPY_DTYPE)
+    out["x"] = v[:, X]
+    out["y"] = v[:, Y]
+    out["t"] = np.rint(v[:, T] * 1e6).astype(np.int64)
+    out["p"] = v[:, P] > 0
+    return out
+
+
+def from_numpy(events: np.ndarray) -> torch.Tensor:
+    """A structured array with fields ``x, y, t`` (us) and ``p`` (bool or {0, 1} or {-1, 1}) as ``[E, 4]``."""
+    names = events.dtype.names or ()
+    missing = {"x", "y", "t", "p"} - set(names)
+    if missing:
+        raise ValueError(f"events must be a structured array with fields x, y, t, p; missing {sorted(missing)} in {names}.")
+    p = events["p"].astype(np.int64)
+    if p.size and not np.isin(p, (-1, 0, 1)).all():
+        raise ValueError(f"events['p'] must be bool, {{0, 1}} or {{-1, 1}}, got values {np.unique(p)[:5]}.")
+    out = np.empty((events.shape[0], NUM_COLUMNS), dtype=np.float64)
+    out[:, X] = events["x"]
+    out[:, Y] = events["y"]
+    out[:, T] = events["t"].astype(np.float64) * 1e-6
+    out[:, P] = np.where(p > 0, 1.0, -1.0)
+    return torch.from_numpy(out).float()
+
+
+def permute_segments(values: torch.Tensor, offsets: torch.Tensor, perm: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Reorder whole segments: new segment ``i`` is old segment ``perm[i]``."""
+    counts = offsets.diff()[perm]
+    new_offsets = counts_to_offsets(counts)
+    starts = offsets[:-1][perm]
+    idx = torch.repeat_interleave(starts - new_offsets[:-1], counts) + torch.arange(values.shape[0], device=values.device)
+    return values[idx], new_offsets

@@ -1,0 +1,9 @@
+"""TorchRL transforms for event cameras: simulation, corruption, event images, padding."""
+from __future__ import annotations
+
+from evrl.transforms.corruption import BackgroundActivity, PixelDropout
+from evrl.transforms.frames import EventsToFrame
+from evrl.transforms.padding import PadEvents
+from evrl.transforms.simulator import EventSimulator
+
+__all__ = ["BackgroundActivity", "EventSimulator", "EventsToFrame", "PadEvents", "PixelDropout"]

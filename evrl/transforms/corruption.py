@@ -1,0 +1,129 @@
+"""Sensor corruptions for robustness studies: dead pixels and background-activity noise."""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+
+from evrl import events as ev
+from evrl.transforms._base import EventTransform
+from evrl.transforms._common import (
+    assemble,
+    check_positive,
+    make_generator,
+    random_events,
+    reset_rows,
+    sensor_size_from_parent,
+)
+
+
+class PixelDropout(EventTransform):
+    """Dead pixels: a per-env set of pixels that never fire, drawn afresh at every reset.
+
+    The paper's "induced sparsity": ``p=0.5`` kills exactly ``round(0.5 * H * W)`` pixels of each env for
+    the whole episode (the mask is fixed per episode, not drawn per event). Offline, each trajectory of a
+    ``[*B, T]`` batch gets its own mask.
+
+    Args:
+        p: fraction of dead pixels, in [0, 1].
+        sensor_size: ``(width, height)``; read from the parent env's ``"pixels"`` spec when omitted.
+        seed: seeds the masks.
+        in_keys / out_keys: the events key (default ``"events"``, rewritten in place).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from evrl.events import from_csr
+        >>> from evrl.transforms import PixelDropout
+        >>> xs = torch.arange(16.0)
+        >>> table = torch.stack([xs % 4, xs // 4, xs * 1e-3, torch.ones(16)], -1)  # one event per pixel
+        >>> td = TensorDict(events=from_csr(table, torch.tensor([0, 16])), batch_size=[1])
+        >>> PixelDropout(p=0.25, sensor_size=(4, 4), seed=0)(td)["events"].offsets().tolist()
+        [0, 12]
+    """
+
+    def __init__(self, p: float, sensor_size: tuple[int, int] | None = None, seed: int | None = None,
+                 in_keys=("events",), out_keys=None):
+        super().__init__(in_keys, out_keys or in_keys)
+        self.p = check_positive("p", p)
+        if self.p > 1:
+            raise ValueError(f"p must be a fraction of pixels in [0, 1], got {p}.")
+        self.sensor_size = sensor_size
+        self._generator = make_generator(seed)
+        self.dead: torch.Tensor | None = None  # [N, H * W] bool, True = dead
+
+    def draw_masks(self, num: int) -> torch.Tensor:
+        """``num`` fresh dead-pixel masks ``[num, H * W]`` with exactly ``round(p * H * W)`` dead pixels each."""
+        w, h = sensor_size_from_parent(self, self.sensor_size)
+        n_dead = int(round(self.p * w * h))
+        ranks = torch.rand(num, w * h, generator=self._generator).argsort(-1).argsort(-1)
+        return ranks < n_dead
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        n = tensordict_reset.batch_size.numel()
+        rows = reset_rows(tensordict) if tensordict is not None else torch.ones(n, dtype=torch.bool)
+        if self.dead is None or self.dead.shape[0] != n:
+            self.dead = self.draw_masks(n)
+        elif rows.any():
+            self.dead[rows] = self.draw_masks(int(rows.sum()))
+        return self._transform_events(tensordict_reset, None)
+
+    def _transform_events(self, td: TensorDictBase, traj_len: int | None) -> TensorDictBase:
+        values, offsets = self.read_events(td)
+        n_seg = offsets.numel() - 1
+        if traj_len is None:
+            if self.dead is None:
+                raise RuntimeError("PixelDropout was stepped before any reset; call env.reset() first.")
+            dead, env = self.dead, ev.segment_ids(offsets)
+        else:  # offline: one mask per trajectory
+            dead, env = self.draw_masks(max(n_seg // traj_len, 1)), ev.segment_ids(offsets) // traj_len
+        w = sensor_size_from_parent(self, self.sensor_size)[0]
+        x, y = values[:, ev.X].long(), values[:, ev.Y].long()
+        if values.shape[0] and (x.max() >= w or y.max() * w + x.max() >= dead.shape[1]):
+            raise ValueError(f"events fall outside the sensor {self.sensor_size or '(from spec)'}: "
+                             f"max x {int(x.max())}, max y {int(y.max())}.")
+        keep = ~dead[env, y * w + x]
+        return self.write_events(td, *ev.filter_events(values, offsets, keep))
+
+
+class BackgroundActivity(EventTransform):
+    """Background-activity noise: events at uniformly random pixels and times inside each step's window.
+
+    Each pixel fires noise events as a Poisson process of ``rate_hz`` (both polarities together, each with
+    probability 1/2); the noise is merged into the stream in time order. Reads ``"event_window"`` for the
+    window of each step, so a reset step (a window of length 0) gets no noise.
+
+    Args:
+        rate_hz: noise rate per pixel, in events per second.
+        sensor_size: ``(width, height)``; read from the parent env's ``"pixels"`` spec when omitted.
+        seed: seeds the noise.
+        in_keys: ``(events_key, window_key)``; out_keys: the events key.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from evrl.events import empty, from_csr
+        >>> from evrl.transforms import BackgroundActivity
+        >>> td = TensorDict(events=from_csr(*empty(1)), event_window=torch.tensor([[0.0, 1.0]]), batch_size=[1])
+        >>> out = BackgroundActivity(rate_hz=2.0, sensor_size=(64, 64), seed=0)(td)
+        >>> 7000 < out["events"].values().shape[0] < 9400  # about 2 Hz * 4096 pixels * 1 s
+        True
+    """
+
+    def __init__(self, rate_hz: float, sensor_size: tuple[int, int] | None = None, seed: int | None = None,
+                 in_keys=("events", "event_window"), out_keys=None):
+        super().__init__(in_keys, out_keys or in_keys[:1])
+        self.rate_hz = check_positive("rate_hz", rate_hz)
+        self.sensor_size = sensor_size
+        self._generator = make_generator(seed)
+
+    def _transform_events(self, td: TensorDictBase, traj_len: int | None) -> TensorDictBase:
+        values, offsets = self.read_events(td)
+        window = self.read_window(td, self.in_keys[1])
+        if self.rate_hz == 0:
+            return td
+        w, h = sensor_size_from_parent(self, self.sensor_size)
+        t0, dt = window[:, 0], window[:, 1] - window[:, 0]
+        counts = torch.poisson((self.rate_hz * w * h * dt).float(), generator=self._generator)
+        env, frac, xyp = random_events(counts, w * h, w, self._generator)
+        noise_values, noise_offsets = assemble(env, frac, xyp, t0, dt, offsets.numel() - 1)
+        return self.write_events(td, *ev.merge(values, offsets, noise_values, noise_offsets))

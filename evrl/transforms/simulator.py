@@ -1,0 +1,346 @@
+"""EventSimulator: rendered frames + simulated time -> ragged, time-sorted event streams."""
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Unbounded
+from torchrl.envs.transforms import Transform
+
+from evrl import events as ev
+from evrl.transforms._common import (
+    assemble,
+    check_positive,
+    luminance,
+    make_generator,
+    random_events,
+    read_time,
+    reset_rows,
+)
+
+logger = logging.getLogger(__name__)
+
+# A crossing within this fraction of a threshold counts (guards floor() against rounding at exact levels).
+_LEVEL_TOL = 1e-4
+
+
+class _SensorState:
+    """Per-env state of the pixel model: reference level, last log intensity, last time."""
+
+    def __init__(self, log_i: torch.Tensor, t: torch.Tensor, ref: torch.Tensor, refractory: bool):
+        self.ref = ref  # [N, P] float32 reference level L_ref
+        self.last_log = log_i  # [N, P] float32 log intensity at the last frame
+        self.t = t  # [N] float64 time of the last frame
+        self.last_event_t = (
+            torch.full_like(log_i, -math.inf, dtype=torch.float64) if refractory else None
+        )
+
+    def reset_rows(self, rows: torch.Tensor, other: _SensorState) -> None:
+        self.ref[rows] = other.ref[rows]
+        self.last_log[rows] = other.last_log[rows]
+        self.t[rows] = other.t[rows]
+        if self.last_event_t is not None:
+            self.last_event_t[rows] = -math.inf
+
+
+class EventSimulator(Transform):
+    """Simulates a DVS event camera from rendered frames (ESIM / v2e per-pixel model).
+
+    Each pixel keeps a reference level ``L_ref``. Between two frames its log intensity is taken to move
+    linearly from ``L0`` to ``L1``; each crossing of ``L_ref + k * C_on`` (or ``L_ref - k * C_off``) emits one
+    event at the interpolated crossing time, and ``L_ref`` moves by whole thresholds. The reference is set
+    from the first frame after a reset, and a reset step emits no events. Time is simulated time read from
+    ``"time"`` (seconds since episode start), never wall-clock time.
+
+    Reads ``"pixels"`` (uint8 ``[*B, H, W, 3]`` / ``[*B, H, W]`` or float in [0, 1]) and ``"time"``
+    (``[*B, 1]``); writes ragged ``"events"`` (see :mod:`evrl.events`) and ``"event_window"``
+    ``[*B, 2]`` = (t_start, t_end) of the step.
+
+    Args:
+        threshold: ON contrast threshold ``C_on`` in log units.
+        threshold_off: OFF threshold ``C_off``; defaults to ``threshold``.
+        log_eps: the offset in ``log(I + log_eps)`` (``I`` in [0, 1]); keeps black pixels finite.
+        intensity_response: ``"log"`` or ``"linlog"`` (linear below ``linlog_threshold``, as in v2e).
+        linlog_threshold: intensity (in [0, 1]) below which the ``"linlog"`` response is linear.
+        threshold_sigma: per-pixel threshold mismatch, the std of a Gaussian relative to the threshold
+            (drawn once per sensor size, clamped to at least 1% of the threshold).
+        refractory_s: refractory period in seconds: after an event, a pixel emits nothing for this long
+            (its reference still follows the crossings).
+        leak_rate_hz: leak events: the reference drifts down so a static pixel fires ON events at this rate.
+        shot_noise_rate_hz: per-pixel rate of shot-noise events (random polarity, uniform in time).
+        hot_pixel_fraction: fraction of pixels that are hot (drawn once per sensor size).
+        hot_pixel_rate_hz: firing rate of each hot pixel (random polarity, Poisson).
+        seed: seeds the noise and the per-pixel draws; ``None`` draws a random seed.
+        in_keys: ``(pixels_key, time_key)``.
+        out_keys: ``(events_key, window_key)``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from evrl.transforms import EventSimulator
+        >>> # a 4x4 video whose log intensity rises by 0.5 per frame: 2 ON events per pixel, then 3, 2, 3
+        >>> frames = torch.exp(0.5 * torch.arange(5.0) - 3)[:, None, None].expand(5, 4, 4)
+        >>> video = TensorDict(pixels=frames, time=torch.arange(5.0, dtype=torch.float64)[:, None] * 0.01,
+        ...                    batch_size=[5])
+        >>> out = EventSimulator(threshold=0.2, log_eps=1e-9)(video)
+        >>> out["events"].shape[0], out["events"].offsets().diff().tolist()
+        (5, [0, 32, 48, 32, 48])
+        >>> out["event_window"][1].tolist()  # step 1 covers t in [0.00, 0.01] s
+        [0.0, 0.01]
+    """
+
+    def __init__(
+        self,
+        threshold: float = 0.2,
+        threshold_off: float | None = None,
+        *,
+        log_eps: float = 1e-3,
+        intensity_response: str = "log",
+        linlog_threshold: float = 20.0 / 255.0,
+        threshold_sigma: float = 0.0,
+        refractory_s: float = 0.0,
+        leak_rate_hz: float = 0.0,
+        shot_noise_rate_hz: float = 0.0,
+        hot_pixel_fraction: float = 0.0,
+        hot_pixel_rate_hz: float = 0.0,
+        seed: int | None = None,
+        in_keys: Sequence[str] = ("pixels", "time"),
+        out_keys: Sequence[str] = ("events", "event_window"),
+    ):
+        if len(in_keys) != 2 or len(out_keys) != 2:
+            raise ValueError(f"in_keys must be (pixels, time) and out_keys (events, window); got {in_keys}, {out_keys}.")
+        super().__init__(in_keys=list(in_keys), out_keys=list(out_keys))
+        self.threshold_on = check_positive("threshold", threshold, allow_zero=False)
+        self.threshold_off = check_positive(
+            "threshold_off", threshold if threshold_off is None else threshold_off, allow_zero=False
+        )
+        self.log_eps = check_positive("log_eps", log_eps, allow_zero=False)
+        if intensity_response not in ("log", "linlog"):
+            raise ValueError(f"intensity_response must be 'log' or 'linlog', got {intensity_response!r}.")
+        self.intensity_response = intensity_response
+        self.linlog_threshold = check_positive("linlog_threshold", linlog_threshold, allow_zero=False)
+        self.threshold_sigma = check_positive("threshold_sigma", threshold_sigma)
+        self.refractory_s = check_positive("refractory_s", refractory_s)
+        self.leak_rate_hz = check_positive("leak_rate_hz", leak_rate_hz)
+        self.shot_noise_rate_hz = check_positive("shot_noise_rate_hz", shot_noise_rate_hz)
+        self.hot_pixel_fraction = check_positive("hot_pixel_fraction", hot_pixel_fraction)
+        if self.hot_pixel_fraction > 1:
+            raise ValueError(f"hot_pixel_fraction must lie in [0, 1], got {hot_pixel_fraction}.")
+        self.hot_pixel_rate_hz = check_positive("hot_pixel_rate_hz", hot_pixel_rate_hz)
+        self.seed = seed
+        self._generator = make_generator(seed)
+        self._sensor: dict[str, torch.Tensor] | None = None  # per-pixel draws, fixed per sensor size
+        self._state: _SensorState | None = None
+        self._last: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None  # last step's output
+
+    # ------------------------------------------------------------------ pixel model
+    def log_intensity(self, intensity: torch.Tensor) -> torch.Tensor:
+        """The pixel response: ``log(I + eps)``, or lin-log (linear below ``linlog_threshold``)."""
+        if self.intensity_response == "log":
+            return torch.log(intensity + self.log_eps)
+        th = self.linlog_threshold
+        lin = intensity * (math.log(th) / th)
+        return torch.where(intensity < th, lin, torch.log(intensity.clamp(min=th)))
+
+    def _sensor_draws(self, num_pixels: int, width: int) -> dict[str, torch.Tensor]:
+        if self._sensor is not None and self._sensor["num_pixels"] == num_pixels:
+            return self._sensor
+        g = self._generator
+        draws: dict = {"num_pixels": num_pixels, "width": width}
+        for name, c in (("c_on", self.threshold_on), ("c_off", self.threshold_off)):
+            if self.threshold_sigma > 0:
+                noise = torch.randn(1, num_pixels, generator=g) * self.threshold_sigma
+                draws[name] = (c * (1 + noise)).clamp(min=0.01 * c)
+            else:
+                draws[name] = torch.full((1, num_pixels), c)
+        n_hot = int(round(self.hot_pixel_fraction * num_pixels))
+        draws["hot"] = torch.randperm(num_pixels, generator=g)[:n_hot]
+        self._sensor = draws
+        return draws
+
+    def _initial_state(self, log_i: torch.Tensor, t: torch.Tensor) -> _SensorState:
+        ref = log_i.clone()
+        if self.leak_rate_hz > 0:  # random leak phase, so static pixels do not all fire at once
+            c_on = self._sensor["c_on"]
+            ref -= torch.rand(ref.shape, generator=self._generator) * c_on
+        return _SensorState(log_i.clone(), t.clone(), ref, self.refractory_s > 0)
+
+    def _frame(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, int]:
+        pix_key, time_key = self.in_keys
+        pixels = td.get(pix_key, None)
+        if pixels is None:
+            raise KeyError(f"EventSimulator expected frames under {pix_key!r}; keys are {list(td.keys())}.")
+        img = luminance(pixels, td.batch_dims, key=str(pix_key))
+        h, w = img.shape[-2:]
+        log_i = self.log_intensity(img.reshape(-1, h * w))
+        self._sensor_draws(h * w, w)
+        return log_i, read_time(td, str(time_key)), w
+
+    def _step_events(self, state: _SensorState, log_i: torch.Tensor, t1: torch.Tensor, width: int):
+        """Advance ``state`` to the frame ``log_i`` at times ``t1``; return (values, offsets, window)."""
+        n_env, n_pix = log_i.shape
+        if state.last_log.shape != log_i.shape:
+            raise ValueError(
+                f"frame size changed from {tuple(state.last_log.shape)} to {tuple(log_i.shape)} (envs, pixels) "
+                "without a reset."
+            )
+        t0 = state.t
+        dt = t1 - t0
+        if (dt <= 0).any():
+            bad = int(torch.nonzero(dt <= 0)[0])
+            raise ValueError(
+                f"'time' must increase strictly within an episode: env {bad} went from {float(t0[bad])} s "
+                f"to {float(t1[bad])} s."
+            )
+        s = self._sensor
+        c_on, c_off = s["c_on"], s["c_off"]
+        leak = (self.leak_rate_hz * dt.float())[:, None] * c_on if self.leak_rate_hz > 0 else 0.0
+        d0 = state.last_log - state.ref
+        d1 = log_i - state.ref + leak
+        n_on = torch.floor(d1 / c_on + _LEVEL_TOL).clamp_(min=0)
+        n_off = torch.floor(-d1 / c_off + _LEVEL_TOL).clamp_(min=0)
+        state.ref += n_on * c_on - n_off * c_off - leak
+        state.last_log = log_i
+        state.t = t1.clone()
+
+        n = (n_on + n_off).to(torch.int64).reshape(-1)
+        nz = torch.nonzero(n).squeeze(1)
+        cnt = n[nz]
+        pix = torch.repeat_interleave(nz, cnt)
+        start = torch.repeat_interleave(torch.cumsum(cnt, 0) - cnt, cnt)
+        k = (torch.arange(pix.numel()) - start + 1).float()
+        local = pix % n_pix
+        on = n_on.reshape(-1)[pix] > 0
+        level = torch.where(on, k * c_on[0, local], -k * c_off[0, local])
+        a, b = d0.reshape(-1)[pix], d1.reshape(-1)[pix]
+        frac = ((level - a) / (b - a)).clamp_(0.0, 1.0).double()
+        env = pix // n_pix
+        xyp = torch.stack([(local % width).float(), (local // width).float(), on.float() * 2 - 1], -1)
+
+        if state.last_event_t is not None:
+            keep = self._refractory(state, pix, nz, cnt, k, frac, t0, dt, env)
+            env, frac, xyp = env[keep], frac[keep], xyp[keep]
+
+        env, frac, xyp = self._add_noise(env, frac, xyp, n_env, n_pix, width, dt)
+        values, offsets = assemble(env, frac, xyp, t0, dt, n_env)
+        return values, offsets, torch.stack([t0, t1], -1)
+
+    def _refractory(self, state, pix, nz, cnt, k, frac, t0, dt, env) -> torch.Tensor:
+        """Keep the crossings that respect the refractory period; remember each pixel's last event time.
+
+        Within one step the crossings of a pixel are evenly spaced in time, so after the first crossing
+        allowed by the pixel's last event, every ``stride``-th one is kept (``stride = ceil(r / spacing)``).
+        """
+        t_k = t0[env] + frac * dt[env]
+        n_groups = nz.numel()
+        group = torch.repeat_interleave(torch.arange(n_groups), cnt)
+        ok = t_k >= state.last_event_t.reshape(-1)[pix] + self.refractory_s
+        inf = torch.full((n_groups,), math.inf)
+        k0 = inf.scatter_reduce(0, group[ok], k[ok], "amin", include_self=True)[group]
+        first_t = inf.double().scatter_reduce(0, group, t_k, "amin", include_self=True)
+        last_t = (-inf).double().scatter_reduce(0, group, t_k, "amax", include_self=True)
+        spacing = ((last_t - first_t) / (cnt.double() - 1).clamp(min=1)).clamp(min=1e-12)
+        stride = torch.where(cnt > 1, torch.ceil(self.refractory_s / spacing - 1e-9).clamp(min=1), 1.0)
+        keep = ok & (torch.remainder(k - k0, stride[group].float()) == 0)
+        state.last_event_t.reshape(-1).scatter_reduce_(0, pix[keep], t_k[keep], "amax", include_self=True)
+        return keep
+
+    def _add_noise(self, env, frac, xyp, n_env, n_pix, width, dt):
+        g = self._generator
+        parts = [(env, frac, xyp)]
+        if self.shot_noise_rate_hz > 0:
+            counts = torch.poisson((self.shot_noise_rate_hz * n_pix * dt).float(), generator=g)
+            parts.append(random_events(counts, n_pix, width, g))
+        hot = self._sensor["hot"]
+        if self.hot_pixel_rate_hz > 0 and hot.numel() > 0:
+            rates = (self.hot_pixel_rate_hz * dt.float())[:, None].expand(n_env, hot.numel())
+            per_pixel = torch.poisson(rates.contiguous(), generator=g).to(torch.int64)
+            pix = hot.expand(n_env, -1).reshape(-1).repeat_interleave(per_pixel.reshape(-1))
+            e = torch.repeat_interleave(torch.arange(n_env), per_pixel.sum(1))
+            f = torch.rand(e.numel(), generator=g, dtype=torch.float64)
+            p = torch.randint(2, (e.numel(),), generator=g).float() * 2 - 1
+            parts.append((e, f, torch.stack([(pix % width).float(), (pix // width).float(), p], -1)))
+        if len(parts) == 1:
+            return env, frac, xyp
+        return tuple(torch.cat(c) for c in zip(*parts))
+
+    # ------------------------------------------------------------------ TorchRL hooks
+    def _write(self, td: TensorDictBase, values, offsets, window) -> TensorDictBase:
+        ev_key, win_key = self.out_keys
+        window = window.reshape(*td.batch_size, 2)
+        return ev.pack_into(td, ev_key, values, offsets, {win_key: window})
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if self._state is None:
+            raise RuntimeError("EventSimulator was stepped before any reset; call env.reset() first.")
+        log_i, t1, width = self._frame(next_tensordict)
+        if log_i.shape[0] != self._state.t.shape[0]:
+            raise ValueError(
+                f"batch of {log_i.shape[0]} envs does not match the {self._state.t.shape[0]} envs seen at reset."
+            )
+        values, offsets, window = self._step_events(self._state, log_i, t1, width)
+        self._last = (values, offsets, window)
+        return self._write(next_tensordict, values, offsets, window)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        log_i, t, _ = self._frame(tensordict_reset)
+        rows = reset_rows(tensordict, "_reset") if tensordict is not None else torch.ones(t.numel(), dtype=torch.bool)
+        rows = rows.expand(t.numel()) if rows.numel() == 1 else rows
+        fresh = self._initial_state(log_i, t)
+        if self._state is None or self._state.t.shape != t.shape or rows.all():
+            if not rows.all() and self._state is not None:
+                raise ValueError(f"partial reset of {int(rows.sum())} rows but the batch changed to {t.numel()} envs.")
+            self._state = fresh
+            values, offsets = ev.empty(t.numel())
+            window = torch.stack([t, t], -1)
+        else:
+            self._state.reset_rows(rows, fresh)
+            values, offsets, window = self._last if self._last is not None else (*ev.empty(t.numel()), None)
+            values, offsets = ev.select_segments(values, offsets, ~rows)
+            if window is None:
+                window = torch.stack([t, t], -1)
+            window = torch.where(rows[:, None], torch.stack([t, t], -1), window)
+        self._last = (values, offsets, window)
+        return self._write(tensordict_reset, values, offsets, window)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Offline simulation of trajectories: batch ``[*B, T]``, the last batch dim is time.
+
+        The first frame of each trajectory plays the reset frame (no events); step ``i`` holds the events
+        between frames ``i - 1`` and ``i``, exactly as stepping an env through the same frames would.
+        """
+        if tensordict.batch_dims < 1:
+            raise ValueError("forward() needs a trajectory with a time dimension: batch [T] or [*B, T].")
+        lead = tuple(tensordict.batch_size[:-1])
+        n_t = tensordict.batch_size[-1]
+        steps = tensordict.reshape(-1, n_t) if lead else tensordict.unsqueeze(0)
+        state = None
+        vals, offs, wins = [], [], []
+        for i in range(n_t):
+            log_i, t, width = self._frame(steps[:, i])
+            if state is None:
+                state = self._initial_state(log_i, t)
+                v, o = ev.empty(t.numel())
+                w = torch.stack([t, t], -1)
+            else:
+                v, o, w = self._step_events(state, log_i, t, width)
+            vals.append(v)
+            offs.append(o)
+            wins.append(w)
+        values, offsets = ev.concat_segments(vals, offs)  # step-major: segment = i * N + n
+        n_env = steps.shape[0]
+        perm = torch.arange(n_env * n_t).reshape(n_t, n_env).T.reshape(-1)  # -> n * T + i
+        values, offsets = ev.permute_segments(values, offsets, perm)
+        window = torch.stack(wins, 1)  # [N, T, 2]
+        out = tensordict.copy()
+        return self._write(out, values, offsets, window)
+
+    def transform_observation_spec(self, observation_spec):
+        ev_key, win_key = self.out_keys
+        shape = observation_spec.shape
+        observation_spec[ev_key] = Unbounded(shape=(*shape, -1, 4), dtype=torch.float32, device=observation_spec.device)
+        observation_spec[win_key] = Unbounded(shape=(*shape, 2), dtype=torch.float64, device=observation_spec.device)
+        return observation_spec
