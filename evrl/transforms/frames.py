@@ -15,6 +15,7 @@ MODES = ("count", "polarity", "time_weighted", "time_surface", "voxel_grid")
 def normalised_time(values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
     """``(t - t_start) / (t_end - t_start)`` per event, so the window end maps to 1 (0 for empty windows)."""
     seg = ev.segment_ids(offsets)
+    window = window.float().double()  # event times are float32: compare on the same grid (the end maps to 1)
     t0, t1 = window[seg, 0], window[seg, 1]
     span = (t1 - t0).clamp(min=1e-12)
     return ((values[:, ev.T].double() - t0) / span).clamp(0.0, 1.0).float()

@@ -314,13 +314,14 @@ class EventSimulator(Transform):
         """
         if tensordict.batch_dims < 1:
             raise ValueError("forward() needs a trajectory with a time dimension: batch [T] or [*B, T].")
-        lead = tuple(tensordict.batch_size[:-1])
         n_t = tensordict.batch_size[-1]
-        steps = tensordict.reshape(-1, n_t) if lead else tensordict.unsqueeze(0)
+        log_all, t_all, width = self._frame(tensordict)  # checks the whole trajectory up front
+        log_all = log_all.reshape(-1, n_t, log_all.shape[-1])
+        t_all = t_all.reshape(-1, n_t)
         state = None
         vals, offs, wins = [], [], []
         for i in range(n_t):
-            log_i, t, width = self._frame(steps[:, i])
+            log_i, t = log_all[:, i].contiguous(), t_all[:, i].contiguous()
             if state is None:
                 state = self._initial_state(log_i, t)
                 v, o = ev.empty(t.numel())
@@ -331,7 +332,7 @@ class EventSimulator(Transform):
             offs.append(o)
             wins.append(w)
         values, offsets = ev.concat_segments(vals, offs)  # step-major: segment = i * N + n
-        n_env = steps.shape[0]
+        n_env = log_all.shape[0]
         perm = torch.arange(n_env * n_t).reshape(n_t, n_env).T.reshape(-1)  # -> n * T + i
         values, offsets = ev.permute_segments(values, offsets, perm)
         window = torch.stack(wins, 1)  # [N, T, 2]

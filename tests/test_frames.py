@@ -1,0 +1,107 @@
+"""EventsToFrame: every mode against a per-event loop reference, specs, signs."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import Compose, ExcludeTransform, TransformedEnv, check_env_specs
+
+from evrl import events as ev
+from evrl.envs import MovingBarEnv
+from evrl.transforms import EventSimulator, EventsToFrame
+
+W, H = 7, 5
+
+
+def _batch(seed=0, counts=(30, 0, 45)):
+    g = torch.Generator().manual_seed(seed)
+    offsets = ev.counts_to_offsets(torch.tensor(counts))
+    e = int(offsets[-1])
+    window = torch.tensor([[0.0, 0.01], [0.01, 0.02], [0.02, 0.04]], dtype=torch.float64)
+    seg = ev.segment_ids(offsets)
+    t = window[seg, 0] + torch.rand(e, generator=g, dtype=torch.float64) * (window[seg, 1] - window[seg, 0])
+    values = torch.stack([torch.randint(W, (e,), generator=g).float(), torch.randint(H, (e,), generator=g).float(),
+                          t.float(), torch.randint(2, (e,), generator=g).float() * 2 - 1], -1)
+    values, offsets = ev.sort_segments(values, offsets)
+    return TensorDict(events=ev.from_csr(values, offsets), event_window=window, batch_size=[3]), values, offsets, window
+
+
+def _reference(values, offsets, window, mode, bins=5, tau=None):
+    """A plain loop over events."""
+    n = offsets.numel() - 1
+    ch = {"count": 2, "polarity": 1, "time_weighted": 1, "time_surface": 2}.get(mode, bins)
+    out = torch.zeros(n, ch, H, W, dtype=torch.float64)
+    for i in range(n):
+        t0, t1 = float(window[i, 0]), float(window[i, 1])
+        for e in values[offsets[i]:offsets[i + 1]].double().tolist():
+            x, y, t, p = int(e[0]), int(e[1]), e[2], e[3]
+            tn = min(max((t - t0) / (t1 - t0), 0.0), 1.0)
+            if mode == "count":
+                out[i, 0 if p > 0 else 1, y, x] += 1
+            elif mode == "polarity":
+                out[i, 0, y, x] += p
+            elif mode == "time_weighted":
+                out[i, 0, y, x] = p * tn  # events are in time order: the latest overwrites
+            elif mode == "time_surface":
+                out[i, 0 if p > 0 else 1, y, x] = math.exp(-(t1 - t) / (tau or (t1 - t0)))
+            else:
+                pos = tn * (bins - 1)
+                lo = min(int(math.floor(pos)), bins - 1)
+                hi = min(lo + 1, bins - 1)
+                out[i, lo, y, x] += p * (1 - (pos - lo))
+                out[i, hi, y, x] += p * (pos - lo)
+        if mode == "polarity":
+            out[i].clamp_(-1, 1)
+    return out.float()
+
+
+@pytest.mark.parametrize("mode", ["count", "polarity", "time_weighted", "time_surface", "voxel_grid"])
+def test_modes_match_the_loop_reference(mode):
+    td, values, offsets, window = _batch()
+    out = EventsToFrame(mode, sensor_size=(W, H))(td)["event_frame"]
+    ref = _reference(values, offsets, window, mode)
+    assert out.shape == ref.shape
+    assert torch.allclose(out, ref, atol=1e-5)
+
+
+def test_time_surface_with_fixed_tau():
+    td, values, offsets, window = _batch(seed=1)
+    out = EventsToFrame("time_surface", sensor_size=(W, H), tau_s=0.003)(td)["event_frame"]
+    assert torch.allclose(out, _reference(values, offsets, window, "time_surface", tau=0.003), atol=1e-5)
+
+
+def test_all_off_stream_sums_negative_in_voxel_grid():
+    td, values, offsets, window = _batch(seed=2)
+    values = values.clone()
+    values[:, 3] = -1
+    td.set("events", ev.from_csr(values, offsets))
+    grid = EventsToFrame("voxel_grid", sensor_size=(W, H), num_bins=4)(td)["event_frame"]
+    assert grid.shape == (3, 4, H, W)
+    assert float(grid[0].sum()) == pytest.approx(-30, abs=1e-4) and float(grid[2].sum()) == pytest.approx(-45, abs=1e-4)
+    assert (grid <= 0).all()
+
+
+def test_window_end_maps_to_one():
+    table = torch.tensor([[0.0, 0.0, 0.02, 1.0], [1.0, 0.0, 0.01, -1.0]])
+    td = TensorDict(events=ev.from_csr(table, torch.tensor([0, 2])),
+                    event_window=torch.tensor([[0.01, 0.02]], dtype=torch.float64), batch_size=[1])
+    img = EventsToFrame("time_weighted", sensor_size=(2, 1))(td)["event_frame"]
+    assert img.flatten().tolist() == [1.0, -0.0]
+
+
+def test_in_env_spec_and_shape():
+    for mode, ch in (("count", 2), ("time_weighted", 1), ("voxel_grid", 3)):
+        env = TransformedEnv(MovingBarEnv(6, 9, seed=0),
+                             Compose(EventSimulator(0.2), EventsToFrame(mode, num_bins=3), ExcludeTransform("events")))
+        check_env_specs(env)
+        assert env.rollout(3)["next", "event_frame"].shape == (3, ch, 6, 9)
+
+
+def test_bad_arguments_and_events_outside_sensor():
+    with pytest.raises(ValueError, match="mode must be one of"):
+        EventsToFrame("histogram")
+    td, *_ = _batch()
+    with pytest.raises(ValueError, match="outside the 3x3 sensor"):
+        EventsToFrame("count", sensor_size=(3, 3))(td)

@@ -1,0 +1,331 @@
+"""EventSimulator: golden cases with analytic answers, a brute-force reference, envs, noise, errors."""
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import Compose, ExcludeTransform, SerialEnv, TransformedEnv, check_env_specs
+
+from evrl import events as ev
+from evrl._reference import reference_events
+from evrl.envs import MovingBarEnv
+from evrl.transforms import EventSimulator, PadEvents
+
+EPS = 1e-3
+
+
+def _video(log_frames, times):
+    """Float intensity frames whose ``log(I + EPS)`` are ``log_frames`` ``[T, H, W]``."""
+    log_frames = torch.as_tensor(log_frames, dtype=torch.float64)
+    frames = (torch.exp(log_frames) - EPS).float()
+    t = torch.as_tensor(times, dtype=torch.float64)[:, None]
+    return TensorDict(pixels=frames, time=t, batch_size=[len(t)])
+
+
+def _events(out):
+    return ev.to_csr(out["events"])
+
+
+def test_slow_ramp_gives_exactly_five_on_events():
+    base = math.log(0.1 + EPS)
+    logs = (base + 0.1 * torch.arange(11.0, dtype=torch.float64))[:, None, None]
+    values, offsets = _events(EventSimulator(0.2, log_eps=EPS)(_video(logs, torch.arange(11) * 0.01)))
+    assert values.shape[0] == 5
+    assert (values[:, ev.P] == 1).all()
+    assert offsets.diff().tolist() == [0, 0, 1, 0, 1, 0, 1, 0, 1, 0, 1]
+
+
+@pytest.mark.parametrize("step, expected", [(0.45, 2), (0.65, 3)])
+def test_one_big_step_gives_every_crossing(step, expected):
+    base = math.log(0.1 + EPS)
+    logs = torch.tensor([base, base + step])[:, None, None]
+    values, _ = _events(EventSimulator(0.2, log_eps=EPS)(_video(logs, [0.0, 0.001])))
+    assert values.shape[0] == expected
+    # crossing k of a +step jump in 1 ms happens at k * 0.2 / step ms
+    expect_t = torch.tensor([k * 0.2 / step * 1e-3 for k in range(1, expected + 1)])
+    assert torch.allclose(values[:, ev.T].double(), expect_t.double(), atol=1e-7)
+
+
+def test_off_events_and_separate_thresholds():
+    base = math.log(0.5 + EPS)
+    logs = torch.tensor([base, base - 0.65, base - 0.65 + 0.65])[:, None, None]
+    values, offsets = _events(EventSimulator(0.3, threshold_off=0.2, log_eps=EPS)(_video(logs, [0.0, 0.001, 0.002])))
+    # down 0.65 with C_off 0.2: 3 OFF (ref at -0.6); up 0.65 to 0 relative: crossings of -0.3, 0.0 -> 2 ON
+    assert offsets.diff().tolist() == [0, 3, 2]
+    assert values[:3, ev.P].tolist() == [-1, -1, -1] and values[3:, ev.P].tolist() == [1, 1]
+
+
+def test_crossing_times_are_per_pixel_not_spaced_by_the_busiest_pixel():
+    base = math.log(0.01 + EPS)
+    t0, dt = 0.5, 1e-3
+    logs = torch.full((2, 1, 2), base, dtype=torch.float64)
+    logs[1, 0, 0] += 1.01
+    logs[1, 0, 1] += 2.01
+    values, _ = _events(EventSimulator(0.2, log_eps=EPS)(_video(logs, [t0, t0 + dt])))
+    for x, d_l in ((0, 1.01), (1, 2.01)):
+        mine = values[values[:, ev.X] == x]
+        n = int(d_l / 0.2)
+        assert mine.shape[0] == n
+        expect = torch.tensor([t0 + k * 0.2 / d_l * dt for k in range(1, n + 1)], dtype=torch.float64)
+        assert (mine[:, ev.T].double() - expect).abs().max() < 1e-6
+
+
+def test_black_pixel_gives_no_nan():
+    frames = torch.zeros(3, 4, 4, dtype=torch.uint8)
+    frames[2, 1, 1] = 255
+    td = TensorDict(pixels=frames, time=torch.tensor([[0.0], [0.01], [0.02]], dtype=torch.float64), batch_size=[3])
+    values, offsets = _events(EventSimulator(0.2)(td))
+    assert torch.isfinite(values).all()
+    assert offsets.diff().tolist()[:2] == [0, 0]
+    assert int(math.log((1 + 1e-3) / 1e-3) / 0.2) == values.shape[0]  # log(1 + eps) - log(eps) in steps of 0.2
+
+
+def test_x_is_the_column_and_y_the_row():
+    frames = torch.zeros(2, 6, 9)
+    frames[1, 4, 7] = 1.0  # row 4, column 7
+    td = TensorDict(pixels=frames, time=torch.tensor([[0.0], [0.01]], dtype=torch.float64), batch_size=[2])
+    values, _ = _events(EventSimulator(0.5)(td))
+    assert set(values[:, ev.X].tolist()) == {7.0} and set(values[:, ev.Y].tolist()) == {4.0}
+
+
+def test_linlog_response_is_linear_in_the_dark():
+    sim = EventSimulator(0.2, intensity_response="linlog", linlog_threshold=0.1)
+    i = torch.tensor([0.0, 0.05, 0.1, 0.5])
+    out = sim.log_intensity(i)
+    assert torch.allclose(out[:3], i[:3] * math.log(0.1) / 0.1)
+    assert torch.allclose(out[3], torch.log(i[3]))
+
+
+def _random_walk(t_len, h, w, seed):
+    g = torch.Generator().manual_seed(seed)
+    logs = torch.zeros(t_len, h, w, dtype=torch.float64)
+    logs[0] = torch.rand(h, w, generator=g, dtype=torch.float64) * 2 - 4
+    steps = (torch.rand(t_len - 1, h, w, generator=g, dtype=torch.float64) - 0.5) * 1.2
+    steps[: t_len // 3] = 0.0  # static first, then moving
+    logs[1:] = logs[0] + steps.cumsum(0)
+    return logs
+
+
+def test_matches_the_brute_force_reference():
+    logs = _random_walk(12, 5, 7, seed=3)
+    times = torch.cumsum(torch.rand(12, dtype=torch.float64) * 0.01 + 1e-3, 0)
+    sim = EventSimulator(0.2, threshold_off=0.25, log_eps=EPS)
+    values, offsets = _events(sim(_video(logs, times)))
+    video_logs = sim.log_intensity(_video(logs, times)["pixels"]).double().numpy()
+    expected = reference_events(video_logs, times.numpy(), 0.2, 0.25)
+    assert offsets.diff().tolist() == [len(e) for e in expected]
+    ref = torch.from_numpy(np.concatenate(expected))
+    assert torch.equal(values[:, [0, 1, 3]].double(), ref[:, [0, 1, 3]])
+    assert (values[:, ev.T].double() - ref[:, 2]).abs().max() < 1e-6
+
+
+def test_count_conservation_on_monotonic_motion():
+    logs = torch.zeros(20, 6, 6, dtype=torch.float64)
+    rate = torch.linspace(-0.2, 0.25, 36, dtype=torch.float64).reshape(6, 6)
+    logs[:] = -3.05
+    logs[8:] += rate * torch.arange(1, 13, dtype=torch.float64)[:, None, None]  # static 8 frames, then ramps
+    sim = EventSimulator(0.2, log_eps=EPS)
+    values, _ = _events(sim(_video(logs, torch.arange(20) * 0.005)))
+    total = torch.zeros(6, 6)
+    total.index_put_((values[:, ev.Y].long(), values[:, ev.X].long()), values[:, ev.P], accumulate=True)
+    d_l = sim.log_intensity(_video(logs, torch.arange(20) * 0.005)["pixels"][[0, -1]]).double().diff(dim=0)[0]
+    expected = torch.sign(d_l) * torch.floor(d_l.abs() / 0.2 + 1e-4)
+    assert torch.equal(total.double(), expected)
+
+
+def test_events_sorted_in_time_within_each_step():
+    logs = _random_walk(10, 16, 16, seed=5)
+    values, offsets = _events(EventSimulator(0.15, log_eps=EPS)(_video(logs, torch.arange(10) * 0.01)))
+    for i in range(10):
+        seg = values[offsets[i]:offsets[i + 1], ev.T]
+        assert (seg.diff() >= 0).all()
+
+
+def test_forward_on_batched_trajectories_equals_each_trajectory():
+    a, b = _video(_random_walk(6, 4, 5, 1), torch.arange(6) * 0.01), _video(_random_walk(6, 4, 5, 2), torch.arange(6) * 0.02)
+    sim = EventSimulator(0.2, log_eps=EPS)
+    both = sim(torch.stack([a, b]))
+    assert both.batch_size == (2, 6)
+    for i, one in enumerate((a, b)):
+        v1, o1 = _events(sim(one))
+        v2, o2 = ev.to_csr(both[i]["events"])
+        assert torch.equal(v1, v2) and torch.equal(o1, o2)
+        assert torch.equal(both[i]["event_window"], sim(one)["event_window"])
+
+
+def _bar_env(episode_steps=6, seed=0, **kw):
+    return MovingBarEnv(height=8, width=10, episode_steps=episode_steps, seed=seed, **kw)
+
+
+def test_stepping_an_env_equals_forward_on_its_frames():
+    env = TransformedEnv(_bar_env(episode_steps=8), Compose(EventSimulator(0.2)))
+    td = env.reset()
+    steps, frames, times = [], [td["pixels"]], [td["time"]]
+    for _ in range(5):
+        td = env.rand_step(td)
+        steps.append(ev.to_csr(td["next", "events"]))
+        frames.append(td["next", "pixels"])
+        times.append(td["next", "time"])
+        td = td["next"]
+    video = TensorDict(pixels=torch.stack(frames), time=torch.stack(times), batch_size=[6])
+    v_off, o_off = _events(EventSimulator(0.2)(video))
+    v_env, o_env = ev.concat_segments([v for v, _ in steps], [o for _, o in steps])
+    assert torch.equal(v_env, v_off[int(o_off[1]):])
+    assert int(v_env.shape[0]) > 0
+
+
+def test_env_specs_pass_with_events_consumed_or_padded():
+    check_env_specs(TransformedEnv(_bar_env(), Compose(EventSimulator(0.2), ExcludeTransform("events"))))
+    check_env_specs(TransformedEnv(_bar_env(), Compose(EventSimulator(0.2), PadEvents(256))))
+
+
+def test_partial_reset_under_serial_env():
+    """Two envs with different episode lengths: each episode's events equal the offline simulation of it."""
+    lengths = (3, 5)
+    base = SerialEnv(2, [functools.partial(_bar_env, episode_steps=n, seed=i) for i, n in enumerate(lengths)])
+    env = TransformedEnv(base, Compose(EventSimulator(0.2), PadEvents(512)))
+    check_env_specs(env)
+    roll = env.rollout(12, break_when_any_done=False)
+    assert roll.batch_size == (2, 12)
+    for b, n in enumerate(lengths):
+        episodes = 12 // n
+        for k in range(episodes):
+            sl = slice(k * n, (k + 1) * n)
+            frames = torch.cat([roll[b, sl.start]["pixels"][None], roll[b, sl]["next", "pixels"]])
+            times = torch.cat([roll[b, sl.start]["time"][None], roll[b, sl]["next", "time"]])
+            assert float(times[0]) == 0.0  # the episode starts afresh after the reset
+            offline = EventSimulator(0.2)(TensorDict(pixels=frames, time=times, batch_size=[n + 1]))
+            v_off, o_off = _events(offline)
+            v_env, o_env = ev.from_padded(roll[b, sl]["next", "events", "xytp"], roll[b, sl]["next", "events", "count"])
+            assert roll[b, sl]["next", "events", "overflow"].sum() == 0
+            assert torch.equal(o_env, o_off[1:] - o_off[1])
+            assert torch.equal(v_env, v_off)
+
+
+def test_reset_step_emits_no_events_and_other_rows_keep_their_state():
+    sim = EventSimulator(0.2)
+    frames = torch.rand(2, 4, 4)
+    td = TensorDict(pixels=frames, time=torch.zeros(2, 1, dtype=torch.float64), batch_size=[2])
+    out = sim._reset(td.empty(), td.clone())
+    assert out["events"].offsets().tolist() == [0, 0, 0]
+    step = TensorDict(pixels=(frames * 0.5), time=torch.full((2, 1), 0.01, dtype=torch.float64), batch_size=[2])
+    stepped = sim._call(step.clone())
+    n_row0 = int(stepped["events"].offsets()[1])
+    assert n_row0 > 0
+    # reset row 1 only: it emits nothing, row 0 repeats its last observation
+    reset_in = TensorDict(_reset=torch.tensor([[False], [True]]), batch_size=[2])
+    new = TensorDict(pixels=torch.rand(2, 4, 4), time=torch.tensor([[0.01], [0.0]], dtype=torch.float64), batch_size=[2])
+    out = sim._reset(reset_in, new)
+    assert out["events"].offsets().tolist() == [0, n_row0, n_row0]
+    assert torch.equal(sim._state.last_log[0], sim.log_intensity(frames[0] * 0.5).reshape(-1))
+
+
+# --------------------------------------------------------------------------- realism knobs
+def _static(t_len=101, size=64, hz=100.0, value=0.5):
+    frames = torch.full((t_len, size, size), value)
+    return TensorDict(pixels=frames, time=(torch.arange(t_len, dtype=torch.float64) / hz)[:, None], batch_size=[t_len])
+
+
+def _rate(out, size=64, seconds=1.0):
+    values, _ = _events(out)
+    return values.shape[0] / (size * size * seconds), values
+
+
+def test_noise_off_by_default_on_static_scene():
+    assert _rate(EventSimulator(0.2)(_static()))[0] == 0.0
+
+
+def test_leak_rate():
+    rate, values = _rate(EventSimulator(0.2, leak_rate_hz=5.0, seed=0)(_static()))
+    assert abs(rate - 5.0) / 5.0 < 0.1
+    assert (values[:, ev.P] == 1).all()  # leak events are ON events
+
+
+def test_shot_noise_rate():
+    rate, values = _rate(EventSimulator(0.2, shot_noise_rate_hz=4.0, seed=1)(_static()))
+    assert abs(rate - 4.0) / 4.0 < 0.1
+    assert abs(float((values[:, ev.P] > 0).float().mean()) - 0.5) < 0.05
+
+
+def test_hot_pixel_rate_and_location():
+    sim = EventSimulator(0.2, hot_pixel_fraction=0.01, hot_pixel_rate_hz=100.0, seed=2)
+    values, _ = _events(sim(_static()))
+    hot = sim._sensor["hot"]
+    assert hot.numel() == round(0.01 * 64 * 64)
+    pix = values[:, ev.Y].long() * 64 + values[:, ev.X].long()
+    assert set(pix.tolist()) <= set(hot.tolist())
+    per_hot = values.shape[0] / hot.numel()
+    assert abs(per_hot - 100.0) / 100.0 < 0.1
+
+
+def test_threshold_mismatch_is_per_pixel_and_fixed():
+    sim = EventSimulator(0.2, threshold_sigma=0.1, seed=3)
+    logs = torch.zeros(2, 32, 32, dtype=torch.float64) - 3
+    logs[1] += 1.5
+    values, _ = _events(sim(_video(logs, [0.0, 0.01])))
+    c_on = sim._sensor["c_on"].reshape(32, 32)
+    assert abs(float(c_on.std()) / 0.2 - 0.1) < 0.015 and abs(float(c_on.mean()) - 0.2) < 0.005
+    counts = torch.zeros(32, 32)
+    counts.index_put_((values[:, ev.Y].long(), values[:, ev.X].long()), torch.ones(values.shape[0]), accumulate=True)
+    d_l = sim.log_intensity(_video(logs, [0.0, 0.01])["pixels"]).diff(dim=0)[0]
+    assert torch.equal(counts, torch.floor(d_l / c_on + 1e-4))
+    before = c_on.clone()
+    sim(_video(logs, [0.0, 0.01]))
+    assert torch.equal(sim._sensor["c_on"].reshape(32, 32), before)
+
+
+def test_refractory_period():
+    base = math.log(0.01 + EPS)
+    logs = torch.tensor([base, base + 2.0, base + 4.0])[:, None, None]  # 10 crossings per 1 ms step
+    sim = EventSimulator(0.2, log_eps=EPS, refractory_s=0.25e-3)
+    values, offsets = _events(sim(_video(logs, [0.0, 1e-3, 2e-3])))
+    # step 1: crossings at 0.1k ms -> kept k = 1, 4, 7, 10; step 2: at 1 + 0.1k ms, allowed from 1.25 ms
+    assert offsets.diff().tolist() == [0, 4, 3]
+    expect = torch.tensor([0.1, 0.4, 0.7, 1.0, 1.3, 1.6, 1.9], dtype=torch.float64) * 1e-3
+    assert (values[:, ev.T].double() - expect).abs().max() < 1e-6
+
+
+def test_seeded_noise_is_reproducible():
+    kw = dict(shot_noise_rate_hz=2.0, leak_rate_hz=1.0, hot_pixel_fraction=0.01, hot_pixel_rate_hz=20.0)
+    a = _events(EventSimulator(0.2, seed=7, **kw)(_static(21)))[0]
+    b = _events(EventSimulator(0.2, seed=7, **kw)(_static(21)))[0]
+    c = _events(EventSimulator(0.2, seed=8, **kw)(_static(21)))[0]
+    assert torch.equal(a, b) and not torch.equal(a, c)
+
+
+# --------------------------------------------------------------------------- bad input
+def _td(pixels, time):
+    return TensorDict(pixels=pixels, time=time, batch_size=[pixels.shape[0]])
+
+
+T2 = torch.tensor([[0.0], [0.01]], dtype=torch.float64)
+
+
+@pytest.mark.parametrize(
+    "pixels, time, match",
+    [
+        (torch.rand(2, 4), T2, r"'pixels' must be \[\*B, H, W, 3\].*shape \(2, 4\)"),
+        (torch.rand(2, 4, 4, 2), T2, r"'pixels' must be.*\(2, 4, 4, 2\)"),
+        (torch.zeros(2, 4, 4, dtype=torch.int32), T2, "uint8 or floating point, got dtype torch.int32"),
+        (torch.full((2, 4, 4), float("nan")), T2, "NaN"),
+        (-torch.rand(2, 4, 4), T2, "negative intensities"),
+        (torch.rand(2, 4, 4), torch.tensor([[0.0], [0.0]], dtype=torch.float64), "increase strictly"),
+        (torch.rand(2, 4, 4), torch.zeros(2, 3, dtype=torch.float64), r"'time' must be a float tensor of shape \(2, 1\)"),
+    ],
+)
+def test_bad_input_is_a_clear_error(pixels, time, match):
+    with pytest.raises(ValueError, match=match):
+        EventSimulator(0.2)(_td(pixels, time))
+
+
+def test_bad_arguments_are_clear_errors():
+    with pytest.raises(ValueError, match="threshold must be a positive number, got 0.0"):
+        EventSimulator(0.0)
+    with pytest.raises(ValueError, match="intensity_response"):
+        EventSimulator(0.2, intensity_response="exp")
+    with pytest.raises(RuntimeError, match="before any reset"):
+        EventSimulator(0.2)._call(_td(torch.rand(2, 4, 4), T2))
