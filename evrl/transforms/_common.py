@@ -20,9 +20,9 @@ def luminance(pixels: torch.Tensor, batch_dims: int, key: str = "pixels") -> tor
         img = pixels.to(torch.float32) / 255.0
     elif pixels.dtype.is_floating_point:
         img = pixels.to(torch.float32)
-        if not torch.isfinite(img).all():
-            raise ValueError(f"{key!r} holds NaN or inf values (shape {tuple(pixels.shape)}, dtype {pixels.dtype}).")
-        lo, hi = float(img.min()), float(img.max())
+        lo, hi = (float(v) for v in torch.aminmax(img)) if img.numel() else (0.0, 0.0)
+        if lo != lo or hi != hi:  # min / max propagate NaN; +-inf fail the range check below
+            raise ValueError(f"{key!r} holds NaN values (shape {tuple(pixels.shape)}, dtype {pixels.dtype}).")
         if lo < 0.0 or hi > 1.0:
             raise ValueError(
                 f"{key!r} as float must lie in [0, 1] (negative intensities are not physical), "
@@ -102,18 +102,23 @@ def sensor_size_from_parent(transform, sensor_size, pixels_key: str = "pixels") 
     )
 
 
-def random_events(
-    counts: torch.Tensor,
-    pixels: torch.Tensor | int,
-    width: int,
-    generator: torch.Generator,
-    polarity: int | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Events at random times inside each env's window, ``counts[i]`` for env ``i``.
+# Events under construction are (frac [E] float64 in [0, 1], code [E] int64), with
+# code = env << 32 | pixel << 1 | (p > 0) and pixel = y * W + x: integers sort fast (radix) and decode cheaply.
+_ENV_SHIFT = 32
+_FRAC_BITS = 24  # window resolution 2**-24 (0.3 ns of a 5 ms step)
 
-    ``pixels`` is either the number of pixels (uniform over ``H * W``) or a tensor of candidate pixel
-    indices (drawn uniformly from). Returns ``(env [E] int64, frac [E] float64, xyp [E, 3] float32)``,
-    unsorted, where ``frac`` is the position in the window (0 = start, 1 = end).
+
+def event_code(env: torch.Tensor, pixel: torch.Tensor, on: torch.Tensor) -> torch.Tensor:
+    return (env << _ENV_SHIFT) | (pixel << 1) | on.to(torch.int64)
+
+
+def random_events(
+    counts: torch.Tensor, pixels: torch.Tensor | int, generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Events at uniformly random times of each env's window, ``counts[i]`` for env ``i``, random polarity.
+
+    ``pixels`` is the number of pixels (uniform over them) or a tensor of candidate pixel indices.
+    Returns ``(frac, code)``, unsorted.
     """
     counts = counts.to(torch.int64)
     env = torch.repeat_interleave(torch.arange(counts.numel()), counts)
@@ -123,22 +128,32 @@ def random_events(
     else:
         pix = pixels[torch.randint(pixels.numel(), (e,), generator=generator)]
     frac = torch.rand(e, generator=generator, dtype=torch.float64)
-    if polarity is None:
-        p = torch.randint(2, (e,), generator=generator).float() * 2 - 1
-    else:
-        p = torch.full((e,), float(polarity))
-    xyp = torch.stack([(pix % width).float(), (pix // width).float(), p], -1)
-    return env, frac, xyp
+    return frac, event_code(env, pix, torch.randint(2, (e,), generator=generator))
 
 
 def assemble(
-    env: torch.Tensor, frac: torch.Tensor, xyp: torch.Tensor, t0: torch.Tensor, dt: torch.Tensor, num_envs: int
+    frac: torch.Tensor, code: torch.Tensor, t0: torch.Tensor, dt: torch.Tensor, width: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Sort events by (env, time) and build the CSR table; ``t = t0[env] + frac * dt[env]``."""
-    order = torch.argsort(env.to(torch.float64) * 2.0 + frac, stable=True)
-    env, frac, xyp = env[order], frac[order], xyp[order]
-    t = (t0[env] + frac * dt[env]).to(torch.float32)
-    values = torch.stack([xyp[:, 0], xyp[:, 1], t, xyp[:, 2]], -1)
+    """Sort events by (env, time) and decode them into the CSR table; ``t = t0[env] + frac * dt[env]``.
+
+    The sort key is ``env << 25 | round(frac * 2**24)`` (int32 up to 64 envs, else int64; radix-sorted, ties
+    keep their order), and times are computed from the key, so ``t`` never decreases within an env.
+    """
+    n_env = t0.numel()
+    env = code >> _ENV_SHIFT
+    q = torch.round(frac.clamp(0.0, 1.0) * float(2**_FRAC_BITS))
+    small = max(1, (n_env - 1).bit_length()) + _FRAC_BITS + 1 <= 31
+    dtype = torch.int32 if small else torch.int64
+    key = (env.to(dtype) << (_FRAC_BITS + 1)) | q.to(dtype)
+    key, order = torch.sort(key, stable=True)
+    code = torch.take(code, order)
+    env = (key >> (_FRAC_BITS + 1)).to(torch.int64)
+    frac64 = (key & ((1 << (_FRAC_BITS + 1)) - 1)).to(torch.float64) * (1.0 / 2**_FRAC_BITS)
+    t = torch.addcmul(torch.take(t0, env), frac64, torch.take(dt, env)).to(torch.float32)
+    pix = ((code & 0xFFFFFFFF) >> 1).to(torch.float32)  # exact below 2**24 pixels; float division beats //
+    y = torch.floor((pix + 0.5) * (1.0 / width))
+    x = pix - y * width
+    values = torch.stack([x, y, t, (code & 1).to(torch.float32) * 2 - 1], -1)
     from evrl.events import counts_to_offsets
 
-    return values, counts_to_offsets(torch.bincount(env, minlength=num_envs))
+    return values, counts_to_offsets(torch.bincount(env, minlength=n_env))

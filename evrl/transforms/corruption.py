@@ -124,6 +124,5 @@ class BackgroundActivity(EventTransform):
         w, h = sensor_size_from_parent(self, self.sensor_size)
         t0, dt = window[:, 0], window[:, 1] - window[:, 0]
         counts = torch.poisson((self.rate_hz * w * h * dt).float(), generator=self._generator)
-        env, frac, xyp = random_events(counts, w * h, w, self._generator)
-        noise_values, noise_offsets = assemble(env, frac, xyp, t0, dt, offsets.numel() - 1)
+        noise_values, noise_offsets = assemble(*random_events(counts, w * h, self._generator), t0, dt, w)
         return self.write_events(td, *ev.merge(values, offsets, noise_values, noise_offsets))

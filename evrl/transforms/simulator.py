@@ -14,6 +14,7 @@ from evrl import events as ev
 from evrl.transforms._common import (
     assemble,
     check_positive,
+    event_code,
     luminance,
     make_generator,
     random_events,
@@ -156,6 +157,8 @@ class EventSimulator(Transform):
                 draws[name] = (c * (1 + noise)).clamp(min=0.01 * c)
             else:
                 draws[name] = torch.full((1, num_pixels), c)
+        draws["uniform"] = self.threshold_sigma == 0
+        draws["inv_c_on"], draws["neg_inv_c_off"] = 1.0 / draws["c_on"], -1.0 / draws["c_off"]
         n_hot = int(round(self.hot_pixel_fraction * num_pixels))
         draws["hot"] = torch.randperm(num_pixels, generator=g)[:n_hot]
         self._sensor = draws
@@ -197,46 +200,65 @@ class EventSimulator(Transform):
             )
         s = self._sensor
         c_on, c_off = s["c_on"], s["c_off"]
-        leak = (self.leak_rate_hz * dt.float())[:, None] * c_on if self.leak_rate_hz > 0 else 0.0
-        d0 = state.last_log - state.ref
-        d1 = log_i - state.ref + leak
-        n_on = torch.floor(d1 / c_on + _LEVEL_TOL).clamp_(min=0)
-        n_off = torch.floor(-d1 / c_off + _LEVEL_TOL).clamp_(min=0)
-        state.ref += n_on * c_on - n_off * c_off - leak
+        leak = (self.leak_rate_hz * dt.float())[:, None] * c_on if self.leak_rate_hz > 0 else None
+        last_log, ref = state.last_log, state.ref
+        d1 = log_i - ref
+        if leak is not None:
+            d1 += leak
+        n_on = torch.mul(d1, s["inv_c_on"]).add_(_LEVEL_TOL).floor_().clamp_(min=0)
+        n_off = torch.mul(d1, s["neg_inv_c_off"]).add_(_LEVEL_TOL).floor_().clamp_(min=0)
+        signed = (n_on - n_off).reshape(-1)
+        nz = torch.nonzero(signed).squeeze(1)
+        a = torch.take(last_log, nz) - torch.take(ref, nz)  # d0 = L0 - L_ref, at active pixels only
+        b = torch.take(d1, nz)
+        if s["uniform"]:
+            ref.add_(n_on, alpha=self.threshold_on).sub_(n_off, alpha=self.threshold_off)
+        else:
+            ref.addcmul_(n_on, c_on).addcmul_(n_off, c_off, value=-1.0)
+        if leak is not None:
+            ref -= leak
         state.last_log = log_i
         state.t = t1.clone()
 
-        n = (n_on + n_off).to(torch.int64).reshape(-1)
-        nz = torch.nonzero(n).squeeze(1)
-        cnt = n[nz]
-        pix = torch.repeat_interleave(nz, cnt)
-        start = torch.repeat_interleave(torch.cumsum(cnt, 0) - cnt, cnt)
-        k = (torch.arange(pix.numel()) - start + 1).float()
-        local = pix % n_pix
-        on = n_on.reshape(-1)[pix] > 0
-        level = torch.where(on, k * c_on[0, local], -k * c_off[0, local])
-        a, b = d0.reshape(-1)[pix], d1.reshape(-1)[pix]
-        frac = ((level - a) / (b - a)).clamp_(0.0, 1.0).double()
-        env = pix // n_pix
-        xyp = torch.stack([(local % width).float(), (local // width).float(), on.float() * 2 - 1], -1)
+        # one row per active pixel, then one row per crossing k = 1..n of that pixel: the crossing sits at
+        # frac_k = (k * C - d0) / (d1 - d0) of the window, written as gamma + i * alpha for the global event
+        # index i (float64, so the large i * alpha cancels exactly enough).
+        cnt_f = torch.take(signed, nz)
+        on = cnt_f > 0
+        cnt = cnt_f.abs().to(torch.int64)
+        env_nz = torch.div(nz, n_pix, rounding_mode="floor")
+        local = nz - env_nz * n_pix
+        inv_slope = 1.0 / (b - a)
+        if s["uniform"]:
+            c = torch.where(on, self.threshold_on, -self.threshold_off)
+        else:
+            c = torch.where(on, torch.take(c_on, local), -torch.take(c_off, local))
+        alpha = (c * inv_slope).double()
+        start = torch.cumsum(cnt, 0) - cnt
+        gamma = torch.addcmul(-a * inv_slope, (1 - start).double(), alpha)
+        n_events = int(start[-1] + cnt[-1]) if cnt.numel() else 0
+        group = torch.repeat_interleave(torch.arange(nz.numel()), cnt, output_size=n_events)
+        index = torch.arange(n_events, dtype=torch.float64)
+        frac = torch.addcmul(torch.take(gamma, group), index, torch.take(alpha, group)).clamp_(0.0, 1.0)
+        code = torch.take(event_code(env_nz, local, on), group)
 
         if state.last_event_t is not None:
-            keep = self._refractory(state, pix, nz, cnt, k, frac, t0, dt, env)
-            env, frac, xyp = env[keep], frac[keep], xyp[keep]
+            k = (index - torch.take(start, group).double() + 1).float()
+            keep = self._refractory(state, torch.take(nz, group), group, cnt, k, frac, t0, dt, code >> 32)
+            frac, code = frac[keep], code[keep]
 
-        env, frac, xyp = self._add_noise(env, frac, xyp, n_env, n_pix, width, dt)
-        values, offsets = assemble(env, frac, xyp, t0, dt, n_env)
+        frac, code = self._add_noise(frac, code, n_env, n_pix, dt)
+        values, offsets = assemble(frac, code, t0, dt, width)
         return values, offsets, torch.stack([t0, t1], -1)
 
-    def _refractory(self, state, pix, nz, cnt, k, frac, t0, dt, env) -> torch.Tensor:
+    def _refractory(self, state, pix, group, cnt, k, frac, t0, dt, env) -> torch.Tensor:
         """Keep the crossings that respect the refractory period; remember each pixel's last event time.
 
         Within one step the crossings of a pixel are evenly spaced in time, so after the first crossing
         allowed by the pixel's last event, every ``stride``-th one is kept (``stride = ceil(r / spacing)``).
         """
         t_k = t0[env] + frac * dt[env]
-        n_groups = nz.numel()
-        group = torch.repeat_interleave(torch.arange(n_groups), cnt)
+        n_groups = cnt.numel()
         ok = t_k >= state.last_event_t.reshape(-1)[pix] + self.refractory_s
         inf = torch.full((n_groups,), math.inf)
         k0 = inf.scatter_reduce(0, group[ok], k[ok], "amin", include_self=True)[group]
@@ -248,23 +270,22 @@ class EventSimulator(Transform):
         state.last_event_t.reshape(-1).scatter_reduce_(0, pix[keep], t_k[keep], "amax", include_self=True)
         return keep
 
-    def _add_noise(self, env, frac, xyp, n_env, n_pix, width, dt):
+    def _add_noise(self, frac, code, n_env, n_pix, dt):
         g = self._generator
-        parts = [(env, frac, xyp)]
+        parts = [(frac, code)]
         if self.shot_noise_rate_hz > 0:
             counts = torch.poisson((self.shot_noise_rate_hz * n_pix * dt).float(), generator=g)
-            parts.append(random_events(counts, n_pix, width, g))
+            parts.append(random_events(counts, n_pix, g))
         hot = self._sensor["hot"]
         if self.hot_pixel_rate_hz > 0 and hot.numel() > 0:
-            rates = (self.hot_pixel_rate_hz * dt.float())[:, None].expand(n_env, hot.numel())
-            per_pixel = torch.poisson(rates.contiguous(), generator=g).to(torch.int64)
-            pix = hot.expand(n_env, -1).reshape(-1).repeat_interleave(per_pixel.reshape(-1))
-            e = torch.repeat_interleave(torch.arange(n_env), per_pixel.sum(1))
-            f = torch.rand(e.numel(), generator=g, dtype=torch.float64)
-            p = torch.randint(2, (e.numel(),), generator=g).float() * 2 - 1
-            parts.append((e, f, torch.stack([(pix % width).float(), (pix // width).float(), p], -1)))
+            rates = (self.hot_pixel_rate_hz * dt.float())[:, None].expand(n_env, hot.numel()).contiguous()
+            per_pixel = torch.poisson(rates, generator=g).to(torch.int64).reshape(-1)
+            pix = hot.repeat(n_env).repeat_interleave(per_pixel)
+            env = torch.arange(n_env).repeat_interleave(hot.numel()).repeat_interleave(per_pixel)
+            f = torch.rand(env.numel(), generator=g, dtype=torch.float64)
+            parts.append((f, event_code(env, pix, torch.randint(2, (env.numel(),), generator=g))))
         if len(parts) == 1:
-            return env, frac, xyp
+            return frac, code
         return tuple(torch.cat(c) for c in zip(*parts))
 
     # ------------------------------------------------------------------ TorchRL hooks
