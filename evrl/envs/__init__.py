@@ -1,6 +1,32 @@
-"""Environments: a synthetic moving-pattern camera env (no renderer needed) and MuJoCo drone courses."""
+"""Environments: MuJoCo drone obstacle courses (gymnasium ids registered on import) and a synthetic camera env.
+
+Registered ids: ``evrl/DroneObstacles-v0`` (course, variant, lane... as kwargs) and named courses:
+``evrl/DronePoles-v0``, ``evrl/DroneCones-v0``, ``evrl/DroneGates-v0`` (training variants), and for
+evaluation ``evrl/DronePolesTexture-v0``, ``evrl/DronePolesShape-v0``, ``evrl/DronePolesTextureShape-v0``
+(and the same for cones and gates).
+"""
 from __future__ import annotations
 
-from evrl.envs.synthetic import MovingBarEnv
+import gymnasium as gym
 
-__all__ = ["MovingBarEnv"]
+from evrl.envs.drone import DroneObstacleEnv
+from evrl.envs.synthetic import MovingBarEnv
+from evrl.envs.torchrl_env import make_drone_env
+
+_ENTRY = "evrl.envs.drone:DroneObstacleEnv"
+
+
+def _register() -> None:
+    if "evrl/DroneObstacles-v0" in gym.registry:
+        return
+    gym.register(id="evrl/DroneObstacles-v0", entry_point=_ENTRY)
+    for course in ("poles", "cones", "gates"):
+        for variant, tag in (("train", ""), ("texture", "Texture"), ("shape", "Shape"),
+                             ("texture_shape", "TextureShape")):
+            gym.register(id=f"evrl/Drone{course.capitalize()}{tag}-v0", entry_point=_ENTRY,
+                         kwargs={"course": course, "variant": variant})
+
+
+_register()
+
+__all__ = ["DroneObstacleEnv", "MovingBarEnv", "make_drone_env"]

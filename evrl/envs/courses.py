@@ -1,0 +1,259 @@
+"""Procedural obstacle courses (poles, cones, gates) built with MuJoCo's MjSpec from a seed.
+
+A course is a set of parallel lanes along +x, each ``length`` metres long between two side walls (invisible
+geofences: they collide but are not drawn), with
+obstacle density increasing from lane to lane, plus one held-out lane (its own layout, medium density)
+for evaluation. Variants change the obstacles' **texture** (checkerboard instead of plain), their **shape**
+(triangular / elliptical prisms instead of round poles and posts, pyramids instead of cones), or both.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+COURSES = ("poles", "cones", "gates", "empty")
+VARIANTS = ("train", "texture", "shape", "texture_shape")
+
+#: obstacles per training lane (100 m x 10 m), by course; the held-out lane uses ``HELDOUT_DENSITY``.
+LANE_DENSITY = {"poles": (8, 14, 20, 26), "cones": (6, 10, 14, 18), "gates": (4, 7, 10, 13), "empty": (0, 0, 0, 0)}
+HELDOUT_DENSITY = {"poles": 17, "cones": 12, "gates": 8, "empty": 0}
+
+OBSTACLE_RGBA = (0.85, 0.35, 0.2, 1.0)
+WALL_RGBA = (0.55, 0.55, 0.6, 1.0)
+FLOOR_RGBA = (0.35, 0.42, 0.35, 1.0)
+SKY_RGB = (0.6, 0.75, 0.9)
+
+
+@dataclass
+class CourseLayout:
+    """What was placed: one row per obstacle part (``x, y`` centre, ``lane``) and the lanes' centres."""
+
+    lane_y: np.ndarray
+    obstacle_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    obstacle_lane: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    obstacle_geoms: list[str] = field(default_factory=list)
+
+
+@dataclass
+class CourseSpec:
+    """Course parameters.
+
+    Args:
+        course: ``"poles"``, ``"cones"``, ``"gates"`` or ``"empty"``.
+        variant: ``"train"``, ``"texture"``, ``"shape"`` or ``"texture_shape"``.
+        seed: layout seed (same seed, same course).
+        length: course length in metres (the goal line is at ``x = length``).
+        lane_width: distance between a lane's side walls (m).
+        lane_spacing: distance between lane centres (m).
+        altitude: flight altitude (m).
+        density: obstacles per training lane (defaults to ``LANE_DENSITY[course]``).
+        heldout_density: obstacles in the held-out lane.
+        extra_obstacles: ``(x, y, radius)`` poles added to lane 0 (tests, custom layouts).
+    """
+
+    course: str = "poles"
+    variant: str = "train"
+    seed: int = 0
+    length: float = 100.0
+    lane_width: float = 10.0
+    lane_spacing: float = 14.0
+    altitude: float = 2.0
+    density: tuple[int, ...] | None = None
+    heldout_density: int | None = None
+    extra_obstacles: tuple[tuple[float, float, float], ...] = ()
+
+    def __post_init__(self):
+        if self.course not in COURSES:
+            raise ValueError(f"course must be one of {COURSES}, got {self.course!r}.")
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}.")
+        if self.length <= 0 or self.lane_width <= 1 or self.lane_spacing < self.lane_width:
+            raise ValueError(
+                f"need length > 0, lane_width > 1 and lane_spacing >= lane_width; got {self.length}, "
+                f"{self.lane_width}, {self.lane_spacing}."
+            )
+        if self.density is None:
+            self.density = LANE_DENSITY[self.course]
+        if self.heldout_density is None:
+            self.heldout_density = HELDOUT_DENSITY[self.course]
+        if any(int(n) < 0 for n in self.density):
+            raise ValueError(f"density must hold non-negative counts per lane, got {self.density}.")
+
+    @property
+    def num_lanes(self) -> int:
+        """Training lanes plus the held-out lane (the last one)."""
+        return len(self.density) + 1
+
+    @property
+    def textured(self) -> bool:
+        return "texture" in self.variant
+
+    @property
+    def shaped(self) -> bool:
+        return "shape" in self.variant
+
+
+def _prism(points_xy: np.ndarray, half_height: float) -> list[float]:
+    top = np.c_[points_xy, np.full(len(points_xy), half_height)]
+    bottom = np.c_[points_xy, np.full(len(points_xy), -half_height)]
+    return np.concatenate([top, bottom]).ravel().tolist()
+
+
+def _polygon(n: int, rx: float, ry: float, phase: float = 0.0) -> np.ndarray:
+    a = phase + np.arange(n) * 2 * math.pi / n
+    return np.c_[rx * np.cos(a), ry * np.sin(a)]
+
+
+def _place(rng: np.random.Generator, n: int, length: float, half_width: float, min_gap: float) -> np.ndarray:
+    """``n`` points in ``[10, length - 2] x [-half_width, half_width]`` at least ``min_gap`` apart."""
+    pts = np.zeros((0, 2))
+    tries = 0
+    while len(pts) < n:
+        tries += 1
+        if tries > 200:
+            raise ValueError(f"could not place {n} obstacles {min_gap} m apart in a {length} m lane; lower density.")
+        cand = np.c_[rng.uniform(10.0, length - 2.0, 4 * n), rng.uniform(-half_width, half_width, 4 * n)]
+        for c in cand:  # a handful of obstacles per lane, not a hot path
+            if len(pts) == n:
+                break
+            if len(pts) == 0 or np.min(np.hypot(*(pts - c).T)) >= min_gap:
+                pts = np.vstack([pts, c])
+    return pts
+
+
+def build_course(cs: CourseSpec, camera_size: tuple[int, int] = (64, 64), fovy: float = 90.0,
+                 offscreen_size: int = 64, drone_radius: float = 0.2) -> tuple[mujoco.MjSpec, CourseLayout]:
+    """Build the course as an ``MjSpec`` (compile it with ``spec.compile()``), with its layout.
+
+    The drone is a kinematic free-joint body ``"drone"`` with a forward camera ``"fpv"`` and an invisible
+    capsule ``"drone_sweep"`` that the env stretches over each step's path, so collisions are swept (no
+    tunnelling at any control rate). Obstacles and walls collide with the drone only.
+    """
+    rng = np.random.default_rng(cs.seed)
+    spec = mujoco.MjSpec()
+    spec.modelname = f"{cs.course}_{cs.variant}"
+    q = spec.visual.quality
+    q.shadowsize, q.offsamples, q.numslices, q.numstacks, q.numquads = 0, 0, 12, 2, 1
+    spec.visual.global_.offwidth = max(offscreen_size, camera_size[0])
+    spec.visual.global_.offheight = max(offscreen_size, camera_size[1])
+    spec.visual.map.znear = 0.002  # x extent 60 m: 0.12 m, nearer than anything the camera can touch
+    spec.visual.map.zfar = 4.0
+    spec.stat.extent = 60.0
+    spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
+    spec.visual.headlight.diffuse = [0.5, 0.5, 0.5]
+
+    spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+                     rgb1=list(SKY_RGB), rgb2=[0.95, 0.95, 1.0], width=32, height=32)
+    checker = spec.add_texture(name="checker", type=mujoco.mjtTexture.mjTEXTURE_CUBE,
+                               builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, rgb1=[0.95, 0.9, 0.2],
+                               rgb2=[0.15, 0.1, 0.35], width=64, height=64)
+    mat = spec.add_material(name="obstacle", rgba=list(OBSTACLE_RGBA))
+    if cs.textured:
+        mat.rgba = [1, 1, 1, 1]
+        mat.texrepeat = [4, 4]
+        mat.texuniform = True
+        tex = [""] * int(mujoco.mjtTextureRole.mjNTEXROLE)
+        tex[int(mujoco.mjtTextureRole.mjTEXROLE_RGB)] = checker.name
+        mat.textures = tex
+
+    world = spec.worldbody
+    n_lanes = cs.num_lanes
+    lane_y = np.arange(n_lanes) * cs.lane_spacing
+    span_y = lane_y[-1] + cs.lane_spacing
+    mid_y = lane_y[-1] / 2
+    # finite floor (a box, not an infinite plane: planes are drawn as many quads and cost ~10x here)
+    world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_BOX, size=[cs.length / 2 + 30, span_y / 2 + 10, 0.05],
+                   pos=[cs.length / 2, mid_y, -0.05], rgba=list(FLOOR_RGBA), contype=0, conaffinity=0)
+    wall_h = 6.0
+    for i, y in enumerate(lane_y):
+        for side in (-1, 1):
+            world.add_geom(name=f"wall_{i}_{'l' if side > 0 else 'r'}", type=mujoco.mjtGeom.mjGEOM_BOX,
+                           size=[cs.length / 2 + 10, 0.05, wall_h / 2],
+                           pos=[cs.length / 2 - 5, y + side * cs.lane_width / 2, wall_h / 2],
+                           rgba=list(WALL_RGBA), contype=0, conaffinity=1, group=3)
+
+    layout = CourseLayout(lane_y=lane_y)
+    xy, lanes, names = [], [], []
+    counts = list(cs.density) + [cs.heldout_density]
+    half_w = cs.lane_width / 2 - 1.2
+    mesh_id = 0
+    for lane, n in enumerate(counts):
+        lane_rng = np.random.default_rng([cs.seed, lane])
+        pts = _place(lane_rng, int(n), cs.length, half_w, min_gap=3.0 if cs.course != "gates" else 5.0)
+        for j, (x, y) in enumerate(pts):
+            y = y + lane_y[lane]
+            parts = _obstacle(spec, world, cs, lane_rng, f"ob_{lane}_{j}", x, y, mesh_id)
+            mesh_id += 1
+            for name in parts:
+                xy.append((x, y))
+                lanes.append(lane)
+                names.append(name)
+    for j, (x, y, r) in enumerate(cs.extra_obstacles):
+        world.add_geom(name=f"extra_{j}", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[r, 6.0, 0], pos=[x, y, 6.0],
+                       material="obstacle", contype=0, conaffinity=1)
+        xy.append((x, y))
+        lanes.append(0)
+        names.append(f"extra_{j}")
+    layout.obstacle_xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    layout.obstacle_lane = np.asarray(lanes, dtype=int)
+    layout.obstacle_geoms = names
+    del rng
+
+    drone = world.add_body(name="drone", pos=[0, 0, cs.altitude])
+    drone.add_freejoint(name="drone_free")
+    drone.add_geom(name="drone_body", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.15, 0, 0], rgba=[0.1, 0.2, 0.9, 1],
+                   contype=0, conaffinity=0, group=2, mass=1.0)
+    drone.add_geom(name="drone_sweep", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[drone_radius, 1e-4, 0],
+                   contype=1, conaffinity=0, group=4, mass=0.0, rgba=[1, 0, 0, 0.2])
+    # camera looks along +x (MuJoCo cameras look along their -z; xyaxes gives the image x and y axes)
+    drone.add_camera(name="fpv", pos=[0.2, 0, 0], xyaxes=[0, -1, 0, 0, 0, 1], fovy=fovy)
+    world.add_camera(name="chase", pos=[-6, 0, 6], xyaxes=[0, -1, 0, 0.6, 0, 0.8], fovy=60,
+                     mode=mujoco.mjtCamLight.mjCAMLIGHT_TRACKCOM)
+    world.add_light(name="sun", pos=[cs.length / 2, mid_y, 50], dir=[0.3, 0.2, -1],
+                    type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, castshadow=0, diffuse=[0.6, 0.6, 0.6])
+    return spec, layout
+
+
+def _obstacle(spec, world, cs: CourseSpec, rng, name, x, y, mesh_id) -> list[str]:
+    """Add one obstacle (one or more geoms); return the names of its geoms."""
+    kw = dict(material="obstacle", contype=0, conaffinity=1)
+    if cs.course == "poles":
+        r, h = rng.uniform(0.25, 0.45), 6.0
+        if cs.shaped:
+            pts = _polygon(3, r * 1.3, r * 1.3, rng.uniform(0, 2 * math.pi)) if mesh_id % 2 == 0 else \
+                _polygon(16, r * 1.4, r * 0.7, rng.uniform(0, math.pi))
+            spec.add_mesh(name=f"m_{name}", uservert=_prism(pts, h))
+            world.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"m_{name}", pos=[x, y, h], **kw)
+        else:
+            world.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[r, h, 0], pos=[x, y, h], **kw)
+        return [name]
+    if cs.course == "cones":
+        r, h = rng.uniform(0.9, 1.3), 6.0
+        n = 4 if cs.shaped else 16
+        base = np.c_[_polygon(n, r, r, rng.uniform(0, math.pi)), np.zeros(n)]
+        verts = np.vstack([base, [[0.0, 0.0, h]]]).ravel().tolist()
+        spec.add_mesh(name=f"m_{name}", uservert=verts)
+        world.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"m_{name}", pos=[x, y, 0.0], **kw)
+        return [name]
+    if cs.course == "gates":
+        half_open, post, top = 1.3, 0.15, 3.4
+        names = []
+        for side, tag in ((-1, "r"), (1, "l")):
+            pname = f"{name}_{tag}"
+            if cs.shaped:
+                pts = _polygon(3, post * 1.6, post * 1.6, math.pi / 2 * side)
+                spec.add_mesh(name=f"m_{pname}", uservert=_prism(pts, top / 2))
+                world.add_geom(name=pname, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"m_{pname}",
+                               pos=[x, y + side * half_open, top / 2], **kw)
+            else:
+                world.add_geom(name=pname, type=mujoco.mjtGeom.mjGEOM_BOX, size=[post, post, top / 2],
+                               pos=[x, y + side * half_open, top / 2], **kw)
+            names.append(pname)
+        world.add_geom(name=f"{name}_top", type=mujoco.mjtGeom.mjGEOM_BOX, size=[post, half_open + post, post],
+                       pos=[x, y, top + post], **kw)
+        names.append(f"{name}_top")
+        return names
+    return []

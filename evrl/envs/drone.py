@@ -1,0 +1,257 @@
+"""DroneObstacleEnv: a constant-speed drone with a forward camera flying MuJoCo obstacle courses."""
+from __future__ import annotations
+
+import logging
+import math
+import os
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from evrl.envs.courses import CourseSpec, build_course
+
+logger = logging.getLogger(__name__)
+
+_HIDDEN_GROUP = 5  # obstacles outside the view distance are moved here and not drawn
+_HEADINGS = (0.0, math.pi / 4, -math.pi / 4)  # forward, forward-left, forward-right
+
+
+def make_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Renderer:
+    """A ``mujoco.Renderer``, or a clear error naming the ``MUJOCO_GL`` backends to try."""
+    try:
+        return mujoco.Renderer(model, height, width)
+    except Exception as exc:  # the GL backends raise a variety of types
+        backend = os.environ.get("MUJOCO_GL", "<unset>")
+        raise RuntimeError(
+            f"could not create an OpenGL context for MuJoCo rendering (MUJOCO_GL={backend}): {exc}. "
+            "Try MUJOCO_GL=egl (Debian: apt-get install libegl1 libgl1-mesa-dri) or MUJOCO_GL=osmesa "
+            "(Debian: apt-get install libosmesa6); MUJOCO_GL=glfw needs a display."
+        ) from exc
+
+
+class DroneObstacleEnv(gym.Env):
+    """A point-model quadrotor at constant speed and altitude avoiding obstacles, as in Vemprala et al. 2021.
+
+    Each step moves the drone ``speed / control_hz`` metres along the chosen heading and advances the
+    simulated time by ``1 / control_hz`` seconds. The camera (``"pixels"``, uint8 ``[H, W, 3]``) looks
+    along +x; ``"time"`` is the simulated time since reset. Reward: forward progress (m) per step, +100 on
+    passing the goal line at ``x = length`` (success, terminated), -100 on any collision (terminated).
+    Collisions are MuJoCo contacts of a capsule swept over the step's path with obstacles and lane walls,
+    so no step can tunnel through an obstacle.
+
+    Args:
+        course: ``"poles"``, ``"cones"``, ``"gates"`` or ``"empty"``.
+        variant: ``"train"``, ``"texture"``, ``"shape"`` or ``"texture_shape"`` (evaluation variants).
+        lane: lane index, ``"train"`` (a random training lane per episode) or ``"heldout"`` (the held-out lane).
+        control_hz: control rate (45 to 400 and beyond).
+        speed: forward speed in m/s.
+        action_type: ``"discrete"`` (forward, forward-left 45 deg, forward-right 45 deg) or ``"continuous"``
+            (heading in [-1, 1] times 45 deg, positive = left).
+        camera_size: ``(width, height)`` of the forward camera, or one int for a square image.
+        fovy: vertical field of view of the camera (degrees).
+        grayscale: emit ``[H, W]`` luminance instead of RGB.
+        course_seed: the course layout seed; the start position is drawn from the ``reset`` seed.
+        max_steps: truncation limit (default: three times the steps needed to fly the course straight).
+        view_distance: obstacles farther ahead than this (m) are not drawn (they would be a pixel or less).
+        render_mode: ``"rgb_array"`` makes :meth:`render` return a third-person view.
+        render_size: side of the third-person image.
+        course_kwargs: further :class:`~evrl.envs.courses.CourseSpec` fields (``length``, ``density``, ...).
+
+    Examples:
+        >>> from evrl.envs.drone import DroneObstacleEnv
+        >>> env = DroneObstacleEnv(course="poles", control_hz=200, camera_size=32)
+        >>> obs, info = env.reset(seed=0)
+        >>> obs["pixels"].shape, obs["time"].tolist()
+        ((32, 32, 3), [0.0])
+        >>> obs, reward, terminated, truncated, info = env.step(0)
+        >>> round(reward, 3), round(float(info["distance"]), 3), obs["time"].tolist()
+        (0.1, 0.1, [0.005])
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+
+    def __init__(
+        self,
+        course: str = "poles",
+        variant: str = "train",
+        lane: int | str = "train",
+        control_hz: float = 200.0,
+        speed: float = 20.0,
+        action_type: str = "discrete",
+        camera_size: int | tuple[int, int] = 64,
+        fovy: float = 90.0,
+        grayscale: bool = False,
+        course_seed: int = 0,
+        max_steps: int | None = None,
+        view_distance: float = 60.0,
+        render_mode: str | None = None,
+        render_size: int = 256,
+        course_kwargs: dict | None = None,
+    ):
+        super().__init__()
+        if not control_hz > 0 or not speed > 0:
+            raise ValueError(f"control_hz and speed must be positive, got {control_hz} and {speed}.")
+        if action_type not in ("discrete", "continuous"):
+            raise ValueError(f"action_type must be 'discrete' or 'continuous', got {action_type!r}.")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}.")
+        w, h = (camera_size, camera_size) if isinstance(camera_size, int) else tuple(camera_size)
+        self.course_spec = CourseSpec(course=course, variant=variant, seed=course_seed, **(course_kwargs or {}))
+        n_lanes = self.course_spec.num_lanes
+        if not (lane in ("train", "heldout") or (isinstance(lane, (int, np.integer)) and 0 <= lane < n_lanes)):
+            raise ValueError(f"lane must be 'train', 'heldout' or an index in [0, {n_lanes}), got {lane!r}.")
+        self.lane, self.control_hz, self.speed = lane, float(control_hz), float(speed)
+        self.step_length = self.speed / self.control_hz
+        self.action_type, self.grayscale = action_type, grayscale
+        self.width, self.height = int(w), int(h)
+        self.render_mode, self.render_size = render_mode, int(render_size)
+        self.view_distance = float(view_distance)
+        self.max_steps = max_steps or int(math.ceil(3 * self.course_spec.length / self.step_length))
+
+        spec, self.layout = build_course(self.course_spec, (self.width, self.height), fovy,
+                                         offscreen_size=self.render_size if render_mode else 0)
+        self.model = spec.compile()
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._sweep = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "drone_sweep")
+        self._sweep_radius = float(m.geom_size[self._sweep, 0])
+        self._ob_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in self.layout.obstacle_geoms],
+                                dtype=int)
+        self._ob_group = m.geom_group[self._ob_ids].copy() if self._ob_ids.size else np.zeros(0, dtype=int)
+        self._renderer = make_renderer(m, self.height, self.width)
+        self._scene_option = mujoco.MjvOption()
+        self._scene_option.geomgroup[_HIDDEN_GROUP] = 0
+        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
+                     mujoco.mjtRndFlag.mjRND_POST_PROCESSING, mujoco.mjtRndFlag.mjRND_HAZE):
+            self._renderer.scene.flags[flag] = 0
+        self._chase: mujoco.Renderer | None = None
+
+        shape = (self.height, self.width) if grayscale else (self.height, self.width, 3)
+        self.observation_space = gym.spaces.Dict(
+            pixels=gym.spaces.Box(0, 255, shape=shape, dtype=np.uint8),
+            time=gym.spaces.Box(0.0, np.inf, shape=(1,), dtype=np.float64),
+        )
+        self.action_space = (gym.spaces.Discrete(3) if action_type == "discrete"
+                             else gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32))
+        self._pos = np.zeros(3)
+        self._x0 = 0.0
+        self._steps = 0
+        self._lane_idx = 0
+        self._done = True
+
+    # ------------------------------------------------------------------ geometry
+    def _set_sweep(self, delta: np.ndarray) -> None:
+        """Stretch the drone's capsule over the segment it just flew (``delta`` is the step's displacement)."""
+        m, g = self.model, self._sweep
+        length = float(np.hypot(delta[0], delta[1]))
+        half = max(length / 2, 1e-4)
+        if length > 0:
+            ux, uy = delta[0] / length, delta[1] / length
+            s = math.sqrt(0.5)
+            m.geom_quat[g] = (s, -uy * s, ux * s, 0.0)  # rotates the capsule's z axis onto (ux, uy, 0)
+        else:
+            m.geom_quat[g] = (1.0, 0.0, 0.0, 0.0)
+        m.geom_pos[g] = (-delta[0] / 2, -delta[1] / 2, 0.0)
+        m.geom_size[g, 1] = half
+        m.geom_rbound[g] = self._sweep_radius + half
+        m.geom_aabb[g] = (0.0, 0.0, 0.0, self._sweep_radius, self._sweep_radius, self._sweep_radius + half)
+
+    def _cull(self) -> None:
+        if not self._ob_ids.size:
+            return
+        rel = self.layout.obstacle_xy - self._pos[:2]
+        visible = (rel[:, 0] > -2.0) & (rel[:, 0] < self.view_distance) & (np.abs(rel[:, 1]) < self.view_distance)
+        self.model.geom_group[self._ob_ids] = np.where(visible, self._ob_group, _HIDDEN_GROUP)
+
+    def _forward(self) -> bool:
+        """Place the drone, run MuJoCo's kinematics and collision detection; return True on contact."""
+        self.data.qpos[:3] = self._pos
+        self.data.qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
+        mujoco.mj_forward(self.model, self.data)
+        return self.data.ncon > 0
+
+    def _observe(self) -> dict:
+        self._cull()
+        self._renderer.update_scene(self.data, camera="fpv", scene_option=self._scene_option)
+        rgb = self._renderer.render()
+        if self.grayscale:
+            rgb = np.rint(rgb @ np.array([0.299, 0.587, 0.114])).astype(np.uint8)
+        return {"pixels": rgb, "time": np.array([self._steps / self.control_hz], dtype=np.float64)}
+
+    def _info(self, success=False, collision=False) -> dict:
+        return {"distance": np.float64(self._pos[0] - self._x0), "success": np.bool_(success),
+                "collision": np.bool_(collision), "lane": np.int64(self._lane_idx)}
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        cs = self.course_spec
+        if self.lane == "train":
+            self._lane_idx = int(self.np_random.integers(cs.num_lanes - 1))
+        elif self.lane == "heldout":
+            self._lane_idx = cs.num_lanes - 1
+        else:
+            self._lane_idx = int(self.lane)
+        y0 = self.layout.lane_y[self._lane_idx] + self.np_random.uniform(-cs.lane_width / 4, cs.lane_width / 4)
+        x0 = self.np_random.uniform(-2.0, 0.0)
+        if options and "start" in options:
+            x0, y0 = (float(v) for v in options["start"])
+        self._pos = np.array([x0, y0, cs.altitude])
+        self._x0 = x0
+        self._steps = 0
+        self._done = False
+        self._set_sweep(np.zeros(2))
+        if self._forward():
+            logger.warning("the start position (%.2f, %.2f) touches an obstacle", x0, y0)
+        return self._observe(), self._info()
+
+    def heading(self, action) -> float:
+        """The heading angle (rad, positive = left) of an action."""
+        if self.action_type == "discrete":
+            a = int(np.asarray(action).reshape(()))
+            if a not in (0, 1, 2):
+                raise ValueError(f"a discrete action must be 0 (forward), 1 (left) or 2 (right), got {action!r}.")
+            return _HEADINGS[a]
+        a = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
+        if not -1.0 <= a <= 1.0 or a != a:
+            raise ValueError(f"a continuous action must lie in [-1, 1], got {action!r}.")
+        return a * math.pi / 4
+
+    def step(self, action):
+        if self._done:
+            raise RuntimeError("step() called on a finished episode; call reset() first.")
+        theta = self.heading(action)
+        delta = self.step_length * np.array([math.cos(theta), math.sin(theta)])
+        x_before = self._pos[0]
+        self._pos[:2] += delta
+        self._steps += 1
+        self._set_sweep(delta)
+        collision = self._forward()
+        success = (not collision) and self._pos[0] >= self.course_spec.length
+        reward = float(self._pos[0] - x_before) + (100.0 if success else 0.0) - (100.0 if collision else 0.0)
+        terminated = collision or success
+        truncated = (not terminated) and self._steps >= self.max_steps
+        self._done = terminated or truncated
+        return self._observe(), reward, terminated, truncated, self._info(success, collision)
+
+    def render(self):
+        """A third-person view (``render_size`` squared, uint8 RGB) of the drone and the course."""
+        if self.render_mode != "rgb_array":
+            raise RuntimeError("render() needs render_mode='rgb_array' at construction.")
+        if self._chase is None:
+            self._chase = make_renderer(self.model, self.render_size, self.render_size)
+        groups = self.model.geom_group[self._ob_ids].copy()
+        self.model.geom_group[self._ob_ids] = self._ob_group  # draw the whole course
+        opt = mujoco.MjvOption()
+        opt.geomgroup[2] = 1
+        self._chase.update_scene(self.data, camera="chase", scene_option=opt)
+        img = self._chase.render()
+        self.model.geom_group[self._ob_ids] = groups
+        return img
+
+    def close(self):
+        for r in (self._renderer, self._chase):
+            if r is not None:
+                r.close()
+        self._chase = None
