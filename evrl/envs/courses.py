@@ -11,8 +11,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import mujoco
 import numpy as np
+
+from evrl.envs._mujoco import mujoco
 
 COURSES = ("poles", "cones", "gates", "empty")
 VARIANTS = ("train", "texture", "shape", "texture_shape")
@@ -125,12 +126,15 @@ def _place(rng: np.random.Generator, n: int, length: float, half_width: float, m
 
 
 def build_course(cs: CourseSpec, camera_size: tuple[int, int] = (64, 64), fovy: float = 90.0,
-                 offscreen_size: int = 64, drone_radius: float = 0.2) -> tuple[mujoco.MjSpec, CourseLayout]:
+                 offscreen_size: int = 64, drone_radius: float = 0.2,
+                 step_length: float = 0.1) -> tuple[mujoco.MjSpec, CourseLayout]:
     """Build the course as an ``MjSpec`` (compile it with ``spec.compile()``), with its layout.
 
-    The drone is a kinematic free-joint body ``"drone"`` with a forward camera ``"fpv"`` and an invisible
-    capsule ``"drone_sweep"`` that the env stretches over each step's path, so collisions are swept (no
-    tunnelling at any control rate). Obstacles and walls collide with the drone only.
+    The drone is a kinematic free-joint body ``"drone"`` with a forward camera ``"fpv"``. Collisions use a
+    second kinematic body ``"drone_sweep"``: a capsule of the drone's radius and of the step's length that
+    the env lays over each step's path, so collisions are swept (no tunnelling at any control rate; the
+    geometry never changes size, so MuJoCo's precomputed bounding volumes stay valid). Obstacles and walls
+    collide with the sweep only.
     """
     rng = np.random.default_rng(cs.seed)
     spec = mujoco.MjSpec()
@@ -206,8 +210,10 @@ def build_course(cs: CourseSpec, camera_size: tuple[int, int] = (64, 64), fovy: 
     drone.add_freejoint(name="drone_free")
     drone.add_geom(name="drone_body", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.15, 0, 0], rgba=[0.1, 0.2, 0.9, 1],
                    contype=0, conaffinity=0, group=2, mass=1.0)
-    drone.add_geom(name="drone_sweep", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[drone_radius, 1e-4, 0],
-                   contype=1, conaffinity=0, group=4, mass=0.0, rgba=[1, 0, 0, 0.2])
+    sweep = world.add_body(name="drone_sweep", pos=[0, 0, -50])
+    sweep.add_freejoint(name="sweep_free")
+    sweep.add_geom(name="drone_sweep", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[drone_radius, step_length / 2, 0],
+                   contype=1, conaffinity=0, group=4, mass=1.0, rgba=[1, 0, 0, 0.2])
     # camera looks along +x (MuJoCo cameras look along their -z; xyaxes gives the image x and y axes)
     drone.add_camera(name="fpv", pos=[0.2, 0, 0], xyaxes=[0, -1, 0, 0, 0, 1], fovy=fovy)
     world.add_camera(name="chase", pos=[-6, 0, 6], xyaxes=[0, -1, 0, 0.6, 0, 0.8], fovy=60,

@@ -3,12 +3,11 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 
 import gymnasium as gym
-import mujoco
 import numpy as np
 
+from evrl.envs._mujoco import gl_error, mujoco
 from evrl.envs.courses import CourseSpec, build_course
 
 logger = logging.getLogger(__name__)
@@ -22,12 +21,7 @@ def make_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Rend
     try:
         return mujoco.Renderer(model, height, width)
     except Exception as exc:  # the GL backends raise a variety of types
-        backend = os.environ.get("MUJOCO_GL", "<unset>")
-        raise RuntimeError(
-            f"could not create an OpenGL context for MuJoCo rendering (MUJOCO_GL={backend}): {exc}. "
-            "Try MUJOCO_GL=egl (Debian: apt-get install libegl1 libgl1-mesa-dri) or MUJOCO_GL=osmesa "
-            "(Debian: apt-get install libosmesa6); MUJOCO_GL=glfw needs a display."
-        ) from exc
+        raise gl_error(exc) from exc
 
 
 class DroneObstacleEnv(gym.Env):
@@ -110,12 +104,13 @@ class DroneObstacleEnv(gym.Env):
         self.max_steps = max_steps or int(math.ceil(3 * self.course_spec.length / self.step_length))
 
         spec, self.layout = build_course(self.course_spec, (self.width, self.height), fovy,
-                                         offscreen_size=self.render_size if render_mode else 0)
+                                         offscreen_size=self.render_size if render_mode else 0,
+                                         step_length=self.step_length)
         self.model = spec.compile()
         self.data = mujoco.MjData(self.model)
         m = self.model
-        self._sweep = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "drone_sweep")
-        self._sweep_radius = float(m.geom_size[self._sweep, 0])
+        self._sweep_qpos = int(m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "sweep_free")])
+        self._drone_qpos = int(m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "drone_free")])
         self._ob_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in self.layout.obstacle_geoms],
                                 dtype=int)
         self._ob_group = m.geom_group[self._ob_ids].copy() if self._ob_ids.size else np.zeros(0, dtype=int)
@@ -141,21 +136,20 @@ class DroneObstacleEnv(gym.Env):
         self._done = True
 
     # ------------------------------------------------------------------ geometry
-    def _set_sweep(self, delta: np.ndarray) -> None:
-        """Stretch the drone's capsule over the segment it just flew (``delta`` is the step's displacement)."""
-        m, g = self.model, self._sweep
+    def _set_sweep(self, delta: np.ndarray | None) -> None:
+        """Lay the collision capsule over the segment just flown (``delta``: the step's displacement).
+
+        ``None`` parks it out of the course (at reset nothing has been flown yet).
+        """
+        q = self.data.qpos[self._sweep_qpos:self._sweep_qpos + 7]
+        if delta is None:
+            q[:] = (0.0, 0.0, -50.0, 1.0, 0.0, 0.0, 0.0)
+            return
         length = float(np.hypot(delta[0], delta[1]))
-        half = max(length / 2, 1e-4)
-        if length > 0:
-            ux, uy = delta[0] / length, delta[1] / length
-            s = math.sqrt(0.5)
-            m.geom_quat[g] = (s, -uy * s, ux * s, 0.0)  # rotates the capsule's z axis onto (ux, uy, 0)
-        else:
-            m.geom_quat[g] = (1.0, 0.0, 0.0, 0.0)
-        m.geom_pos[g] = (-delta[0] / 2, -delta[1] / 2, 0.0)
-        m.geom_size[g, 1] = half
-        m.geom_rbound[g] = self._sweep_radius + half
-        m.geom_aabb[g] = (0.0, 0.0, 0.0, self._sweep_radius, self._sweep_radius, self._sweep_radius + half)
+        ux, uy = delta[0] / length, delta[1] / length
+        s = math.sqrt(0.5)
+        q[:3] = (self._pos[0] - delta[0] / 2, self._pos[1] - delta[1] / 2, self._pos[2])
+        q[3:] = (s, -uy * s, ux * s, 0.0)  # rotates the capsule's z axis onto (ux, uy, 0)
 
     def _cull(self) -> None:
         if not self._ob_ids.size:
@@ -166,8 +160,8 @@ class DroneObstacleEnv(gym.Env):
 
     def _forward(self) -> bool:
         """Place the drone, run MuJoCo's kinematics and collision detection; return True on contact."""
-        self.data.qpos[:3] = self._pos
-        self.data.qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
+        a = self._drone_qpos
+        self.data.qpos[a:a + 7] = (*self._pos, 1.0, 0.0, 0.0, 0.0)
         mujoco.mj_forward(self.model, self.data)
         return self.data.ncon > 0
 
@@ -201,9 +195,8 @@ class DroneObstacleEnv(gym.Env):
         self._x0 = x0
         self._steps = 0
         self._done = False
-        self._set_sweep(np.zeros(2))
-        if self._forward():
-            logger.warning("the start position (%.2f, %.2f) touches an obstacle", x0, y0)
+        self._set_sweep(None)
+        self._forward()
         return self._observe(), self._info()
 
     def heading(self, action) -> float:
@@ -228,7 +221,7 @@ class DroneObstacleEnv(gym.Env):
         self._steps += 1
         self._set_sweep(delta)
         collision = self._forward()
-        success = (not collision) and self._pos[0] >= self.course_spec.length
+        success = (not collision) and self._pos[0] >= self.course_spec.length - 1e-9
         reward = float(self._pos[0] - x_before) + (100.0 if success else 0.0) - (100.0 if collision else 0.0)
         terminated = collision or success
         truncated = (not terminated) and self._steps >= self.max_steps

@@ -1,6 +1,8 @@
 """TorchRL constructors for the drone env."""
 from __future__ import annotations
 
+import torch
+from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs import GymWrapper
 from torchrl.envs.gym_like import default_info_dict_reader
 
@@ -26,6 +28,12 @@ def make_drone_env(device: str = "cpu", **kwargs) -> GymWrapper:
         (torch.Size([3, 2, 32, 32]), torch.Size([3]), 0.015)
     """
     env = GymWrapper(DroneObstacleEnv(**kwargs), device=device)
-    reader = default_info_dict_reader(list(INFO_KEYS))
+    spec = Composite(
+        distance=Unbounded(shape=(), dtype=torch.float64),
+        success=Binary(n=None, shape=(), dtype=torch.bool),
+        collision=Binary(n=None, shape=(), dtype=torch.bool),
+        shape=(),
+    )
+    reader = default_info_dict_reader(list(INFO_KEYS), spec=spec)
     env.set_info_dict_reader(reader)
     return env

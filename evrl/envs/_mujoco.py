@@ -1,0 +1,25 @@
+"""Imports MuJoCo, turning a missing or broken OpenGL backend into an error that says what to do."""
+from __future__ import annotations
+
+import os
+
+GL_HELP = (
+    "Try MUJOCO_GL=egl (Debian: apt-get install libegl1 libgl1-mesa-dri) or MUJOCO_GL=osmesa "
+    "(Debian: apt-get install libosmesa6); MUJOCO_GL=glfw needs a display."
+)
+
+
+def gl_error(exc: BaseException) -> RuntimeError:
+    backend = os.environ.get("MUJOCO_GL", "<unset>")
+    return RuntimeError(f"could not set up OpenGL for MuJoCo rendering (MUJOCO_GL={backend}): {exc}. {GL_HELP}")
+
+
+# headless by default: EGL works without a display (set MUJOCO_GL yourself to choose another backend)
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+try:
+    import mujoco  # noqa: E402  (mujoco loads its GL backend at import time)
+except (RuntimeError, AttributeError, ImportError, OSError) as exc:  # what the GL backends raise
+    raise gl_error(exc) from exc
+
+__all__ = ["GL_HELP", "gl_error", "mujoco"]

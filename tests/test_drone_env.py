@@ -1,0 +1,213 @@
+"""DroneObstacleEnv: courses, kinematics per control rate, collisions, success, seeding, gym and TorchRL checks."""
+from __future__ import annotations
+
+import functools
+import math
+import os
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+from torchrl.envs import Compose, ExcludeTransform, SerialEnv, TransformedEnv, check_env_specs
+
+import evrl.envs  # noqa: F401  (registers the gymnasium ids)
+from evrl.envs import DroneObstacleEnv, make_drone_env
+from evrl.envs.courses import HELDOUT_DENSITY, LANE_DENSITY, CourseSpec, build_course
+from evrl.transforms import EventSimulator, EventsToFrame, PadEvents
+
+SMALL = dict(camera_size=16)
+
+
+def _obstacles_per_lane(layout, parts_per_obstacle):
+    return (np.bincount(layout.obstacle_lane, minlength=len(layout.lane_y)) // parts_per_obstacle).tolist()
+
+
+@pytest.mark.parametrize("course, parts", [("poles", 1), ("cones", 1), ("gates", 3)])
+def test_obstacle_counts_per_lane(course, parts):
+    _, layout = build_course(CourseSpec(course=course, seed=3))
+    counts = _obstacles_per_lane(layout, parts)
+    assert counts == list(LANE_DENSITY[course]) + [HELDOUT_DENSITY[course]]
+    assert counts[:4] == sorted(counts[:4]) and len(counts) >= 5  # density increases over >= 4 lanes
+
+
+def _geoms(course, variant):
+    model = build_course(CourseSpec(course=course, variant=variant, seed=1))[0].compile()
+    names = [model.geom(i).name for i in range(model.ngeom)]
+    obs = [i for i, n in enumerate(names) if n.startswith("ob_")]
+    mat = model.geom_matid[obs]
+    textured = bool((model.mat_texid[mat] >= 0).any())
+    return model, obs, textured
+
+
+@pytest.mark.parametrize("course", ["poles", "cones", "gates"])
+def test_variants_change_only_their_property(course):
+    base, ob0, tex0 = _geoms(course, "train")
+    for variant, want_tex, want_shape in (("texture", True, False), ("shape", False, True), ("texture_shape", True, True)):
+        m, ob, tex = _geoms(course, variant)
+        assert len(ob) == len(ob0)
+        assert np.allclose(m.geom_pos[ob][:, :2], base.geom_pos[ob0][:, :2])  # same layout
+        assert tex == want_tex and not tex0
+        same_shape = np.array_equal(m.geom_type[ob], base.geom_type[ob0]) and (
+            course != "cones" or np.array_equal(m.mesh_vertnum, base.mesh_vertnum))
+        assert same_shape != want_shape
+
+
+@pytest.mark.parametrize("hz", [45, 200, 400])
+def test_step_length_and_time_per_control_rate(hz):
+    env = DroneObstacleEnv(course="empty", control_hz=hz, **SMALL)
+    obs, info = env.reset(seed=0)
+    x0 = float(info["distance"])
+    for k in range(1, 6):
+        obs, reward, term, trunc, info = env.step(0)
+        assert info["distance"] == pytest.approx(x0 + k * 20.0 / hz)
+        assert obs["time"][0] == pytest.approx(k / hz)
+        assert reward == pytest.approx(20.0 / hz)
+    y_before = env._pos[1]
+    env.step(1)
+    assert env._pos[1] - y_before == pytest.approx(20.0 / hz * math.sin(math.pi / 4))
+    env.step(2)
+    assert env._pos[1] == pytest.approx(y_before)
+
+
+def test_collision_terminates_with_minus_100():
+    env = DroneObstacleEnv(course="empty", course_kwargs={"extra_obstacles": ((10.0, 0.0, 0.4),)}, **SMALL)
+    env.reset(seed=0, options={"start": (0.0, 0.0)})
+    total, steps = 0.0, 0
+    while True:
+        obs, reward, term, trunc, info = env.step(0)
+        total, steps = total + reward, steps + 1
+        if term or trunc:
+            break
+    assert term and info["collision"] and not info["success"]
+    assert reward == pytest.approx(0.1 - 100.0)
+    # the drone (radius 0.2) meets the pole surface (x = 9.6) at x = 9.4
+    assert float(info["distance"]) == pytest.approx(9.4, abs=0.1)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(0)
+
+
+def test_no_tunnelling_at_45_hz():
+    step = 20.0 / 45
+    x_pole = 22.5 * step  # midway between two step positions
+    env = DroneObstacleEnv(course="empty", control_hz=45,
+                           course_kwargs={"extra_obstacles": ((x_pole, 0.0, 0.01),)}, **SMALL)
+    env.reset(seed=0, options={"start": (0.0, 0.0)})
+    positions = np.arange(0, 40) * step
+    assert np.min(np.abs(positions - x_pole)) > 0.2 + 0.01  # sampling positions alone would miss the pole
+    for _ in range(40):
+        _, _, term, _, info = env.step(0)
+        if term:
+            break
+    assert info["collision"] and float(info["distance"]) == pytest.approx(23 * step)
+
+
+def test_walls_bound_the_lane():
+    env = DroneObstacleEnv(course="empty", **SMALL)
+    env.reset(seed=0, options={"start": (0.0, 0.0)})
+    for _ in range(200):
+        _, reward, term, _, info = env.step(1)  # keep veering left
+        if term:
+            break
+    assert info["collision"] and env._pos[1] == pytest.approx(5.0 - 0.05 - 0.2, abs=0.1)
+
+
+def test_success_at_100_m_on_an_empty_course():
+    env = DroneObstacleEnv(course="empty", **SMALL)
+    env.reset(seed=0, options={"start": (-1.0, 0.0)})
+    total, steps = 0.0, 0
+    while True:
+        _, reward, term, trunc, info = env.step(0)
+        total, steps = total + reward, steps + 1
+        if term or trunc:
+            break
+    assert term and info["success"] and not info["collision"]
+    assert steps == math.ceil(101.0 / 0.1 - 1e-9)
+    assert total == pytest.approx(steps * 0.1 + 100.0)
+
+
+def test_same_seed_same_course_and_observations():
+    def run(course_seed, seed):
+        env = DroneObstacleEnv(course="poles", course_seed=course_seed, **SMALL)
+        obs, _ = env.reset(seed=seed)
+        frames = [obs["pixels"]]
+        rng = np.random.default_rng(0)
+        for _ in range(30):
+            obs, _, term, trunc, _ = env.step(int(rng.integers(3)))
+            frames.append(obs["pixels"])
+            if term or trunc:
+                break
+        return np.stack(frames), env.layout.obstacle_xy
+    a, la = run(0, 5)
+    b, lb = run(0, 5)
+    assert np.array_equal(a, b) and np.array_equal(la, lb)
+    c, lc = run(1, 5)
+    assert not np.array_equal(la, lc)
+
+
+def test_lanes_and_heldout():
+    env = DroneObstacleEnv(course="poles", lane="heldout", **SMALL)
+    _, info = env.reset(seed=0)
+    assert info["lane"] == env.course_spec.num_lanes - 1
+    env = DroneObstacleEnv(course="poles", lane="train", **SMALL)
+    lanes = {int(env.reset(seed=s)[1]["lane"]) for s in range(30)}
+    assert lanes == {0, 1, 2, 3}
+
+
+def test_gymnasium_check_env_and_ids():
+    check_env(DroneObstacleEnv(course="poles", **SMALL), skip_render_check=True)
+    env = gym.make("evrl/DroneConesTexture-v0", camera_size=16)
+    assert env.unwrapped.course_spec.course == "cones" and env.unwrapped.course_spec.variant == "texture"
+    env = gym.make("evrl/DroneObstacles-v0", course="gates", variant="shape", control_hz=100, camera_size=16)
+    assert env.unwrapped.step_length == pytest.approx(0.2)
+
+
+def test_continuous_actions_and_grayscale():
+    env = DroneObstacleEnv(course="empty", action_type="continuous", grayscale=True, **SMALL)
+    obs, _ = env.reset(seed=0, options={"start": (0.0, 0.0)})
+    assert obs["pixels"].shape == (16, 16)
+    env.step(np.array([0.5], dtype=np.float32))
+    assert env._pos[1] == pytest.approx(0.1 * math.sin(math.pi / 8))
+    with pytest.raises(ValueError, match=r"must lie in \[-1, 1\]"):
+        env.step(np.array([2.0], dtype=np.float32))
+
+
+def test_render_third_person():
+    env = DroneObstacleEnv(course="poles", render_mode="rgb_array", render_size=64, **SMALL)
+    env.reset(seed=0)
+    img = env.render()
+    assert img.shape == (64, 64, 3) and img.std() > 5
+
+
+def test_torchrl_specs_and_event_composition():
+    check_env_specs(make_drone_env(course="poles", **SMALL))
+    env = TransformedEnv(make_drone_env(course="poles", **SMALL),
+                         Compose(EventSimulator(0.2), EventsToFrame("count"), ExcludeTransform("events")))
+    check_env_specs(env)
+    td = env.rollout(20)
+    assert td["next", "event_frame"].sum() > 0  # the poles move in view: events
+    check_env_specs(TransformedEnv(make_drone_env(course="cones", **SMALL), Compose(EventSimulator(0.2), PadEvents(512))))
+
+
+def test_partial_resets_under_serial_env():
+    factories = [functools.partial(make_drone_env, course="empty", max_steps=n, **SMALL) for n in (3, 5)]
+    env = TransformedEnv(SerialEnv(2, factories), Compose(EventSimulator(0.2), PadEvents(256)))
+    check_env_specs(env)
+    td = env.rollout(11, break_when_any_done=False)
+    for b, n in enumerate((3, 5)):
+        times = td[b]["next", "time"].squeeze(-1)
+        expected = torch.tensor([((k % n) + 1) / 200.0 for k in range(11)], dtype=torch.float64)
+        assert torch.allclose(times, expected)
+        starts = td[b]["time"].squeeze(-1)
+        assert (starts[torch.arange(11) % n == 0] == 0).all()
+
+
+def test_clear_error_without_an_opengl_backend():
+    code = "from evrl.envs import DroneObstacleEnv; DroneObstacleEnv(camera_size=8)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={**os.environ, "MUJOCO_GL": "no-such-backend"})
+    assert out.returncode != 0
+    assert "MUJOCO_GL=no-such-backend" in out.stderr and "libegl1" in out.stderr and "osmesa" in out.stderr
