@@ -11,7 +11,7 @@ import gymnasium as gym
 
 from evrl.envs.drone import DroneObstacleEnv
 from evrl.envs.synthetic import MovingBarEnv
-from evrl.envs.torchrl_env import make_drone_env
+from evrl.envs.torchrl_env import DroneTorchEnv, make_drone_env
 
 _ENTRY = "evrl.envs.drone:DroneObstacleEnv"
 
@@ -29,4 +29,4 @@ def _register() -> None:
 
 _register()
 
-__all__ = ["DroneObstacleEnv", "MovingBarEnv", "make_drone_env"]
+__all__ = ["DroneObstacleEnv", "DroneTorchEnv", "MovingBarEnv", "make_drone_env"]

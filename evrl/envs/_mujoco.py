@@ -5,7 +5,9 @@ import os
 
 GL_HELP = (
     "Try MUJOCO_GL=egl (Debian: apt-get install libegl1 libgl1-mesa-dri) or MUJOCO_GL=osmesa "
-    "(Debian: apt-get install libosmesa6); MUJOCO_GL=glfw needs a display."
+    "(Debian: apt-get install libosmesa6); MUJOCO_GL=glfw needs a display. MuJoCo reads MUJOCO_GL once, when "
+    "it is first imported (torchrl.envs imports it too): export it in the shell, or set os.environ before "
+    "those imports."
 )
 
 
@@ -13,9 +15,6 @@ def gl_error(exc: BaseException) -> RuntimeError:
     backend = os.environ.get("MUJOCO_GL", "<unset>")
     return RuntimeError(f"could not set up OpenGL for MuJoCo rendering (MUJOCO_GL={backend}): {exc}. {GL_HELP}")
 
-
-# headless by default: EGL works without a display (set MUJOCO_GL yourself to choose another backend)
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 try:
     import mujoco  # noqa: E402  (mujoco loads its GL backend at import time)

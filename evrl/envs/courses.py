@@ -208,7 +208,7 @@ def build_course(cs: CourseSpec, camera_size: tuple[int, int] = (64, 64), fovy: 
 
     drone = world.add_body(name="drone", pos=[0, 0, cs.altitude])
     drone.add_freejoint(name="drone_free")
-    drone.add_geom(name="drone_body", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.15, 0, 0], rgba=[0.1, 0.2, 0.9, 1],
+    drone.add_geom(name="drone_body", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.15, 0.3, 0.05], rgba=[0.1, 0.3, 1.0, 1],
                    contype=0, conaffinity=0, group=2, mass=1.0)
     sweep = world.add_body(name="drone_sweep", pos=[0, 0, -50])
     sweep.add_freejoint(name="sweep_free")
@@ -216,8 +216,8 @@ def build_course(cs: CourseSpec, camera_size: tuple[int, int] = (64, 64), fovy: 
                    contype=1, conaffinity=0, group=4, mass=1.0, rgba=[1, 0, 0, 0.2])
     # camera looks along +x (MuJoCo cameras look along their -z; xyaxes gives the image x and y axes)
     drone.add_camera(name="fpv", pos=[0.2, 0, 0], xyaxes=[0, -1, 0, 0, 0, 1], fovy=fovy)
-    world.add_camera(name="chase", pos=[-6, 0, 6], xyaxes=[0, -1, 0, 0.6, 0, 0.8], fovy=60,
-                     mode=mujoco.mjtCamLight.mjCAMLIGHT_TRACKCOM)
+    drone.add_camera(name="chase", pos=[-3.5, 0, 1.8], xyaxes=[0, -1, 0, 0.45, 0, 0.9], fovy=70,
+                     mode=mujoco.mjtCamLight.mjCAMLIGHT_TRACK)  # follows the drone, world-aligned
     world.add_light(name="sun", pos=[cs.length / 2, mid_y, 50], dir=[0.3, 0.2, -1],
                     type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, castshadow=0, diffuse=[0.6, 0.6, 0.6])
     return spec, layout

@@ -1,21 +1,25 @@
-"""TorchRL constructors for the drone env."""
+"""DroneTorchEnv: the drone obstacle course as a native TorchRL ``EnvBase``."""
 from __future__ import annotations
 
+import numpy as np
 import torch
-from torchrl.data import Binary, Composite, Unbounded
-from torchrl.envs import GymWrapper
-from torchrl.envs.gym_like import default_info_dict_reader
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
 
 from evrl.envs.drone import DroneObstacleEnv
 
 INFO_KEYS = ("distance", "success", "collision")
 
 
-def make_drone_env(device: str = "cpu", **kwargs) -> GymWrapper:
-    """A TorchRL env (``GymWrapper``) around :class:`DroneObstacleEnv`; kwargs go to the gymnasium env.
+class DroneTorchEnv(EnvBase):
+    """A native TorchRL env around :class:`~evrl.envs.drone.DroneObstacleEnv` (same arguments).
 
-    The TensorDict carries ``"pixels"``, ``"time"`` and the episode's ``"distance"``, ``"success"`` and
-    ``"collision"`` (read from ``info``). Compose it with :class:`evrl.transforms.EventSimulator`.
+    Observations: ``"pixels"`` (uint8), ``"time"`` (float64 ``[1]``, simulated seconds); per step also the
+    episode's ``"distance"`` (m), ``"success"`` and ``"collision"``. Writing TensorDicts directly costs about
+    a tenth of a millisecond per step, against about one for ``GymWrapper`` (its info reader and spec
+    conversions), which matters over half a million PPO steps. Compose it with
+    :class:`evrl.transforms.EventSimulator`; batch it with ``SerialEnv`` / ``ParallelEnv``.
 
     Examples:
         >>> from torchrl.envs import Compose, ExcludeTransform, TransformedEnv
@@ -25,15 +29,75 @@ def make_drone_env(device: str = "cpu", **kwargs) -> GymWrapper:
         ...                      Compose(EventSimulator(0.2), EventsToFrame("count"), ExcludeTransform("events")))
         >>> td = env.rollout(3)
         >>> td["next", "event_frame"].shape, td["next", "distance"].shape, td["next", "time"][-1].item()
-        (torch.Size([3, 2, 32, 32]), torch.Size([3]), 0.015)
+        (torch.Size([3, 2, 32, 32]), torch.Size([3, 1]), 0.015)
     """
-    env = GymWrapper(DroneObstacleEnv(**kwargs), device=device)
-    spec = Composite(
-        distance=Unbounded(shape=(), dtype=torch.float64),
-        success=Binary(n=None, shape=(), dtype=torch.bool),
-        collision=Binary(n=None, shape=(), dtype=torch.bool),
-        shape=(),
-    )
-    reader = default_info_dict_reader(list(INFO_KEYS), spec=spec)
-    env.set_info_dict_reader(reader)
-    return env
+
+    def __init__(self, device: str | torch.device = "cpu", **kwargs):
+        super().__init__(device=device, batch_size=torch.Size([]))
+        self.gym_env = DroneObstacleEnv(**kwargs)
+        g = self.gym_env
+        pix_shape = g.observation_space["pixels"].shape
+        self.observation_spec = Composite(
+            pixels=Bounded(0, 255, shape=pix_shape, dtype=torch.uint8, device=device),
+            time=Unbounded(shape=(1,), dtype=torch.float64, device=device),
+            distance=Unbounded(shape=(1,), dtype=torch.float64, device=device),
+            success=Binary(n=1, shape=(1,), dtype=torch.bool, device=device),
+            collision=Binary(n=1, shape=(1,), dtype=torch.bool, device=device),
+            device=device,
+        )
+        if g.action_type == "discrete":
+            self.action_spec = Categorical(3, shape=(), dtype=torch.int64, device=device)
+        else:
+            self.action_spec = Bounded(-1.0, 1.0, shape=(1,), dtype=torch.float32, device=device)
+        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=device)
+        self.done_spec = Composite(
+            {k: Binary(n=1, shape=(1,), dtype=torch.bool, device=device) for k in ("done", "terminated", "truncated")},
+            device=device,
+        )
+        self._next_seed: int | None = None
+
+    def _obs_td(self, obs: dict, info: dict) -> TensorDict:
+        dev = self.device
+        return TensorDict(
+            pixels=torch.from_numpy(np.ascontiguousarray(obs["pixels"])).to(dev),
+            time=torch.from_numpy(obs["time"]).to(dev),
+            distance=torch.tensor([float(info["distance"])], dtype=torch.float64, device=dev),
+            success=torch.tensor([bool(info["success"])], device=dev),
+            collision=torch.tensor([bool(info["collision"])], device=dev),
+            device=dev,
+        )
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        seed, self._next_seed = self._next_seed, None
+        obs, info = self.gym_env.reset(seed=seed)
+        out = self._obs_td(obs, info)
+        out.set("done", torch.zeros(1, dtype=torch.bool, device=self.device))
+        out.set("terminated", torch.zeros(1, dtype=torch.bool, device=self.device))
+        out.set("truncated", torch.zeros(1, dtype=torch.bool, device=self.device))
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action").cpu().numpy()
+        obs, reward, terminated, truncated, info = self.gym_env.step(action)
+        out = self._obs_td(obs, info)
+        out.set("reward", torch.tensor([reward], dtype=torch.float32, device=self.device))
+        out.set("terminated", torch.tensor([terminated], device=self.device))
+        out.set("truncated", torch.tensor([truncated], device=self.device))
+        out.set("done", torch.tensor([terminated or truncated], device=self.device))
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._next_seed = seed  # the next reset draws its start position from this seed
+
+    def render(self):
+        """The third-person view (needs ``render_mode="rgb_array"``)."""
+        return self.gym_env.render()
+
+    def close(self, *, raise_if_closed: bool = True):
+        self.gym_env.close()
+        super().close(raise_if_closed=raise_if_closed)
+
+
+def make_drone_env(device: str | torch.device = "cpu", **kwargs) -> DroneTorchEnv:
+    """A TorchRL drone env; kwargs go to :class:`~evrl.envs.drone.DroneObstacleEnv` (course, variant, lane...)."""
+    return DroneTorchEnv(device=device, **kwargs)
