@@ -31,7 +31,7 @@ def _batch(seed=0, counts=(30, 0, 45)):
 def _reference(values, offsets, window, mode, bins=5, tau=None):
     """A plain loop over events."""
     n = offsets.numel() - 1
-    ch = {"count": 2, "polarity": 1, "time_weighted": 1, "time_surface": 2}.get(mode, bins)
+    ch = {"count": 2, "polarity": 1, "time_weighted": 1, "recency": 1, "time_surface": 2}.get(mode, bins)
     out = torch.zeros(n, ch, H, W, dtype=torch.float64)
     for i in range(n):
         t0, t1 = float(window[i, 0]), float(window[i, 1])
@@ -44,6 +44,8 @@ def _reference(values, offsets, window, mode, bins=5, tau=None):
                 out[i, 0, y, x] += p
             elif mode == "time_weighted":
                 out[i, 0, y, x] = p * tn  # events are in time order: the latest overwrites
+            elif mode == "recency":
+                out[i, 0, y, x] = tn
             elif mode == "time_surface":
                 out[i, 0 if p > 0 else 1, y, x] = math.exp(-(t1 - t) / (tau or (t1 - t0)))
             else:
@@ -57,7 +59,7 @@ def _reference(values, offsets, window, mode, bins=5, tau=None):
     return out.float()
 
 
-@pytest.mark.parametrize("mode", ["count", "polarity", "time_weighted", "time_surface", "voxel_grid"])
+@pytest.mark.parametrize("mode", ["count", "polarity", "time_weighted", "recency", "time_surface", "voxel_grid"])
 def test_modes_match_the_loop_reference(mode):
     td, values, offsets, window = _batch()
     out = EventsToFrame(mode, sensor_size=(W, H))(td)["event_frame"]

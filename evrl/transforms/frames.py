@@ -9,7 +9,7 @@ from evrl import events as ev
 from evrl.transforms._base import EventTransform
 from evrl.transforms._common import check_positive, sensor_size_from_parent
 
-MODES = ("count", "polarity", "time_weighted", "time_surface", "voxel_grid")
+MODES = ("count", "polarity", "time_weighted", "recency", "time_surface", "voxel_grid")
 
 
 def normalised_time(values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
@@ -55,12 +55,13 @@ def event_frame(
         out = torch.zeros(n * p_count).index_add_(0, pix, pol).clamp_(-1, 1)
         return out.reshape(n, 1, height, width)
     tn = normalised_time(values, offsets, window)
-    if mode == "time_weighted":
+    if mode in ("time_weighted", "recency"):
         latest = torch.full((n * p_count,), -1, dtype=torch.int64)
         latest.scatter_reduce_(0, pix, torch.arange(values.shape[0]), "amax", include_self=True)
         hit = latest >= 0
         out = torch.zeros(n * p_count)
-        out[hit] = pol[latest[hit]] * tn[latest[hit]]
+        sign = pol[latest[hit]] if mode == "time_weighted" else 1.0
+        out[hit] = sign * tn[latest[hit]]
         return out.reshape(n, 1, height, width)
     if mode == "time_surface":
         span = (window[:, 1] - window[:, 0]).float()
@@ -91,6 +92,7 @@ class EventsToFrame(EventTransform):
     * ``"polarity"``: ``C = 1``, signed sum of polarities clipped to [-1, 1];
     * ``"time_weighted"``: ``C = 1``, ``p * tn`` of the latest event at each pixel, in [-1, 1] (the eVAE
       target: recent events weigh most, the sign carries polarity);
+    * ``"recency"``: ``C = 1``, ``tn`` of the latest event, in [0, 1] (the unsigned target of BRP-xy);
     * ``"time_surface"``: ``C = 2`` (ON, OFF), ``exp(-(t_end - t_last) / tau)`` of the latest event, in [0, 1];
     * ``"voxel_grid"``: ``C = num_bins``, polarities spread bilinearly over time bins (signed).
 
@@ -128,7 +130,7 @@ class EventsToFrame(EventTransform):
 
     @property
     def channels(self) -> int:
-        return {"count": 2, "polarity": 1, "time_weighted": 1, "time_surface": 2}.get(self.mode, self.num_bins)
+        return {"count": 2, "polarity": 1, "time_weighted": 1, "recency": 1, "time_surface": 2}.get(self.mode, self.num_bins)
 
     def _transform_events(self, td: TensorDictBase, traj_len: int | None) -> TensorDictBase:
         values, offsets = self.read_events(td)
@@ -144,7 +146,7 @@ class EventsToFrame(EventTransform):
         dev = observation_spec.device
         if self.mode in ("polarity", "time_weighted"):
             spec = Bounded(-1.0, 1.0, shape=shape, dtype=torch.float32, device=dev)
-        elif self.mode == "time_surface":
+        elif self.mode in ("time_surface", "recency"):
             spec = Bounded(0.0, 1.0, shape=shape, dtype=torch.float32, device=dev)
         else:
             spec = Unbounded(shape=shape, dtype=torch.float32, device=dev)

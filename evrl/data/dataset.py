@@ -1,0 +1,154 @@
+"""EventDataset: an on-disk, memory-mapped event dataset in the CSR layout (append while collecting)."""
+from __future__ import annotations
+
+import json
+import pathlib
+
+import numpy as np
+import torch
+from tensordict import MemoryMappedTensor, TensorDict
+
+from evrl import events as ev
+
+# column name -> dtype on disk (events: flat, E rows; steps: one row per frame / env step)
+EVENT_COLUMNS = {"x": np.int16, "y": np.int16, "t": np.int64, "p": np.int8}
+STEP_COLUMNS = {"episode": np.int64, "window": np.int64}  # window: (t_start, t_end) in microseconds
+
+
+class EventDataset:
+    """Events of many steps on disk: flat ``x, y`` (int16), ``t`` (int64 us since episode start), ``p`` (int8)
+    plus per-step ``offsets`` (int64 ``[S + 1]``), ``episode`` id and ``window`` (us).
+
+    Each column is a raw little-endian file appended to as steps arrive; ``meta.json`` records the sizes
+    after every append, so a reader (or a crashed writer) reopens exactly the steps written so far.
+    :meth:`tensordict` gives memory-mapped ``TensorDict`` views (no copy).
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from evrl.data import EventDataset
+        >>> path = tempfile.mkdtemp()
+        >>> ds = EventDataset.create(path, sensor_size=(64, 64))
+        >>> table = torch.tensor([[1.0, 2.0, 0.001, 1.0], [3.0, 4.0, 0.004, -1.0]])
+        >>> ds.append(table, torch.tensor([0, 1, 2]), torch.tensor([[0.0, 0.002], [0.002, 0.005]]), episode=0)
+        >>> len(EventDataset(path)), EventDataset(path).num_events
+        (2, 2)
+        >>> EventDataset(path).step_events(1).tolist()
+        [[3.0, 4.0, 0.004000000189989805, -1.0]]
+    """
+
+    def __init__(self, path: str | pathlib.Path):
+        self.path = pathlib.Path(path)
+        meta_file = self.path / "meta.json"
+        if not meta_file.exists():
+            raise FileNotFoundError(f"{self.path} is not an event dataset (no meta.json); create one with "
+                                    "EventDataset.create(path, sensor_size).")
+        self.meta = json.loads(meta_file.read_text())
+        self.sensor_size = tuple(self.meta["sensor_size"])
+        self._cache: dict | None = None
+
+    @classmethod
+    def create(cls, path: str | pathlib.Path, sensor_size: tuple[int, int], overwrite: bool = False,
+               **metadata) -> EventDataset:
+        """A new, empty dataset at ``path`` (``overwrite`` to replace an existing one)."""
+        path = pathlib.Path(path)
+        if (path / "meta.json").exists() and not overwrite:
+            raise FileExistsError(f"an event dataset already exists at {path}; pass overwrite=True to replace it.")
+        path.mkdir(parents=True, exist_ok=True)
+        for name in [*EVENT_COLUMNS, *STEP_COLUMNS, "offsets"]:
+            (path / f"{name}.bin").write_bytes(b"")
+        with open(path / "offsets.bin", "ab") as f:
+            f.write(np.zeros(1, dtype=np.int64).tobytes())
+        meta = {"sensor_size": [int(s) for s in sensor_size], "num_events": 0, "num_steps": 0, "num_episodes": 0,
+                "metadata": metadata}
+        (path / "meta.json").write_text(json.dumps(meta, indent=1))
+        return cls(path)
+
+    def __len__(self) -> int:
+        return int(self.meta["num_steps"])
+
+    @property
+    def num_events(self) -> int:
+        return int(self.meta["num_events"])
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.meta["num_episodes"])
+
+    @property
+    def disk_bytes(self) -> int:
+        return sum(f.stat().st_size for f in self.path.iterdir())
+
+    def append(self, values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor, episode: int | torch.Tensor):
+        """Append the steps of a CSR table: ``offsets`` ``[S + 1]``, ``window`` ``[S, 2]`` (seconds), and the
+        episode id of each step (one int for all, or ``[S]``). Event times are stored in microseconds."""
+        ev._check_csr(values, offsets)
+        s = offsets.numel() - 1
+        if window.shape != (s, 2):
+            raise ValueError(f"window must be [{s}, 2] (t_start, t_end in seconds), got {tuple(window.shape)}.")
+        w, h = self.sensor_size
+        v = values.detach().cpu().double().numpy()
+        if v.shape[0] and (v[:, 0].min() < 0 or v[:, 0].max() >= w or v[:, 1].min() < 0 or v[:, 1].max() >= h):
+            raise ValueError(f"events fall outside the {w}x{h} sensor of this dataset.")
+        episode = torch.as_tensor(episode, dtype=torch.int64).expand(s).numpy()
+        cols = {"x": v[:, 0], "y": v[:, 1], "t": np.rint(v[:, 2] * 1e6), "p": v[:, 3]}
+        for name, dtype in EVENT_COLUMNS.items():
+            with open(self.path / f"{name}.bin", "ab") as f:
+                f.write(cols[name].astype(dtype).tobytes())
+        steps = {"episode": episode, "window": np.rint(window.detach().cpu().double().numpy() * 1e6)}
+        for name, dtype in STEP_COLUMNS.items():
+            with open(self.path / f"{name}.bin", "ab") as f:
+                f.write(steps[name].astype(dtype).tobytes())
+        with open(self.path / "offsets.bin", "ab") as f:
+            f.write((offsets[1:].cpu().numpy().astype(np.int64) + self.num_events).tobytes())
+        self.meta["num_events"] += int(values.shape[0])
+        self.meta["num_steps"] += s
+        if s:
+            self.meta["num_episodes"] = max(self.meta["num_episodes"], int(episode.max()) + 1)
+        (self.path / "meta.json").write_text(json.dumps(self.meta, indent=1))
+        self._cache = None
+
+    def tensordict(self) -> tuple[TensorDict, TensorDict]:
+        """Memory-mapped views: ``(events [E], steps [S])`` TensorDicts (``steps`` holds ``offsets[:-1]``,
+        ``count``, ``episode`` and ``window``)."""
+        if self._cache is None:
+            e, s = self.num_events, len(self)
+
+            def col(name, dtype, shape):
+                if not int(np.prod(shape)):
+                    return torch.zeros(shape, dtype=torch.from_numpy(np.zeros(0, dtype)).dtype)
+                return MemoryMappedTensor.from_filename(str(self.path / f"{name}.bin"),
+                                                        dtype=torch.from_numpy(np.zeros(0, dtype)).dtype, shape=shape)
+
+            events = TensorDict({n: col(n, d, (e,)) for n, d in EVENT_COLUMNS.items()}, batch_size=[e])
+            offsets = col("offsets", np.int64, (s + 1,))
+            steps = TensorDict({"episode": col("episode", np.int64, (s,)), "window": col("window", np.int64, (s, 2)),
+                                "start": offsets[:-1], "count": offsets.diff()}, batch_size=[s])
+            self._cache = {"events": events, "steps": steps, "offsets": offsets}
+        return self._cache["events"], self._cache["steps"]
+
+    @property
+    def offsets(self) -> torch.Tensor:
+        self.tensordict()
+        return self._cache["offsets"]
+
+    def gather(self, index: torch.Tensor) -> torch.Tensor:
+        """Events at flat indices ``index`` as a float32 table ``[len(index), 4]`` (t in seconds)."""
+        events, _ = self.tensordict()
+        return torch.stack([events["x"][index].float(), events["y"][index].float(),
+                            (events["t"][index].double() * 1e-6).float(), events["p"][index].float()], -1)
+
+    def step_events(self, i: int) -> torch.Tensor:
+        """The events of step ``i`` as ``[E, 4]``."""
+        if not 0 <= i < len(self):
+            raise IndexError(f"step {i} out of range for a dataset of {len(self)} steps.")
+        off = self.offsets
+        return self.gather(torch.arange(int(off[i]), int(off[i + 1])))
+
+    def steps(self, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(values, offsets, window [S, 2] seconds)`` of the steps ``index``: their events as a CSR table."""
+        index = torch.as_tensor(index, dtype=torch.int64)
+        _, steps = self.tensordict()
+        start, count = steps["start"][index], steps["count"][index]
+        offsets = ev.counts_to_offsets(count)
+        flat = torch.repeat_interleave(start - offsets[:-1], count) + torch.arange(int(offsets[-1]))
+        return self.gather(flat), offsets, steps["window"][index].double() * 1e-6

@@ -1,0 +1,109 @@
+"""Window samplers for eVAE training: fixed-count and fixed-time windows, batched ragged, with targets."""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+
+from evrl import events as ev
+from evrl.data.dataset import EventDataset
+from evrl.transforms.frames import event_frame
+
+
+class _WindowSampler:
+    """Shared set-up: events ordered by (episode, time) so that windows are contiguous index ranges."""
+
+    def __init__(self, dataset: EventDataset, batch_size: int, target_mode: str, seed: int | None):
+        if len(dataset) == 0 or dataset.num_events == 0:
+            raise ValueError(f"the dataset at {dataset.path} holds no events; collect some first.")
+        if int(batch_size) < 1:
+            raise ValueError(f"batch_size must be positive, got {batch_size}.")
+        self.dataset, self.batch_size, self.target_mode = dataset, int(batch_size), target_mode
+        self.generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
+        events, steps = dataset.tensordict()
+        self.episode = torch.repeat_interleave(steps["episode"].clone(), steps["count"])
+        key = (self.episode << 40) | events["t"].clone()
+        self.order = None if bool((key.diff() >= 0).all()) else torch.argsort(key, stable=True)
+        self.key = key if self.order is None else key[self.order]
+        self.episode = self.episode if self.order is None else self.episode[self.order]
+
+    def _gather(self, start: torch.Tensor, count: torch.Tensor, window: torch.Tensor) -> TensorDict:
+        offsets = ev.counts_to_offsets(count)
+        flat = torch.repeat_interleave(start - offsets[:-1], count) + torch.arange(int(offsets[-1]))
+        if self.order is not None:
+            flat = self.order[flat]
+        values = self.dataset.gather(flat)
+        w, h = self.dataset.sensor_size
+        target = event_frame(values, offsets, window, w, h, self.target_mode)
+        return TensorDict(events=ev.from_csr(values, offsets), event_window=window, target=target,
+                          batch_size=[offsets.numel() - 1])
+
+    def __iter__(self):
+        while True:
+            yield self.sample()
+
+    def sample(self) -> TensorDict:
+        raise NotImplementedError
+
+
+class FixedCountWindows(_WindowSampler):
+    """Windows of ``num_events`` consecutive events of one episode from a random start (the paper's
+    training batches: 50 windows of 2000 events). The window runs from its first to its last event, so
+    the normalised time of the newest event is 1.
+
+    Returns TensorDicts ``[batch_size]`` with ``"events"`` (nested), ``"event_window"`` and ``"target"``
+    (the :func:`~evrl.transforms.frames.event_frame` of ``target_mode``).
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from evrl.data import EventDataset, FixedCountWindows
+        >>> ds = EventDataset.create(tempfile.mkdtemp(), sensor_size=(8, 8))
+        >>> t = torch.arange(100.0) * 1e-3
+        >>> table = torch.stack([t * 0 + 1, t * 0 + 2, t, torch.ones(100)], -1)
+        >>> ds.append(table, torch.tensor([0, 50, 100]), torch.tensor([[0.0, 0.05], [0.05, 0.1]]), episode=0)
+        >>> batch = FixedCountWindows(ds, num_events=20, batch_size=4, seed=0).sample()
+        >>> batch["events"].offsets().tolist(), batch["target"].shape
+        ([0, 20, 40, 60, 80], torch.Size([4, 1, 8, 8]))
+    """
+
+    def __init__(self, dataset: EventDataset, num_events: int = 2000, batch_size: int = 50,
+                 target_mode: str = "time_weighted", seed: int | None = 0):
+        super().__init__(dataset, batch_size, target_mode, seed)
+        self.num_events = int(num_events)
+        e = self.key.numel()
+        if not 1 <= self.num_events <= e:
+            raise ValueError(f"num_events must lie in [1, {e}] (events in the dataset), got {num_events}.")
+        same = self.episode[: e - self.num_events + 1] == self.episode[self.num_events - 1:]
+        self.valid_starts = torch.nonzero(same).squeeze(1)
+        if self.valid_starts.numel() == 0:
+            raise ValueError(f"no episode holds {self.num_events} events; lower num_events.")
+
+    def sample(self) -> TensorDict:
+        pick = torch.randint(self.valid_starts.numel(), (self.batch_size,), generator=self.generator)
+        start = self.valid_starts[pick]
+        count = torch.full((self.batch_size,), self.num_events, dtype=torch.int64)
+        t_us = self.key & ((1 << 40) - 1)
+        window = torch.stack([t_us[start], t_us[start + self.num_events - 1]], -1).double() * 1e-6
+        return self._gather(start, count, window)
+
+
+class FixedTimeWindows(_WindowSampler):
+    """Windows of ``duration_s`` seconds ending at a random step's end, with all events of that episode in
+    them (so a window can hold 0 events). Same output as :class:`FixedCountWindows`."""
+
+    def __init__(self, dataset: EventDataset, duration_s: float, batch_size: int = 50,
+                 target_mode: str = "time_weighted", seed: int | None = 0):
+        super().__init__(dataset, batch_size, target_mode, seed)
+        if not duration_s > 0:
+            raise ValueError(f"duration_s must be positive, got {duration_s}.")
+        self.duration_us = int(round(duration_s * 1e6))
+        _, steps = dataset.tensordict()
+        self.step_episode, self.step_end = steps["episode"].clone(), steps["window"][:, 1].clone()
+
+    def sample(self) -> TensorDict:
+        s = torch.randint(self.step_end.numel(), (self.batch_size,), generator=self.generator)
+        ep, t_end = self.step_episode[s], self.step_end[s]
+        t_start = (t_end - self.duration_us).clamp(min=0)
+        lo = torch.searchsorted(self.key, (ep << 40) | t_start)
+        hi = torch.searchsorted(self.key, (ep << 40) | t_end, right=True)
+        window = torch.stack([t_start, t_end], -1).double() * 1e-6
+        return self._gather(lo, hi - lo, window)

@@ -1,0 +1,181 @@
+"""EventVAE: event context network -> 8-d latent -> event image, with its loss and checkpoints."""
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+from dataclasses import dataclass, field
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torch.nn import functional as F
+
+from evrl import events as ev
+from evrl.modules.context import EventContextNetwork
+
+RECON_LOSSES = ("huber", "mse", "bce")
+
+
+@dataclass
+class EventVAEConfig:
+    """Everything needed to rebuild an :class:`EventVAE` (stored in every checkpoint).
+
+    Args:
+        sensor_size: ``(width, height)`` of the events and of the decoded image.
+        use_polarity: BRP-full (``True``: inputs ``x, y, p``, signed target, tanh output) or BRP-xy
+            (``False``: inputs ``x, y``, unsigned target, sigmoid output).
+        widths: event context network widths.
+        encoder_hidden: hidden width of the two-layer encoder head.
+        latent_dim: latent size.
+        decoder_hidden: hidden widths of the two-layer decoder.
+        use_time: add the temporal embedding of normalised time (window end = 1).
+        recon_loss: ``"huber"``, ``"mse"`` or ``"bce"`` (``"bce"`` needs ``use_polarity=False``). Default:
+            Huber for signed targets (the paper's code), BCE for unsigned ones: on sparse [0, 1] targets a
+            sigmoid trained with Huber saturates to the all-zero image (its gradient vanishes), BCE does not.
+        target_mode: the :class:`~evrl.transforms.EventsToFrame` mode of the decoder's target
+            (default: ``"time_weighted"`` with polarity, ``"recency"`` without).
+        kl_warmup_steps, kl_anneal_steps, kl_max_weight: the KL weight is 0 for ``kl_warmup_steps`` steps,
+            then rises linearly to ``kl_max_weight`` over ``kl_anneal_steps`` steps (the paper's code: 1000
+            steps at 0, then up to 1e-5).
+    """
+
+    sensor_size: tuple[int, int] = (64, 64)
+    use_polarity: bool = True
+    widths: tuple[int, int, int] = (64, 128, 1024)
+    encoder_hidden: int = 256
+    latent_dim: int = 8
+    decoder_hidden: tuple[int, int] = (128, 256)
+    use_time: bool = True
+    recon_loss: str | None = None
+    target_mode: str | None = None
+    kl_warmup_steps: int = 1000
+    kl_anneal_steps: int = 4000
+    kl_max_weight: float = 1e-5
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.sensor_size = tuple(int(s) for s in self.sensor_size)
+        self.widths = tuple(int(w) for w in self.widths)
+        self.decoder_hidden = tuple(int(w) for w in self.decoder_hidden)
+        if self.recon_loss is None:
+            self.recon_loss = "huber" if self.use_polarity else "bce"
+        if self.recon_loss not in RECON_LOSSES:
+            raise ValueError(f"recon_loss must be one of {RECON_LOSSES}, got {self.recon_loss!r}.")
+        if self.recon_loss == "bce" and self.use_polarity:
+            raise ValueError("recon_loss='bce' needs targets in [0, 1]: use it with use_polarity=False.")
+        if self.target_mode is None:
+            self.target_mode = "time_weighted" if self.use_polarity else "recency"
+        if self.latent_dim < 1:
+            raise ValueError(f"latent_dim must be positive, got {self.latent_dim}.")
+
+    def kl_weight(self, step: int) -> float:
+        if step < self.kl_warmup_steps:
+            return 0.0
+        ramp = (step - self.kl_warmup_steps) / max(self.kl_anneal_steps, 1)
+        return self.kl_max_weight * min(1.0, ramp)
+
+
+class EventVAE(nn.Module):
+    """The event VAE of Vemprala et al. (2021): raw events -> ``(mu, logvar)`` -> ``z`` -> event image.
+
+    ``encode`` is deterministic (returns ``mu``: what a policy should see); ``forward`` samples ``z`` with
+    the reparameterisation trick for training. The decoder is two dense layers to an ``H x W`` image
+    (sigmoid for unsigned targets, tanh for signed ones).
+
+    Args:
+        config: an :class:`EventVAEConfig` (or its fields as keyword arguments).
+
+    Examples:
+        >>> import torch
+        >>> from evrl.modules import EventVAE
+        >>> vae = EventVAE(sensor_size=(32, 32), use_polarity=False, widths=(16, 32, 64))
+        >>> table = torch.tensor([[3.0, 4.0, 0.5, 1.0], [10.0, 2.0, 1.0, -1.0]])
+        >>> mu, logvar = vae.encode(table, torch.tensor([0, 2]), torch.tensor([[0.0, 1.0]]))
+        >>> mu.shape, vae.decode(mu).shape
+        (torch.Size([1, 8]), torch.Size([1, 1, 32, 32]))
+    """
+
+    def __init__(self, config: EventVAEConfig | None = None, **kwargs):
+        super().__init__()
+        if config is None:
+            config = EventVAEConfig(**kwargs)
+        elif kwargs:
+            raise ValueError(f"pass either a config or keyword arguments, not both (got {sorted(kwargs)}).")
+        self.config = config
+        c = config
+        self.context = EventContextNetwork(c.sensor_size, c.use_polarity, c.widths, c.use_time)
+        self.encoder_head = nn.Sequential(nn.Linear(c.widths[-1], c.encoder_hidden), nn.ReLU(),
+                                          nn.Linear(c.encoder_hidden, 2 * c.latent_dim))
+        w, h = c.sensor_size
+        self.decoder = nn.Sequential(nn.Linear(c.latent_dim, c.decoder_hidden[0]), nn.ReLU(),
+                                     nn.Linear(c.decoder_hidden[0], c.decoder_hidden[1]), nn.ReLU(),
+                                     nn.Linear(c.decoder_hidden[1], w * h))
+
+    @property
+    def signed(self) -> bool:
+        return self.config.use_polarity
+
+    def encode(self, values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor):
+        """``(mu, logvar)`` ``[N, latent]`` of the ``N`` windows of a CSR table."""
+        stats = self.encoder_head(self.context.forward_ragged(values, offsets, window))
+        mu, logvar = stats.chunk(2, -1)
+        return mu, logvar.clamp(-20.0, 10.0)
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        w, h = self.config.sensor_size
+        logits = self.decoder(z).reshape(*z.shape[:-1], 1, h, w)
+        return torch.tanh(logits) if self.signed else torch.sigmoid(logits)
+
+    def forward(self, values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor, sample: bool = True):
+        """``(reconstruction, mu, logvar)``; ``z`` is sampled when ``sample`` else ``z = mu``."""
+        mu, logvar = self.encode(values, offsets, window)
+        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if sample else mu
+        return self.decode(z), mu, logvar
+
+    def loss(self, recon: torch.Tensor, target: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor,
+             kl_weight: float) -> dict[str, torch.Tensor]:
+        """Reconstruction (mean per pixel) + ``kl_weight`` times the KL to N(0, I) (mean over windows)."""
+        if recon.shape != target.shape:
+            raise ValueError(f"recon {tuple(recon.shape)} and target {tuple(target.shape)} must have one shape.")
+        kind = self.config.recon_loss
+        if kind == "huber":
+            rec = F.smooth_l1_loss(recon, target)
+        elif kind == "mse":
+            rec = F.mse_loss(recon, target)
+        else:
+            rec = F.binary_cross_entropy(recon.clamp(1e-6, 1 - 1e-6), target)
+        kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(-1)).mean()
+        return {"loss": rec + kl_weight * kl, "recon": rec, "kl": kl}
+
+    # ------------------------------------------------------------------ TensorDict interfaces
+    def encoder_module(self, in_keys=("events", "event_window"), out_keys=("latent",)) -> TensorDictModule:
+        """A ``TensorDictModule`` mapping ragged events + window to ``mu`` (deterministic)."""
+        return TensorDictModule(_MeanEncoder(self), in_keys=list(in_keys), out_keys=list(out_keys))
+
+    # ------------------------------------------------------------------ checkpoints
+    def save(self, path: str | pathlib.Path, **extra) -> None:
+        """Write weights with the full config (and any ``extra`` entries, e.g. the training step)."""
+        torch.save({"config": dataclasses.asdict(self.config), "state_dict": self.state_dict(), **extra}, path)
+
+    @classmethod
+    def load(cls, path: str | pathlib.Path, map_location: str | torch.device = "cpu") -> EventVAE:
+        """Rebuild a model from a checkpoint written by :meth:`save` (needs nothing else)."""
+        ckpt = torch.load(path, map_location=map_location, weights_only=False)
+        if "config" not in ckpt or "state_dict" not in ckpt:
+            raise ValueError(f"{path} is not an EventVAE checkpoint (keys: {sorted(ckpt)[:6]}).")
+        model = cls(EventVAEConfig(**ckpt["config"]))
+        model.load_state_dict(ckpt["state_dict"])
+        return model
+
+
+class _MeanEncoder(nn.Module):
+    """events carrier + window -> mu (what ``EventVAE.encoder_module`` wraps)."""
+
+    def __init__(self, vae: EventVAE):
+        super().__init__()
+        self.vae = vae
+
+    def forward(self, events: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
+        values, offsets = ev.to_csr(events)
+        mu, _ = self.vae.encode(values, offsets, window.reshape(-1, 2))
+        return mu if events.is_nested else mu[0]

@@ -1,0 +1,96 @@
+"""Matplotlib figures that recipes write: reconstructions, latent traces, sparsity invariance, learning curves."""
+from __future__ import annotations
+
+import pathlib
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import torch
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def reconstruction_grid(targets: torch.Tensor, recons: torch.Tensor, path: str | pathlib.Path, signed: bool,
+                        title: str = "") -> None:
+    """Targets (top row) against reconstructions (bottom row), ``[N, 1, H, W]`` each."""
+    plt = _plt()
+    n = targets.shape[0]
+    fig, axes = plt.subplots(2, n, figsize=(1.6 * n, 3.6), squeeze=False)
+    vmin, cmap = (-1.0, "RdBu_r") if signed else (0.0, "magma")
+    for i in range(n):
+        for row, img in enumerate((targets[i, 0], recons[i, 0])):
+            ax = axes[row, i]
+            ax.imshow(img.detach().cpu().numpy(), vmin=vmin, vmax=1.0, cmap=cmap)
+            ax.set_xticks([])
+            ax.set_yticks([])
+        axes[0, i].set_title(f"window {i}", fontsize=8)
+    axes[0, 0].set_ylabel("target")
+    axes[1, 0].set_ylabel("reconstruction")
+    fig.suptitle(title or "eVAE: target event images vs reconstructions", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def latent_traces(latents: torch.Tensor, times: np.ndarray, path: str | pathlib.Path, title: str = "") -> None:
+    """Each latent dimension over consecutive steps of one episode (the paper's latent-smoothness figure)."""
+    plt = _plt()
+    z = latents.detach().cpu().numpy()
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    for d in range(z.shape[1]):
+        ax.plot(times, z[:, d], lw=1.2, label=f"z{d}")
+    ax.set_xlabel("simulated time (s)")
+    ax.set_ylabel("latent mean")
+    ax.legend(ncol=min(z.shape[1], 8), fontsize=7, loc="upper right")
+    ax.set_title(title or "eVAE latents along one flight", fontsize=10)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def sparsity_curve(kept: Sequence[int], mean: Sequence[float], std: Sequence[float], scale: float,
+                   path: str | pathlib.Path, title: str = "") -> None:
+    """Latent distance to the full-window latent against the number of events kept."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    m, s = np.asarray(mean), np.asarray(std)
+    ax.plot(kept, m, "o-", label="||mu(k events) - mu(all)||")
+    ax.fill_between(kept, m - s, m + s, alpha=0.25)
+    ax.axhline(scale, color="gray", ls="--", lw=1, label="typical distance between windows")
+    ax.set_xscale("log")
+    ax.set_xlabel("events kept per window")
+    ax.set_ylabel("latent distance")
+    ax.set_title(title or "Sparsity invariance of the eVAE latent", fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def curves(series: Mapping[str, tuple[Sequence[float], Sequence[float]]], path: str | pathlib.Path,
+           xlabel: str, title: str = "", logy: Sequence[str] = ()) -> None:
+    """One panel per named ``(x, y)`` series."""
+    plt = _plt()
+    n = len(series)
+    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.4), squeeze=False)
+    for ax, (name, (x, y)) in zip(axes[0], series.items()):
+        ax.plot(x, y, lw=1.3)
+        ax.set_title(name, fontsize=10)
+        ax.set_xlabel(xlabel)
+        if name in logy:
+            ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

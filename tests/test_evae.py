@@ -1,0 +1,107 @@
+"""EventVAE: a real overfitting test, KL schedule, checkpoints, TensorDict interface, config checks."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from evrl import events as ev
+from evrl.modules import EventVAE, EventVAEConfig
+from evrl.transforms.frames import event_frame
+
+
+def _bars(n=8, size=16, per_bar=60):
+    """``n`` windows, each a vertical bar of events at its own column, ON first half / OFF second half."""
+    vals = []
+    for i in range(n):
+        x = torch.full((per_bar,), float(i * 2 % size))
+        y = torch.arange(per_bar).float() % size
+        t = torch.linspace(0, 1, per_bar)
+        p = torch.where(torch.arange(per_bar) < per_bar // 2, 1.0, -1.0)
+        vals.append(torch.stack([x, y, t, p], -1))
+    offsets = torch.arange(n + 1) * per_bar
+    window = torch.tensor([[0.0, 1.0]] * n, dtype=torch.float64)
+    return torch.cat(vals), offsets, window
+
+
+@pytest.mark.parametrize("use_polarity", [True, False])
+def test_overfits_a_tiny_dataset(use_polarity):
+    torch.manual_seed(0)
+    values, offsets, window = _bars()
+    vae = EventVAE(sensor_size=(16, 16), use_polarity=use_polarity, widths=(32, 64, 128), encoder_hidden=64,
+                   decoder_hidden=(64, 128), kl_warmup_steps=10_000)
+    target = event_frame(values, offsets, window, 16, 16, vae.config.target_mode)
+    opt = torch.optim.Adam(vae.parameters(), lr=3e-3)
+    first = None
+    for step in range(300):
+        recon, mu, logvar = vae(values, offsets, window)
+        losses = vae.loss(recon, target, mu, logvar, vae.config.kl_weight(step))
+        opt.zero_grad()
+        losses["loss"].backward()
+        opt.step()
+        first = float(losses["recon"]) if first is None else first
+    with torch.no_grad():
+        final = float(vae.loss(vae(values, offsets, window, sample=False)[0], target, mu, logvar, 0.0)["recon"])
+    assert final < first / 20, (first, final)
+
+
+def test_kl_schedule():
+    cfg = EventVAEConfig(kl_warmup_steps=1000, kl_anneal_steps=4000, kl_max_weight=1e-5)
+    assert cfg.kl_weight(0) == 0.0 and cfg.kl_weight(999) == 0.0
+    assert cfg.kl_weight(3000) == pytest.approx(0.5e-5)
+    assert cfg.kl_weight(5000) == pytest.approx(1e-5) and cfg.kl_weight(10**6) == pytest.approx(1e-5)
+
+
+def test_loss_terms():
+    vae = EventVAE(sensor_size=(4, 4), widths=(8, 8, 16))
+    mu, logvar = torch.zeros(2, 8), torch.zeros(2, 8)
+    target = torch.zeros(2, 1, 4, 4)
+    out = vae.loss(target + 0.5, target, mu, logvar, kl_weight=1.0)
+    assert out["kl"] == 0.0 and out["recon"] == pytest.approx(0.5 * 0.25)  # Huber: 0.5 x^2 below 1
+    mu = torch.ones(2, 8)
+    assert vae.loss(target, target, mu, logvar, 1.0)["kl"] == pytest.approx(4.0)  # 0.5 * sum(mu^2)
+
+
+def test_encode_is_deterministic_and_forward_samples():
+    values, offsets, window = _bars(2)
+    vae = EventVAE(sensor_size=(16, 16), widths=(8, 16, 32))
+    a, _ = vae.encode(values, offsets, window)
+    b, _ = vae.encode(values, offsets, window)
+    assert torch.equal(a, b)
+    r1, r2 = vae(values, offsets, window)[0], vae(values, offsets, window)[0]
+    assert not torch.equal(r1, r2)
+    assert torch.equal(vae(values, offsets, window, sample=False)[0], vae.decode(a))
+
+
+def test_checkpoint_round_trip(tmp_path):
+    values, offsets, window = _bars(3)
+    vae = EventVAE(sensor_size=(16, 16), use_polarity=False, widths=(8, 16, 32), latent_dim=4, recon_loss="bce")
+    vae.save(tmp_path / "m.pt", step=7)
+    loaded = EventVAE.load(tmp_path / "m.pt")
+    assert loaded.config == vae.config
+    assert torch.equal(loaded.encode(values, offsets, window)[0], vae.encode(values, offsets, window)[0])
+    assert torch.load(tmp_path / "m.pt", weights_only=False)["step"] == 7
+    torch.save({"weights": 1}, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="not an EventVAE checkpoint"):
+        EventVAE.load(tmp_path / "bad.pt")
+
+
+def test_encoder_tensordict_module():
+    values, offsets, window = _bars(3)
+    vae = EventVAE(sensor_size=(16, 16), widths=(8, 16, 32))
+    module = vae.encoder_module()
+    td = module(TensorDict(events=ev.from_csr(values, offsets), event_window=window, batch_size=[3]))
+    assert td["latent"].shape == (3, 8)
+    assert torch.equal(td["latent"], vae.encode(values, offsets, window)[0])
+    single = module(TensorDict(events=values[:60], event_window=window[0], batch_size=[]))
+    assert torch.allclose(single["latent"], td["latent"][0], atol=1e-6)
+
+
+def test_variants_are_one_argument_and_bad_config_errors():
+    full, xy = EventVAE(widths=(8, 8, 16)), EventVAE(widths=(8, 8, 16), use_polarity=False)
+    assert full.context.mlp[0].in_features == 3 and xy.context.mlp[0].in_features == 2
+    assert full.config.target_mode == "time_weighted" and xy.config.target_mode == "recency"
+    with pytest.raises(ValueError, match="recon_loss"):
+        EventVAEConfig(recon_loss="l1")
+    with pytest.raises(ValueError, match="bce"):
+        EventVAEConfig(recon_loss="bce", use_polarity=True)
