@@ -1,0 +1,121 @@
+"""EventDataset and window samplers: append / reopen, sizes, time normalisation, targets."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from evrl import events as ev
+from evrl.data import EventDataset, FixedCountWindows, FixedTimeWindows
+from evrl.transforms.frames import event_frame
+
+
+def _steps(n_steps, per_step, t0=0.0, dt=0.005, seed=0, w=16, h=12):
+    g = torch.Generator().manual_seed(seed)
+    counts = torch.full((n_steps,), per_step)
+    offsets = ev.counts_to_offsets(counts)
+    seg = ev.segment_ids(offsets)
+    t = t0 + (seg.double() + torch.sort(torch.rand(int(offsets[-1]), generator=g, dtype=torch.float64)).values) * dt
+    t = torch.round(t * 1e6) / 1e6
+    values = torch.stack([torch.randint(w, (seg.numel(),), generator=g).float(),
+                          torch.randint(h, (seg.numel(),), generator=g).float(), t.float(),
+                          torch.randint(2, (seg.numel(),), generator=g).float() * 2 - 1], -1)
+    values, offsets = ev.sort_segments(values, offsets)
+    window = torch.stack([t0 + torch.arange(n_steps) * dt, t0 + torch.arange(1, n_steps + 1) * dt], -1).double()
+    return values, offsets, window
+
+
+def test_append_reopen_and_len(tmp_path):
+    ds = EventDataset.create(tmp_path / "d", sensor_size=(16, 12))
+    a = _steps(5, 30, seed=1)
+    b = _steps(3, 10, seed=2)
+    ds.append(*a, episode=0)
+    assert len(EventDataset(tmp_path / "d")) == 5  # readable while collecting
+    ds.append(*b, episode=torch.tensor([1, 1, 2]))
+    re = EventDataset(tmp_path / "d")
+    assert len(re) == 8 and re.num_events == 180 and re.num_episodes == 3
+    values, offsets, window = re.steps(torch.arange(8))
+    v_all, o_all = ev.concat_segments([a[0], b[0]], [a[1], b[1]])
+    assert torch.equal(offsets, o_all)
+    assert (values - v_all).abs().max() < 1e-6
+    assert torch.allclose(window, torch.cat([a[2], b[2]]), atol=1e-6)
+    events, steps = re.tensordict()
+    assert events["x"].dtype == torch.int16 and events["t"].dtype == torch.int64 and events["p"].dtype == torch.int8
+    assert steps["episode"].tolist() == [0] * 5 + [1, 1, 2]
+    with pytest.raises(FileExistsError):
+        EventDataset.create(tmp_path / "d", sensor_size=(16, 12))
+    with pytest.raises(ValueError, match="outside the 16x12 sensor"):
+        ds.append(torch.tensor([[20.0, 0.0, 0.0, 1.0]]), torch.tensor([0, 1]), torch.zeros(1, 2), episode=3)
+
+
+def test_large_append_is_fast_and_memmapped(tmp_path):
+    import time
+
+    values = torch.zeros(2_000_000, 4)
+    values[:, 2] = torch.linspace(0, 10, 2_000_000)
+    offsets = torch.linspace(0, 2_000_000, 2001).long()
+    ds = EventDataset.create(tmp_path / "big", sensor_size=(64, 64))
+    t0 = time.perf_counter()
+    ds.append(values, offsets, torch.zeros(2000, 2), episode=0)
+    assert time.perf_counter() - t0 < 5.0  # generous: measured ~0.1 s here; a loop over events would take minutes
+    events, _ = EventDataset(tmp_path / "big").tensordict()
+    from tensordict import MemoryMappedTensor
+
+    assert all(isinstance(events[k], MemoryMappedTensor) for k in "xytp") and events.batch_size == (2_000_000,)
+
+
+def test_fixed_count_windows(tmp_path):
+    ds = EventDataset.create(tmp_path / "d", sensor_size=(16, 12))
+    ds.append(*_steps(10, 50, seed=3), episode=0)
+    ds.append(*_steps(10, 50, seed=4), episode=1)
+    sampler = FixedCountWindows(ds, num_events=120, batch_size=16, target_mode="time_weighted", seed=0)
+    for _ in range(5):
+        batch = sampler.sample()
+        values, offsets = ev.to_csr(batch["events"])
+        assert offsets.diff().tolist() == [120] * 16
+        window = batch["event_window"]
+        for i in range(16):
+            seg = values[offsets[i]:offsets[i + 1]]
+            assert (seg[:, 2].diff() >= 0).all()
+            assert seg[0, 2].item() == pytest.approx(window[i, 0].item(), abs=1e-6)  # window = first..last event
+            assert seg[-1, 2].item() == pytest.approx(window[i, 1].item(), abs=1e-6)  # newest event -> t_norm = 1
+            # never crosses an episode boundary (episode 1 starts again at t = 0)
+            assert (seg[:, 2].diff() > -1e-3).all()
+        target = event_frame(values, offsets, window, 16, 12, "time_weighted")
+        assert torch.equal(batch["target"], target)
+        newest = values[offsets[1] - 1]
+        assert batch["target"][0, 0, int(newest[1]), int(newest[0])].item() == pytest.approx(newest[3].item())
+    with pytest.raises(ValueError, match="num_events"):
+        FixedCountWindows(ds, num_events=10**6)
+    with pytest.raises(ValueError, match="no episode holds"):
+        FixedCountWindows(ds, num_events=600)
+
+
+def test_fixed_time_windows(tmp_path):
+    ds = EventDataset.create(tmp_path / "d", sensor_size=(16, 12))
+    values, offsets, window = _steps(20, 40, seed=5)
+    ds.append(values, offsets, window, episode=0)
+    sampler = FixedTimeWindows(ds, duration_s=0.012, batch_size=8, target_mode="recency", seed=1)
+    batch = sampler.sample()
+    v, o = ev.to_csr(batch["events"])
+    w = batch["event_window"]
+    t_all = values[:, 2].double()
+    for i in range(8):
+        expected = int(((t_all >= w[i, 0] - 5e-7) & (t_all <= w[i, 1] + 5e-7)).sum())
+        assert int(o[i + 1] - o[i]) == expected
+    assert (batch["target"] >= 0).all() and (batch["target"] <= 1).all()
+
+
+def test_interleaved_episodes_are_ordered(tmp_path):
+    ds = EventDataset.create(tmp_path / "d", sensor_size=(16, 12))
+    a, b = _steps(4, 25, seed=6), _steps(4, 25, seed=7)
+    for i in range(4):  # two envs' steps written alternately
+        ds.append(a[0][a[1][i]:a[1][i + 1]], torch.tensor([0, 25]), a[2][i:i + 1], episode=0)
+        ds.append(b[0][b[1][i]:b[1][i + 1]], torch.tensor([0, 25]), b[2][i:i + 1], episode=1)
+    batch = FixedCountWindows(ds, num_events=100, batch_size=4, seed=0).sample()
+    v, o = ev.to_csr(batch["events"])
+    firsts = [v[o[i]:o[i + 1]] for i in range(4)]
+    for seg in firsts:  # each window is one whole episode here, in time order
+        assert (seg[:, 2].diff() >= 0).all()
+        assert any(torch.allclose(seg, src[0], atol=1e-6) for src in (a, b))
+    assert np.isfinite(v.numpy()).all()
