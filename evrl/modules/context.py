@@ -84,12 +84,29 @@ class EventContextNetwork(nn.Module):
             raise ValueError(f"window must be [{n}, 2] (t_start, t_end per segment), got {tuple(window.shape)}.")
         t_norm = normalised_time(values, offsets, window.to(torch.float64))
         seg = ev.segment_ids(offsets)
+        if not (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())):
+            return self._pool(values, t_norm, seg, n)[0]
+        # Training: the max passes gradient only to the events that attain it ("winners"). Find them without
+        # autograd, then run the differentiable pass on the winners alone: the same context and the same
+        # gradients as the dense pass, at a fraction of its backward cost.
+        with torch.no_grad():
+            out, feats = self._pool(values, t_norm, seg, n, keep=True)
+            winners = torch.cat([(f == out[seg[s:s + f.shape[0]]]).any(1) for s, f in feats]) if feats else \
+                torch.zeros(0, dtype=torch.bool)
+        idx = torch.nonzero(winners).squeeze(1)
+        return self._pool(values[idx], t_norm[idx], seg[idx], n)[0]
+
+    def _pool(self, values, t_norm, seg, n, keep: bool = False):
+        """Chunked segment max of the event features; ``keep`` also returns the chunks' features."""
         out = values.new_zeros(n, self.out_features)
+        kept = []
         for s in range(0, values.shape[0], self.chunk_size):  # a loop over chunks, not events
             feats = self.event_features(values[s:s + self.chunk_size], t_norm[s:s + self.chunk_size])
             idx = seg[s:s + self.chunk_size, None].expand_as(feats)
             out = out.scatter_reduce(0, idx, feats, "amax", include_self=True)
-        return out
+            if keep:
+                kept.append((s, feats))
+        return out, kept
 
     def forward_padded(self, xytp: torch.Tensor, count: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
         """Contexts ``[B, C]`` of padded events ``[B, N, 4]`` with valid counts ``[B]`` and windows ``[B, 2]``."""

@@ -1,0 +1,273 @@
+"""Train a bytestream-representation policy (BRP) with PPO: events -> eVAE latents (x3) -> PPO.
+
+    python recipes/ppo_brp.py                          # paper defaults: BRP-full, poles @ 200 Hz, 5e5 env steps
+    python recipes/ppo_brp.py preset=quick             # minutes: a small end-to-end run that still learns
+    python recipes/ppo_brp.py representation=xy seed=1 # BRP-xy
+    python recipes/ppo_brp.py evae=outputs/evae/checkpoints/last.pt   # use a pretrained eVAE
+    python recipes/ppo_brp.py resume=outputs/ppo_brp/checkpoints/last.pt  # continue a stopped run
+
+Method: (1) the drone flies the training course; an EventSimulator turns its camera frames into events;
+(2) a frozen eVAE encoder (pretrained first with recipes/train_evae.py when none is given, and cached)
+maps each control step's events to an 8-d latent, and torchrl's CatFrames stacks the three latest into
+the 24-d observation; (3) PPO (TorchRL's Collector, GAE, ClipPPOLoss) trains two-layer 64-unit policy and
+value MLPs; (4) a deterministic evaluation on a held-out lane reports success rate and distance.
+"""
+from __future__ import annotations
+
+import functools
+import importlib.util
+import os
+import pathlib
+import sys
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before torchrl / mujoco are imported
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+from torchrl.envs import CatFrames, Compose, ExcludeTransform, RewardSum, StepCounter, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+from tqdm.auto import tqdm
+
+from evrl.config import parse_config
+from evrl.envs import make_drone_env
+from evrl.loggers import RunLoggers
+from evrl.plots import curves
+from evrl.transforms import EventEncoder, EventSimulator
+
+DEFAULTS = dict(
+    out="outputs/ppo_brp",
+    seed=0,
+    device="cpu",
+    threads=2,
+    # environment (the paper's training course)
+    course="poles",
+    control_hz=200.0,
+    speed=20.0,
+    threshold=0.2,
+    # representation
+    representation="full",          # "full" (BRP-full: x, y, p) or "xy" (BRP-xy)
+    evae=None,                      # eVAE checkpoint; None: pretrain one (cached under evae_out)
+    evae_out=None,                  # default: outputs/evae_{representation}[_{preset}]
+    evae_overrides={},              # config overrides for the pretraining (see recipes/train_evae.py)
+    frame_stack=3,
+    # PPO (paper: 5e5 steps, rollout 2048, batch 32, lr 1e-4, 8 epochs, gamma 0.99, lambda 0.95, clip 0.2)
+    total_frames=500_000,
+    frames_per_batch=2048,
+    minibatch_size=32,
+    epochs=8,
+    lr=1e-4,
+    gamma=0.99,
+    gae_lambda=0.95,
+    clip_epsilon=0.2,
+    entropy_coeff=0.0,
+    critic_coeff=0.5,
+    max_grad_norm=0.5,
+    hidden=(64, 64),
+    # evaluation on the held-out lane
+    eval_every=10,                  # collector iterations between evaluations
+    eval_episodes=10,
+    final_eval_episodes=40,
+    checkpoint_every=5,
+    wandb_mode="offline",
+    resume=None,
+    progress=True,
+)
+# the eVAE pretraining that the full run uses when no checkpoint is given (sized for 2 CPU cores)
+EVAE_PIPELINE = dict(collect_steps=30000, steps=3000, batch_size=16, events_per_window=1000)
+PRESETS = {
+    "quick": dict(out="outputs/ppo_brp_quick", total_frames=20_480, frames_per_batch=1024, minibatch_size=64, epochs=4, lr=3e-4, eval_every=10,
+                  eval_episodes=5, final_eval_episodes=10, checkpoint_every=5,
+                  evae_overrides=dict(collect_steps=1500, steps=300, batch_size=16, events_per_window=500,
+                                      kl_warmup_steps=100, kl_anneal_steps=100, log_every=20, checkpoint_every=100)),
+}
+
+
+def _train_evae_module():
+    path = pathlib.Path(__file__).with_name("train_evae.py")
+    spec = importlib.util.spec_from_file_location("train_evae", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def pretrained_evae(cfg) -> pathlib.Path:
+    """The eVAE checkpoint to use: the given one, the cached one, or a freshly pretrained one."""
+    if cfg["evae"]:
+        return pathlib.Path(cfg["evae"])
+    suffix = f"_{cfg['preset']}" if cfg.get("preset") else ""
+    out = pathlib.Path(cfg["evae_out"] or f"outputs/evae_{cfg['representation']}{suffix}")
+    ckpt = out / "checkpoints" / "last.pt"
+    train_evae = _train_evae_module()
+    evae_cfg = {**train_evae.DEFAULTS, **EVAE_PIPELINE, **cfg["evae_overrides"], "out": str(out),
+                "representation": cfg["representation"], "seed": cfg["seed"], "threshold": cfg["threshold"],
+                "control_hz": cfg["control_hz"], "wandb_mode": cfg["wandb_mode"], "progress": cfg["progress"]}
+    if ckpt.exists():
+        done = torch.load(ckpt, weights_only=False)
+        if int(done["step"]) >= evae_cfg["steps"]:
+            print(f"using the cached eVAE {ckpt}")
+            return ckpt
+        evae_cfg["resume"] = str(ckpt)
+    print(f"pretraining the eVAE ({evae_cfg['steps']} steps) into {out}")
+    train_evae.train(evae_cfg)
+    return ckpt
+
+
+def make_env(cfg, evae_path, lane="train", seed=0):
+    """Drone course -> events -> frozen eVAE latent -> stack of the last three latents."""
+    env = TransformedEnv(
+        make_drone_env(course=cfg["course"], control_hz=cfg["control_hz"], speed=cfg["speed"], lane=lane,
+                       device="cpu"),
+        Compose(
+            EventSimulator(cfg["threshold"], seed=seed),
+            EventEncoder.from_checkpoint(evae_path),
+            CatFrames(N=cfg["frame_stack"], dim=-1, in_keys=["latent"], out_keys=["observation"]),
+            ExcludeTransform("events", "pixels", "latent"),
+            StepCounter(),
+            RewardSum(),
+        ),
+    )
+    env.set_seed(seed)
+    return env
+
+
+def make_models(cfg, obs_dim: int, action_spec):
+    policy_net = MLP(in_features=obs_dim, out_features=action_spec.space.n, num_cells=list(cfg["hidden"]),
+                     activation_class=nn.Tanh)
+    actor = ProbabilisticActor(
+        TensorDictModule(policy_net, in_keys=["observation"], out_keys=["logits"]),
+        in_keys=["logits"], spec=action_spec, distribution_class=torch.distributions.Categorical,
+        return_log_prob=True,
+    )
+    value_net = MLP(in_features=obs_dim, out_features=1, num_cells=list(cfg["hidden"]), activation_class=nn.Tanh)
+    critic = ValueOperator(value_net, in_keys=["observation"])
+    return actor, critic
+
+
+@torch.no_grad()
+def evaluate(env, actor, episodes: int, seed: int) -> dict:
+    """Deterministic (greedy) episodes on the held-out lane: success rate and mean distance."""
+    success, distance = [], []
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for i in range(episodes):
+            env.set_seed(seed + i)
+            roll = env.rollout(env.base_env.gym_env.max_steps, actor, break_when_any_done=True)
+            success.append(bool(roll["next", "success"][-1]))
+            distance.append(float(roll["next", "distance"][-1]))
+    return {"success_rate": sum(success) / len(success), "mean_distance": sum(distance) / len(distance)}
+
+
+def train(cfg: dict) -> dict:
+    out = pathlib.Path(cfg["out"])
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg["threads"])
+    torch.manual_seed(cfg["seed"])
+
+    # 1. representation: a frozen eVAE encoder
+    evae_path = pretrained_evae(cfg)
+
+    # 2. environments: training lanes, and the held-out lane for evaluation
+    env_fn = functools.partial(make_env, cfg, evae_path, "train", cfg["seed"])
+    probe = env_fn()
+    obs_dim = probe.observation_spec["observation"].shape[-1]
+    actor, critic = make_models(cfg, obs_dim, probe.action_spec)
+    actor(probe.reset())  # materialise parameters before the collector copies the policy
+    eval_env = make_env(cfg, evae_path, "heldout", seed=10_000 + cfg["seed"])
+
+    # 3. PPO: GAE advantages, clipped surrogate, minibatches without replacement
+    advantage = GAE(gamma=cfg["gamma"], lmbda=cfg["gae_lambda"], value_network=critic, average_gae=False)
+    loss_module = ClipPPOLoss(actor, critic, clip_epsilon=cfg["clip_epsilon"], entropy_coeff=cfg["entropy_coeff"],
+                              critic_coeff=cfg["critic_coeff"], normalize_advantage=True)
+    optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg["lr"])
+    buffer = ReplayBuffer(storage=LazyTensorStorage(cfg["frames_per_batch"]), sampler=SamplerWithoutReplacement(),
+                          batch_size=cfg["minibatch_size"])
+    start_frames, history = 0, {"frames": [], "train_return": [], "eval_frames": [], "success": [], "distance": []}
+    ckpt = torch.load(cfg["resume"], weights_only=False) if cfg["resume"] else None
+    if ckpt:
+        loss_module.load_state_dict(ckpt["loss_module"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        start_frames, history = int(ckpt["frames"]), ckpt["history"]
+        torch.set_rng_state(ckpt["torch_rng"])
+    collector = Collector(env_fn, actor, frames_per_batch=cfg["frames_per_batch"],
+                          total_frames=cfg["total_frames"] - start_frames, device=cfg["device"])
+    logs = RunLoggers(out, "ppo_brp", cfg["wandb_mode"], config={**cfg, "evae": str(evae_path)},
+                      run_id=ckpt.get("wandb_run_id") if ckpt else None)
+
+    def save(frames):
+        (out / "checkpoints").mkdir(exist_ok=True)
+        torch.save({"config": cfg, "evae": str(evae_path), "frames": frames, "loss_module": loss_module.state_dict(),
+                    "optimizer": optimizer.state_dict(), "history": history, "torch_rng": torch.get_rng_state(),
+                    "wandb_run_id": logs.run_id}, out / "checkpoints" / "last.pt")
+
+    # 4. collect, train, evaluate
+    frames = start_frames
+    bar = tqdm(total=cfg["total_frames"], initial=start_frames, desc="PPO", unit="step", disable=not cfg["progress"])
+    t_start, last_loss = time.perf_counter(), float("nan")
+    for it, data in enumerate(collector, start=start_frames // cfg["frames_per_batch"]):
+        frames += data.numel()
+        for _ in range(cfg["epochs"]):
+            with torch.no_grad():
+                advantage(data)
+            buffer.extend(data.reshape(-1))
+            for batch in buffer:
+                losses = loss_module(batch)
+                loss = losses["loss_objective"] + losses["loss_critic"] + losses.get("loss_entropy", 0.0)
+                optimizer.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(loss_module.parameters(), cfg["max_grad_norm"])
+                optimizer.step()
+                last_loss = float(loss)
+        collector.update_policy_weights_()
+        done = data["next", "done"].squeeze(-1)
+        ep_returns = data["next", "episode_reward"][done]
+        scalars = {"loss": last_loss, "env_steps_per_s": (frames - start_frames) / (time.perf_counter() - t_start)}
+        if ep_returns.numel():
+            scalars["train_return"] = float(ep_returns.mean())
+            scalars["train_success"] = float(data["next", "success"][done].float().mean())
+            history["frames"].append(frames)
+            history["train_return"].append(scalars["train_return"])
+        if (it + 1) % cfg["eval_every"] == 0 or frames >= cfg["total_frames"]:
+            ev = evaluate(eval_env, actor, cfg["eval_episodes"], seed=cfg["seed"] * 1000)
+            scalars.update({f"eval_{k}": v for k, v in ev.items()})
+            history["eval_frames"].append(frames)
+            history["success"].append(ev["success_rate"])
+            history["distance"].append(ev["mean_distance"])
+        logs.log(scalars, frames)
+        bar.update(data.numel())
+        bar.set_postfix(loss=f"{last_loss:.3f}", ret=f"{scalars.get('train_return', float('nan')):.1f}",
+                        sps=f"{scalars['env_steps_per_s']:.0f}")
+        if (it + 1) % cfg["checkpoint_every"] == 0:
+            save(frames)
+    bar.close()
+    collector.shutdown()
+    save(frames)
+
+    final = evaluate(eval_env, actor, cfg["final_eval_episodes"], seed=cfg["seed"] * 1000 + 500)
+    curves({"training episode return": (history["frames"], history["train_return"]),
+            "held-out success rate": (history["eval_frames"], history["success"]),
+            "held-out mean distance (m)": (history["eval_frames"], history["distance"])},
+           out / "learning_curve.png", "env steps", f"BRP-{cfg['representation']} PPO on {cfg['course']}")
+    logs.log({f"final_{k}": v for k, v in final.items()}, frames)
+    logs.close()
+    wall = time.perf_counter() - t_start
+    print(f"BRP-{cfg['representation']} seed {cfg['seed']}: {frames} env steps in {wall / 60:.1f} min "
+          f"({(frames - start_frames) / wall:.0f} steps/s); held-out success {final['success_rate']:.2f} over "
+          f"{cfg['final_eval_episodes']} episodes, mean distance {final['mean_distance']:.1f} m; "
+          f"curve {out / 'learning_curve.png'}")
+    return {"final": final, "history": history, "frames": frames, "wall_s": wall, "last_loss": last_loss,
+            "checkpoint": out / "checkpoints" / "last.pt", "evae": evae_path}
+
+
+def main(argv=None) -> dict:
+    return train(parse_config(DEFAULTS, sys.argv[1:] if argv is None else argv, PRESETS))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,74 @@
+"""Integration: the recipes run end to end through the real components (tiny sizes), checkpoint and resume."""
+from __future__ import annotations
+
+import importlib.util
+import math
+import pathlib
+
+import pytest
+import torch
+
+from evrl.modules import EventVAE
+
+RECIPES = pathlib.Path(__file__).resolve().parents[1] / "recipes"
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, RECIPES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+TINY_EVAE = ["collect_steps=300", "steps=30", "batch_size=4", "events_per_window=200", "widths=(16, 32, 64)",
+             "log_every=10", "checkpoint_every=15", "kl_warmup_steps=5", "kl_anneal_steps=5", "progress=False",
+             "wandb_mode=offline", "courses=('poles',)"]
+
+
+@pytest.fixture(scope="module")
+def evae_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("evae")
+    result = _load("train_evae").main(TINY_EVAE + [f"out={out}"])
+    return out, result
+
+
+@pytest.mark.slow
+def test_train_evae_logs_checkpoints_and_plots(evae_run):
+    out, result = evae_run
+    assert all(math.isfinite(v) for v in result["history"]["recon"])
+    for name in ("reconstructions.png", "latent_traces.png", "sparsity_invariance.png", "training_curves.png"):
+        assert (out / name).stat().st_size > 5000, name
+    assert (out / "csv" / "train_evae" / "scalars" / "recon.csv").exists()
+    assert any((out / "wandb").glob("offline-run-*"))  # real wandb, offline
+    vae = EventVAE.load(out / "checkpoints" / "last.pt")
+    assert vae.config.widths == (16, 32, 64)
+
+
+@pytest.mark.slow
+def test_train_evae_resume_continues_the_run(evae_run, tmp_path):
+    out, _ = evae_run
+    ckpt = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
+    assert ckpt["step"] == 30
+    result = _load("train_evae").main(TINY_EVAE + [f"out={out}", "steps=40",
+                                                   f"resume={out / 'checkpoints' / 'last.pt'}", "wandb_mode=disabled"])
+    assert result["history"]["step"] == [40]
+    assert torch.load(out / "checkpoints" / "last.pt", weights_only=False)["step"] == 40
+
+
+@pytest.mark.slow
+def test_ppo_brp_quick_iterations(evae_run, tmp_path):
+    evae_out, _ = evae_run
+    ppo = _load("ppo_brp")
+    args = ["preset=quick", f"evae={evae_out / 'checkpoints' / 'last.pt'}", f"out={tmp_path / 'ppo'}",
+            "total_frames=256", "frames_per_batch=128", "minibatch_size=64", "epochs=2", "eval_every=2",
+            "eval_episodes=1", "final_eval_episodes=1", "progress=False", "wandb_mode=offline"]
+    result = ppo.main(args)
+    assert math.isfinite(result["last_loss"]) and result["frames"] == 256
+    assert 0.0 <= result["final"]["success_rate"] <= 1.0 and result["final"]["mean_distance"] > 0
+    assert result["history"]["eval_frames"] == [256]  # evaluation ran
+    ckpt = torch.load(result["checkpoint"], weights_only=False)
+    assert ckpt["frames"] == 256 and ckpt["config"]["total_frames"] == 256
+    # the checkpoint loads into a fresh loss module and resumes
+    resumed = ppo.main(args + ["total_frames=384", f"resume={result['checkpoint']}", "wandb_mode=disabled"])
+    assert resumed["frames"] == 384
+    assert (tmp_path / "ppo" / "learning_curve.png").stat().st_size > 5000
