@@ -31,7 +31,8 @@ class EventContextNetwork(nn.Module):
         use_polarity: include ``p`` as an input feature (BRP-full) or not (BRP-xy).
         widths: the three layer widths; the last is the context size.
         use_time: add the temporal embedding (the paper's design; off for ablations).
-        chunk_size: events per chunk in the ragged path (bounds memory: ``chunk_size * widths[-1]`` floats).
+        chunk_size: events per chunk in the ragged path: bounds memory (``chunk_size * widths[-1]`` floats) and
+            keeps the per-event features in cache (2048 events x 1024 channels: 8 MB).
 
     Examples:
         >>> import torch
@@ -44,7 +45,7 @@ class EventContextNetwork(nn.Module):
     """
 
     def __init__(self, sensor_size: tuple[int, int], use_polarity: bool = True,
-                 widths: Sequence[int] = (64, 128, 1024), use_time: bool = True, chunk_size: int = 32768):
+                 widths: Sequence[int] = (64, 128, 1024), use_time: bool = True, chunk_size: int = 2048):
         super().__init__()
         if len(widths) != 3 or any(int(w) < 1 for w in widths):
             raise ValueError(f"widths must be three positive layer sizes, got {tuple(widths)}.")

@@ -1,0 +1,105 @@
+"""Where a BRP PPO step's time goes: render, env (physics + bookkeeping), events, encoder, PPO update.
+
+Run: python benchmarks/profile_ppo.py [--steps 500] [--evae PATH]
+
+Times the pieces of the composed env with timers around each transform (the real env and transforms,
+stepping a random policy), then one PPO update pass (GAE + 8 epochs of minibatch 32 over 2048 frames)
+on collected data, and prints a table of ms per env step and the share of each part.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from collections import defaultdict
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import torch
+from torch import nn
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+from torchrl.envs import CatFrames, Compose, ExcludeTransform, TransformedEnv
+from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+from tensordict.nn import TensorDictModule
+
+from evrl.envs import make_drone_env
+from evrl.modules import EventVAE
+from evrl.transforms import EventEncoder, EventSimulator
+
+TIMES: dict[str, float] = defaultdict(float)
+
+
+def timed(name, fn):
+    def wrapper(*a, **k):
+        t0 = time.perf_counter()
+        out = fn(*a, **k)
+        TIMES[name] += time.perf_counter() - t0
+        return out
+    return wrapper
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=500)
+    ap.add_argument("--evae", default=None, help="an eVAE checkpoint (default: random paper-sized weights)")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    sim = EventSimulator(0.2)
+    enc = EventEncoder.from_checkpoint(args.evae) if args.evae else EventEncoder(EventVAE(sensor_size=(64, 64)).encoder_module())
+    base = make_drone_env(course="poles", control_hz=200)
+    g = base.gym_env
+    g._renderer.render = timed("render (MuJoCo, 64x64)", g._renderer.render)
+    g._forward = timed("physics + collisions", g._forward)
+    sim._call = timed("events (EventSimulator)", sim._call)
+    enc._call = timed("encoder (eVAE, 1024-wide)", enc._call)
+    env = TransformedEnv(base, Compose(sim, enc, CatFrames(N=3, dim=-1, in_keys=["latent"], out_keys=["observation"]),
+                                       ExcludeTransform("events", "pixels", "latent")))
+    env.set_seed(0)
+    actor = ProbabilisticActor(TensorDictModule(MLP(in_features=24, out_features=3, num_cells=[64, 64],
+                                                    activation_class=nn.Tanh), ["observation"], ["logits"]),
+                               in_keys=["logits"], spec=env.action_spec,
+                               distribution_class=torch.distributions.Categorical, return_log_prob=True)
+    critic = ValueOperator(MLP(in_features=24, out_features=1, num_cells=[64, 64], activation_class=nn.Tanh),
+                           in_keys=["observation"])
+    env.rollout(5, actor)
+    TIMES.clear()
+    t0 = time.perf_counter()
+    data = env.rollout(args.steps, actor, break_when_any_done=False)
+    total_env = time.perf_counter() - t0
+    n = data.numel()
+
+    adv = GAE(gamma=0.99, lmbda=0.95, value_network=critic, average_gae=False)
+    loss = ClipPPOLoss(actor, critic, clip_epsilon=0.2, normalize_advantage=True)
+    opt = torch.optim.Adam(loss.parameters(), lr=1e-4)
+    rb = ReplayBuffer(storage=LazyTensorStorage(n), sampler=SamplerWithoutReplacement(), batch_size=32)
+    t0 = time.perf_counter()
+    for _ in range(8):
+        with torch.no_grad():
+            adv(data)
+        rb.extend(data.reshape(-1))
+        for batch in rb:
+            lv = loss(batch)
+            opt.zero_grad()
+            (lv["loss_objective"] + lv["loss_critic"]).backward()
+            opt.step()
+    update = time.perf_counter() - t0
+
+    parts = dict(TIMES)
+    parts["TorchRL env + transforms bookkeeping"] = total_env - sum(parts.values())
+    parts["PPO update (GAE + 8 epochs, mb 32)"] = update
+    total = total_env + update
+    print(f"{'part':<40} {'ms / env step':>13} {'share':>7}")
+    print("-" * 62)
+    for name, sec in parts.items():
+        print(f"{name:<40} {sec / n * 1e3:>13.3f} {sec / total:>6.1%}")
+    print("-" * 62)
+    print(f"{'total':<40} {total / n * 1e3:>13.3f}   -> {n / total:.0f} env steps/s end to end ({n} steps)")
+
+
+if __name__ == "__main__":
+    main()
