@@ -66,10 +66,11 @@ def main() -> None:
                                distribution_class=torch.distributions.Categorical, return_log_prob=True)
     critic = ValueOperator(MLP(in_features=24, out_features=1, num_cells=[64, 64], activation_class=nn.Tanh),
                            in_keys=["observation"])
-    env.rollout(5, actor)
-    TIMES.clear()
-    t0 = time.perf_counter()
-    data = env.rollout(args.steps, actor, break_when_any_done=False)
+    with torch.no_grad():
+        env.rollout(5, actor)
+        TIMES.clear()
+        t0 = time.perf_counter()
+        data = env.rollout(args.steps, actor, break_when_any_done=False)
     total_env = time.perf_counter() - t0
     n = data.numel()
 

@@ -54,3 +54,16 @@ def parse_config(defaults: Mapping, argv: Sequence[str], presets: Mapping[str, M
             raise ValueError(f"unknown config key {key!r}; known keys: {sorted(cfg)}.")
         cfg[key] = _parse_value(text, cfg[key])
     return cfg
+
+
+def start_run(cfg: Mapping):
+    """Create the run directory ``cfg["out"]``, set torch's thread count and seed; return the directory."""
+    import pathlib
+
+    import torch
+
+    out = pathlib.Path(cfg["out"])
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(int(cfg["threads"]))
+    torch.manual_seed(int(cfg["seed"]))
+    return out

@@ -36,7 +36,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 from tqdm.auto import tqdm
 
-from evrl.config import parse_config
+from evrl.config import parse_config, start_run
 from evrl.envs import make_drone_env
 from evrl.loggers import RunLoggers
 from evrl.plots import curves
@@ -165,10 +165,7 @@ def evaluate(env, actor, episodes: int, seed: int) -> dict:
 
 
 def train(cfg: dict) -> dict:
-    out = pathlib.Path(cfg["out"])
-    out.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(cfg["threads"])
-    torch.manual_seed(cfg["seed"])
+    out = start_run(cfg)  # run directory, threads, seed
 
     # 1. representation: a frozen eVAE encoder
     evae_path = pretrained_evae(cfg)

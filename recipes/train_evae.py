@@ -24,7 +24,7 @@ import torch
 from tqdm.auto import tqdm
 
 from evrl import events as ev
-from evrl.config import parse_config
+from evrl.config import parse_config, start_run
 from evrl.data import EventDataset, FixedCountWindows
 from evrl.data.collect import collect_events
 from evrl.loggers import RunLoggers
@@ -134,10 +134,7 @@ def write_figures(model: EventVAE, ds: EventDataset, cfg, out: pathlib.Path) -> 
 
 
 def train(cfg: dict) -> dict:
-    out = pathlib.Path(cfg["out"])
-    out.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(cfg["threads"])
-    torch.manual_seed(cfg["seed"])
+    out = start_run(cfg)  # run directory, threads, seed
 
     # 1. data: event windows and their target images
     ds = load_or_collect_data(cfg)

@@ -15,7 +15,7 @@ from evrl.transforms import EventEncoder, EventSimulator
 
 def _vae():
     torch.manual_seed(0)
-    return EventVAE(sensor_size=(12, 12), widths=(8, 16, 32), latent_dim=4)
+    return EventVAE(sensor_size=(12, 12), widths=(8, 16, 32), latent_dim=4).eval()
 
 
 def _transforms(vae):

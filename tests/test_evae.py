@@ -76,8 +76,10 @@ def test_encode_is_deterministic_and_forward_samples():
 def test_checkpoint_round_trip(tmp_path):
     values, offsets, window = _bars(3)
     vae = EventVAE(sensor_size=(16, 16), use_polarity=False, widths=(8, 16, 32), latent_dim=4, recon_loss="bce")
+    vae(values, offsets, window)  # a training step moves the context norm's running statistics
+    vae.eval()
     vae.save(tmp_path / "m.pt", step=7)
-    loaded = EventVAE.load(tmp_path / "m.pt")
+    loaded = EventVAE.load(tmp_path / "m.pt").eval()
     assert loaded.config == vae.config
     assert torch.equal(loaded.encode(values, offsets, window)[0], vae.encode(values, offsets, window)[0])
     assert torch.load(tmp_path / "m.pt", weights_only=False)["step"] == 7
@@ -88,7 +90,7 @@ def test_checkpoint_round_trip(tmp_path):
 
 def test_encoder_tensordict_module():
     values, offsets, window = _bars(3)
-    vae = EventVAE(sensor_size=(16, 16), widths=(8, 16, 32))
+    vae = EventVAE(sensor_size=(16, 16), widths=(8, 16, 32)).eval()
     module = vae.encoder_module()
     td = module(TensorDict(events=ev.from_csr(values, offsets), event_window=window, batch_size=[3]))
     assert td["latent"].shape == (3, 8)
@@ -105,3 +107,15 @@ def test_variants_are_one_argument_and_bad_config_errors():
         EventVAEConfig(recon_loss="l1")
     with pytest.raises(ValueError, match="bce"):
         EventVAEConfig(recon_loss="bce", use_polarity=True)
+
+
+def test_context_norm_is_batch_independent_in_eval():
+    values, offsets, window = _bars(4)
+    vae = EventVAE(sensor_size=(16, 16), widths=(8, 16, 32))
+    for _ in range(3):
+        vae(values, offsets, window)
+    vae.eval()
+    together = vae.encode(values, offsets, window)[0]
+    alone = vae.encode(values[:60], torch.tensor([0, 60]), window[:1])[0]
+    assert torch.allclose(together[:1], alone, atol=1e-6)
+    assert EventVAE(widths=(8, 8, 16), context_norm=False).encoder_head[0].__class__.__name__ == "Linear"
