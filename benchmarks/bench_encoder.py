@@ -13,7 +13,6 @@ import time
 
 import torch
 
-from evrl import events as ev
 from evrl.modules import EventVAE, StreamingContext
 
 

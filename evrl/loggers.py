@@ -1,11 +1,8 @@
 """Experiment logging for recipes: TorchRL's CSVLogger and WandbLogger (offline by default)."""
 from __future__ import annotations
 
-import logging
 import os
 import pathlib
-
-logger = logging.getLogger(__name__)
 
 
 class RunLoggers:

@@ -69,6 +69,13 @@ def test_pixel_dropout_offline_one_mask_per_trajectory():
         assert torch.equal(s0, s1) and s0.shape[0] == 15
 
 
+def test_pixel_dropout_rejects_events_outside_the_sensor():
+    td = TensorDict(events=ev.from_csr(torch.tensor([[3.0, 5.0, 0.0, 1.0]]), torch.tensor([0, 1])), batch_size=[1])
+    drop = PixelDropout(p=0.5, sensor_size=(4, 4), seed=0)
+    with pytest.raises(ValueError, match=r"outside the 4x4 sensor: x in \[3, 3\], y in \[5, 5\]"):
+        drop(td)
+
+
 def test_pixel_dropout_bad_arguments():
     with pytest.raises(ValueError, match=r"p must be a fraction of pixels in \[0, 1\], got 1.5"):
         PixelDropout(p=1.5)

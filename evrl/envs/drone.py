@@ -1,7 +1,6 @@
 """DroneObstacleEnv: a constant-speed drone with a forward camera flying MuJoCo obstacle courses."""
 from __future__ import annotations
 
-import logging
 import math
 
 import gymnasium as gym
@@ -10,7 +9,6 @@ import numpy as np
 from evrl.envs._mujoco import gl_error, mujoco
 from evrl.envs.courses import CourseSpec, build_course
 
-logger = logging.getLogger(__name__)
 
 _HIDDEN_GROUP = 5  # obstacles outside the view distance are moved here and not drawn
 _HEADINGS = (0.0, math.pi / 4, -math.pi / 4)  # forward, forward-left, forward-right

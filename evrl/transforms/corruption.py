@@ -76,11 +76,11 @@ class PixelDropout(EventTransform):
             dead, env = self.dead, ev.segment_ids(offsets)
         else:  # offline: one mask per trajectory
             dead, env = self.draw_masks(max(n_seg // traj_len, 1)), ev.segment_ids(offsets) // traj_len
-        w = sensor_size_from_parent(self, self.sensor_size)[0]
+        w, h = sensor_size_from_parent(self, self.sensor_size)
         x, y = values[:, ev.X].long(), values[:, ev.Y].long()
-        if values.shape[0] and (x.max() >= w or y.max() * w + x.max() >= dead.shape[1]):
-            raise ValueError(f"events fall outside the sensor {self.sensor_size or '(from spec)'}: "
-                             f"max x {int(x.max())}, max y {int(y.max())}.")
+        if values.shape[0] and (x.min() < 0 or y.min() < 0 or x.max() >= w or y.max() >= h):
+            raise ValueError(f"events fall outside the {w}x{h} sensor: x in [{int(x.min())}, {int(x.max())}], "
+                             f"y in [{int(y.min())}, {int(y.max())}].")
         keep = ~dead[env, y * w + x]
         return self.write_events(td, *ev.filter_events(values, offsets, keep))
 

@@ -1,7 +1,6 @@
 """EventSimulator: rendered frames + simulated time -> ragged, time-sorted event streams."""
 from __future__ import annotations
 
-import logging
 import math
 from collections.abc import Sequence
 
@@ -22,7 +21,6 @@ from evrl.transforms._common import (
     reset_rows,
 )
 
-logger = logging.getLogger(__name__)
 
 # A crossing within this fraction of a threshold counts (guards floor() against rounding at exact levels).
 _LEVEL_TOL = 1e-4
