@@ -141,7 +141,7 @@ def train(cfg: dict) -> dict:
 
     # 2. model and optimiser (or the stopped run's, with its RNG states)
     ckpt = torch.load(cfg["resume"], weights_only=False) if cfg["resume"] else None
-    model = EventVAE(EventVAEConfig(**ckpt["config"])) if ckpt else build_model(cfg, ds.sensor_size)
+    model = EventVAE(EventVAEConfig.from_dict(ckpt["config"])) if ckpt else build_model(cfg, ds.sensor_size)
     sampler = FixedCountWindows(ds, cfg["events_per_window"], cfg["batch_size"], model.config.target_mode,
                                 seed=cfg["seed"])
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg["lr"])

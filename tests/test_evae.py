@@ -119,3 +119,12 @@ def test_context_norm_is_batch_independent_in_eval():
     alone = vae.encode(values[:60], torch.tensor([0, 60]), window[:1])[0]
     assert torch.allclose(together[:1], alone, atol=1e-6)
     assert EventVAE(widths=(8, 8, 16), context_norm=False).encoder_head[0].__class__.__name__ == "Linear"
+
+
+def test_checkpoints_from_before_context_norm_still_load(tmp_path):
+    vae = EventVAE(sensor_size=(16, 16), widths=(8, 16, 32), context_norm=False)
+    vae.save(tmp_path / "old.pt")
+    ckpt = torch.load(tmp_path / "old.pt", weights_only=False)
+    del ckpt["config"]["context_norm"]  # what a checkpoint written before the field looks like
+    torch.save(ckpt, tmp_path / "old.pt")
+    assert EventVAE.load(tmp_path / "old.pt").config.context_norm is False

@@ -75,6 +75,11 @@ class EventVAEConfig:
         if self.latent_dim < 1:
             raise ValueError(f"latent_dim must be positive, got {self.latent_dim}.")
 
+    @classmethod
+    def from_dict(cls, config: dict) -> EventVAEConfig:
+        """The config stored in a checkpoint (older checkpoints, written before ``context_norm``, had none)."""
+        return cls(**{"context_norm": False, **config})
+
     def kl_weight(self, step: int) -> float:
         if step < self.kl_warmup_steps:
             return 0.0
@@ -171,7 +176,7 @@ class EventVAE(nn.Module):
         ckpt = torch.load(path, map_location=map_location, weights_only=False)
         if "config" not in ckpt or "state_dict" not in ckpt:
             raise ValueError(f"{path} is not an EventVAE checkpoint (keys: {sorted(ckpt)[:6]}).")
-        model = cls(EventVAEConfig(**ckpt["config"]))
+        model = cls(EventVAEConfig.from_dict(ckpt["config"]))
         model.load_state_dict(ckpt["state_dict"])
         return model
 
