@@ -22,6 +22,17 @@ from evrl.transforms import EventSimulator, EventsToFrame, PadEvents
 SMALL = dict(camera_size=16)
 
 
+def _fly(env, action, max_steps=10_000):
+    """Step with one action until the episode ends; returns (steps, total reward, last reward, terminated, info)."""
+    total = 0.0
+    for steps in range(1, max_steps + 1):
+        _, reward, term, trunc, info = env.step(action)
+        total += reward
+        if term or trunc:
+            break
+    return steps, total, reward, term, info
+
+
 def _obstacles_per_lane(layout, parts_per_obstacle):
     return (np.bincount(layout.obstacle_lane, minlength=len(layout.lane_y)) // parts_per_obstacle).tolist()
 
@@ -76,12 +87,7 @@ def test_step_length_and_time_per_control_rate(hz):
 def test_collision_terminates_with_minus_100():
     env = DroneObstacleEnv(course="empty", course_kwargs={"extra_obstacles": ((10.0, 0.0, 0.4),)}, **SMALL)
     env.reset(seed=0, options={"start": (0.0, 0.0)})
-    total, steps = 0.0, 0
-    while True:
-        obs, reward, term, trunc, info = env.step(0)
-        total, steps = total + reward, steps + 1
-        if term or trunc:
-            break
+    _, _, reward, term, info = _fly(env, 0)
     assert term and info["collision"] and not info["success"]
     assert reward == pytest.approx(0.1 - 100.0)
     # the drone (radius 0.2) meets the pole surface (x = 9.6) at x = 9.4
@@ -98,32 +104,21 @@ def test_no_tunnelling_at_45_hz():
     env.reset(seed=0, options={"start": (0.0, 0.0)})
     positions = np.arange(0, 40) * step
     assert np.min(np.abs(positions - x_pole)) > 0.2 + 0.01  # sampling positions alone would miss the pole
-    for _ in range(40):
-        _, _, term, _, info = env.step(0)
-        if term:
-            break
+    _, _, _, _, info = _fly(env, 0, max_steps=40)
     assert info["collision"] and float(info["distance"]) == pytest.approx(23 * step)
 
 
 def test_walls_bound_the_lane():
     env = DroneObstacleEnv(course="empty", **SMALL)
     env.reset(seed=0, options={"start": (0.0, 0.0)})
-    for _ in range(200):
-        _, reward, term, _, info = env.step(1)  # keep veering left
-        if term:
-            break
+    _, _, _, _, info = _fly(env, 1, max_steps=200)  # keep veering left
     assert info["collision"] and env._pos[1] == pytest.approx(5.0 - 0.05 - 0.2, abs=0.1)
 
 
 def test_success_at_100_m_on_an_empty_course():
     env = DroneObstacleEnv(course="empty", **SMALL)
     env.reset(seed=0, options={"start": (-1.0, 0.0)})
-    total, steps = 0.0, 0
-    while True:
-        _, reward, term, trunc, info = env.step(0)
-        total, steps = total + reward, steps + 1
-        if term or trunc:
-            break
+    steps, total, _, term, info = _fly(env, 0)
     assert term and info["success"] and not info["collision"]
     assert steps == math.ceil(101.0 / 0.1 - 1e-9)
     assert total == pytest.approx(steps * 0.1 + 100.0)

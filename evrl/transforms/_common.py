@@ -4,6 +4,8 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
+from evrl.events import counts_to_offsets
+
 # ITU-R BT.601 luma weights.
 BT601 = (0.299, 0.587, 0.114)
 
@@ -154,6 +156,4 @@ def assemble(
     y = torch.floor((pix + 0.5) * (1.0 / width))
     x = pix - y * width
     values = torch.stack([x, y, t, (code & 1).to(torch.float32) * 2 - 1], -1)
-    from evrl.events import counts_to_offsets
-
     return values, counts_to_offsets(torch.bincount(env, minlength=n_env))

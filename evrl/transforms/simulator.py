@@ -144,11 +144,11 @@ class EventSimulator(Transform):
         lin = intensity * (math.log(th) / th)
         return torch.where(intensity < th, lin, torch.log(intensity.clamp(min=th)))
 
-    def _sensor_draws(self, num_pixels: int, width: int) -> dict[str, torch.Tensor]:
+    def _sensor_draws(self, num_pixels: int) -> dict[str, torch.Tensor]:
         if self._sensor is not None and self._sensor["num_pixels"] == num_pixels:
             return self._sensor
         g = self._generator
-        draws: dict = {"num_pixels": num_pixels, "width": width}
+        draws: dict = {"num_pixels": num_pixels}
         for name, c in (("c_on", self.threshold_on), ("c_off", self.threshold_off)):
             if self.threshold_sigma > 0:
                 noise = torch.randn(1, num_pixels, generator=g) * self.threshold_sigma
@@ -177,7 +177,7 @@ class EventSimulator(Transform):
         img = luminance(pixels, td.batch_dims, key=str(pix_key))
         h, w = img.shape[-2:]
         log_i = self.log_intensity(img.reshape(-1, h * w))
-        self._sensor_draws(h * w, w)
+        self._sensor_draws(h * w)
         return log_i, read_time(td, str(time_key)), w
 
     def _step_events(self, state: _SensorState, log_i: torch.Tensor, t1: torch.Tensor, width: int):
