@@ -1,10 +1,11 @@
 """Where a BRP PPO step's time goes: render, env (physics + bookkeeping), events, encoder, PPO update.
 
-Run: python benchmarks/profile_ppo.py [--steps 500] [--evae PATH]
+Run: python benchmarks/profile_ppo.py [--steps 256] [--num-envs 8] [--evae PATH]
 
 Times the pieces of the composed env with timers around each transform (the real env and transforms,
-stepping a random policy), then one PPO update pass (GAE + 8 epochs of minibatch 32 over 2048 frames)
-on collected data, and prints a table of ms per env step and the share of each part.
+stepping a random policy; ``--num-envs`` courses in a SerialEnv as ppo_brp.py does, ``--steps`` batched
+steps), then one PPO update pass (GAE + 8 epochs of minibatch 32) on the collected frames, and prints a
+table of ms per env step and the share of each part.
 """
 from __future__ import annotations
 
@@ -16,14 +17,14 @@ from collections import defaultdict
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
+from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
-from torchrl.envs import CatFrames, Compose, ExcludeTransform, TransformedEnv
+from torchrl.envs import CatFrames, Compose, ExcludeTransform, SerialEnv, TransformedEnv
 from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
-from tensordict.nn import TensorDictModule
 
 from evrl.envs import make_drone_env
 from evrl.modules import EventVAE
@@ -43,18 +44,23 @@ def timed(name, fn):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--steps", type=int, default=500)
+    ap.add_argument("--steps", type=int, default=256)
     ap.add_argument("--evae", default=None, help="an eVAE checkpoint (default: random paper-sized weights)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--num-envs", type=int, default=8, help="envs stepped together (SerialEnv), as ppo_brp.py")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     sim = EventSimulator(0.2)
     enc = EventEncoder.from_checkpoint(args.evae) if args.evae else EventEncoder(EventVAE(sensor_size=(64, 64)).encoder_module())
-    base = make_drone_env(course="poles", control_hz=200)
-    g = base.gym_env
-    g._renderer.render = timed("render (MuJoCo, 64x64)", g._renderer.render)
-    g._forward = timed("physics + collisions", g._forward)
+    def course():
+        e = make_drone_env(course="poles", control_hz=200)
+        g = e.gym_env
+        g._renderer.render = timed("render (MuJoCo, 64x64)", g._renderer.render)
+        g._forward = timed("physics + collisions", g._forward)
+        return e
+
+    base = course() if args.num_envs == 1 else SerialEnv(args.num_envs, course)
     sim._call = timed("events (EventSimulator)", sim._call)
     enc._call = timed("encoder (eVAE, 1024-wide)", enc._call)
     env = TransformedEnv(base, Compose(sim, enc, CatFrames(N=3, dim=-1, in_keys=["latent"], out_keys=["observation"]),

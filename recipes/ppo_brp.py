@@ -29,7 +29,16 @@ from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
-from torchrl.envs import CatFrames, Compose, ExcludeTransform, RewardSum, StepCounter, TransformedEnv
+from torchrl.envs import (
+    CatFrames,
+    Compose,
+    ExcludeTransform,
+    ObservationNorm,
+    RewardSum,
+    SerialEnv,
+    StepCounter,
+    TransformedEnv,
+)
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
 from torchrl.objectives import ClipPPOLoss
@@ -58,8 +67,10 @@ DEFAULTS = dict(
     evae_out=None,                  # default: outputs/evae_{representation}[_{preset}]
     evae_overrides={},              # config overrides for the pretraining (see recipes/train_evae.py)
     frame_stack=3,
+    obs_norm_steps=2000,            # random-policy steps to estimate the observation's mean and std (0: off)
     # PPO (paper: 5e5 steps, rollout 2048, batch 32, lr 1e-4, 8 epochs, gamma 0.99, lambda 0.95, clip 0.2)
     total_frames=500_000,
+    num_envs=8,                     # training envs stepped together (TorchRL SerialEnv); the rollout is shared
     frames_per_batch=2048,
     minibatch_size=32,
     epochs=8,
@@ -67,25 +78,28 @@ DEFAULTS = dict(
     gamma=0.99,
     gae_lambda=0.95,
     clip_epsilon=0.2,
-    entropy_coeff=0.0,
+    entropy_coeff=0.01,             # SB3's default is 0; without it a seed's greedy policy collapsed onto one heading
     critic_coeff=0.5,
     max_grad_norm=0.5,
     hidden=(64, 64),
     # evaluation on the held-out lane
     eval_every=10,                  # collector iterations between evaluations
-    eval_episodes=10,
+    eval_episodes=8,
     final_eval_episodes=40,
     checkpoint_every=5,
+    max_minutes=None,               # stop training after this many minutes (then save, evaluate, plot); None: off
     wandb_mode="offline",
     resume=None,
     progress=True,
 )
 # the eVAE pretraining that the full run uses when no checkpoint is given (sized for 2 CPU cores)
-EVAE_PIPELINE = dict(collect_steps=30000, steps=3000, batch_size=16, events_per_window=1000)
+# windows of one control period: the eVAE learns on the very windows the policy's encoder sees
+EVAE_PIPELINE = dict(collect_steps=30000, steps=3000, batch_size=64, window="step")
 PRESETS = {
-    "quick": dict(out="outputs/ppo_brp_quick", total_frames=20_480, frames_per_batch=1024, minibatch_size=64, epochs=4, lr=3e-4, eval_every=10,
-                  eval_episodes=5, final_eval_episodes=10, checkpoint_every=5,
-                  evae_overrides=dict(collect_steps=1500, steps=300, batch_size=16, events_per_window=500,
+    "quick": dict(out="outputs/ppo_brp_quick", total_frames=20_480, frames_per_batch=1024, minibatch_size=64, epochs=4,
+                  lr=3e-4, eval_every=10, eval_episodes=8, final_eval_episodes=16, checkpoint_every=5,
+                  obs_norm_steps=800,
+                  evae_overrides=dict(collect_steps=1500, steps=300, batch_size=32, events_per_window=500,
                                       kl_warmup_steps=100, kl_anneal_steps=100, log_every=20, checkpoint_every=100)),
 }
 
@@ -120,22 +134,40 @@ def pretrained_evae(cfg) -> pathlib.Path:
     return ckpt
 
 
-def make_env(cfg, evae_path, lane="train", seed=0):
-    """Drone course -> events -> frozen eVAE latent -> stack of the last three latents."""
-    env = TransformedEnv(
-        make_drone_env(course=cfg["course"], control_hz=cfg["control_hz"], speed=cfg["speed"], lane=lane,
-                       device="cpu"),
-        Compose(
-            EventSimulator(cfg["threshold"], seed=seed),
-            EventEncoder.from_checkpoint(evae_path),
-            CatFrames(N=cfg["frame_stack"], dim=-1, in_keys=["latent"], out_keys=["observation"]),
-            ExcludeTransform("events", "pixels", "latent"),
-            StepCounter(),
-            RewardSum(),
-        ),
-    )
+def make_env(cfg, evae_path, lane="train", seed=0, num_envs=1, obs_norm=None):
+    """Drone course(s) -> events -> frozen eVAE latent -> stack of the last three latents -> normalised.
+
+    ``num_envs > 1`` steps that many courses together (a ``SerialEnv``): the event simulator, the encoder
+    and the policy then run once per step on the whole batch. ``obs_norm`` is ``(loc, scale)`` of the
+    stacked latents (see :func:`observation_stats`).
+    """
+    def base():
+        return make_drone_env(course=cfg["course"], control_hz=cfg["control_hz"], speed=cfg["speed"], lane=lane,
+                              device="cpu")
+
+    transforms = [
+        EventSimulator(cfg["threshold"], seed=seed),
+        EventEncoder.from_checkpoint(evae_path),
+        CatFrames(N=cfg["frame_stack"], dim=-1, in_keys=["latent"], out_keys=["observation"]),
+        ExcludeTransform("events", "pixels", "latent"),
+    ]
+    if obs_norm is not None:
+        transforms.append(ObservationNorm(loc=obs_norm[0], scale=obs_norm[1], in_keys=["observation"],
+                                          standard_normal=True))
+    env = TransformedEnv(base() if num_envs == 1 else SerialEnv(num_envs, base),
+                         Compose(*transforms, StepCounter(), RewardSum()))
     env.set_seed(seed)
     return env
+
+
+@torch.no_grad()
+def observation_stats(cfg, evae_path, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and std of the stacked latents over a random-policy flight on the training lanes."""
+    env = make_env(cfg, evae_path, "train", seed=cfg["seed"] + 777, num_envs=cfg["num_envs"])
+    roll = env.rollout(max(1, steps // cfg["num_envs"]), break_when_any_done=False)
+    env.close()
+    obs = roll["next", "observation"].reshape(-1, roll["next", "observation"].shape[-1])
+    return obs.mean(0), obs.std(0).clamp(min=1e-6)
 
 
 def make_models(cfg, obs_dim: int, action_spec):
@@ -152,15 +184,33 @@ def make_models(cfg, obs_dim: int, action_spec):
 
 
 @torch.no_grad()
-def evaluate(env, actor, episodes: int, seed: int) -> dict:
-    """Deterministic (greedy) episodes on the held-out lane: success rate and mean distance."""
+def evaluate(env, actor, episodes: int, seed: int, max_steps: int) -> dict:
+    """Deterministic (greedy) episodes on the held-out lane: success rate and mean distance.
+
+    ``env`` may hold several envs (a ``SerialEnv``): each round seeds them, flies every one until its first
+    episode ends and keeps that episode; rounds repeat until ``episodes`` episodes are done.
+    """
+    n = env.batch_size.numel() if env.batch_size else 1
     success, distance = [], []
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        for i in range(episodes):
-            env.set_seed(seed + i)
-            roll = env.rollout(env.base_env.gym_env.max_steps, actor, break_when_any_done=True)
-            success.append(bool(roll["next", "success"][-1]))
-            distance.append(float(roll["next", "distance"][-1]))
+        for r in range(-(-episodes // n)):
+            env.set_seed(seed + r * n)
+            td = env.reset()
+            finished = torch.zeros(n, dtype=torch.bool)
+            ok, dist = torch.zeros(n, dtype=torch.bool), torch.zeros(n)
+            for _ in range(max_steps):
+                td, td_next = env.step_and_maybe_reset(actor(td))
+                done = td["next", "done"].reshape(n)
+                new = done & ~finished
+                ok[new] = td["next", "success"].reshape(n)[new]
+                dist[new] = td["next", "distance"].reshape(n)[new].float()
+                finished |= done
+                if finished.all():
+                    break
+                td = td_next
+            success += ok.tolist()
+            distance += dist.tolist()
+    success, distance = success[:episodes], distance[:episodes]
     return {"success_rate": sum(success) / len(success), "mean_distance": sum(distance) / len(distance)}
 
 
@@ -171,12 +221,20 @@ def train(cfg: dict) -> dict:
     evae_path = pretrained_evae(cfg)
 
     # 2. environments: training lanes, and the held-out lane for evaluation
-    env_fn = functools.partial(make_env, cfg, evae_path, "train", cfg["seed"])
-    probe = env_fn()
+    ckpt = torch.load(cfg["resume"], weights_only=False) if cfg["resume"] else None
+    if ckpt:
+        obs_norm = ckpt["obs_norm"]
+    else:
+        obs_norm = observation_stats(cfg, evae_path, cfg["obs_norm_steps"]) if cfg["obs_norm_steps"] else None
+    env_fn = functools.partial(make_env, cfg, evae_path, "train", cfg["seed"], cfg["num_envs"], obs_norm)
+    probe = make_env(cfg, evae_path, "train", cfg["seed"], 1, obs_norm)
     obs_dim = probe.observation_spec["observation"].shape[-1]
     actor, critic = make_models(cfg, obs_dim, probe.action_spec)
     actor(probe.reset())  # materialise parameters before the collector copies the policy
-    eval_env = make_env(cfg, evae_path, "heldout", seed=10_000 + cfg["seed"])
+    max_steps = probe.base_env.gym_env.max_steps
+    probe.close()
+    eval_env = make_env(cfg, evae_path, "heldout", seed=10_000 + cfg["seed"], num_envs=cfg["num_envs"],
+                        obs_norm=obs_norm)
 
     # 3. PPO: GAE advantages, clipped surrogate, minibatches without replacement
     advantage = GAE(gamma=cfg["gamma"], lmbda=cfg["gae_lambda"], value_network=critic, average_gae=False)
@@ -186,7 +244,6 @@ def train(cfg: dict) -> dict:
     buffer = ReplayBuffer(storage=LazyTensorStorage(cfg["frames_per_batch"]), sampler=SamplerWithoutReplacement(),
                           batch_size=cfg["minibatch_size"])
     start_frames, history = 0, {"frames": [], "train_return": [], "eval_frames": [], "success": [], "distance": []}
-    ckpt = torch.load(cfg["resume"], weights_only=False) if cfg["resume"] else None
     if ckpt:
         loss_module.load_state_dict(ckpt["loss_module"])
         optimizer.load_state_dict(ckpt["optimizer"])
@@ -201,6 +258,7 @@ def train(cfg: dict) -> dict:
         (out / "checkpoints").mkdir(exist_ok=True)
         torch.save({"config": cfg, "evae": str(evae_path), "frames": frames, "loss_module": loss_module.state_dict(),
                     "optimizer": optimizer.state_dict(), "history": history, "torch_rng": torch.get_rng_state(),
+                    "obs_norm": obs_norm,
                     "wandb_run_id": logs.run_id}, out / "checkpoints" / "last.pt")
 
     # 4. collect, train, evaluate
@@ -220,7 +278,7 @@ def train(cfg: dict) -> dict:
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(loss_module.parameters(), cfg["max_grad_norm"])
                 optimizer.step()
-                last_loss = float(loss)
+                last_loss = float(loss.detach())
         collector.update_policy_weights_()
         done = data["next", "done"].squeeze(-1)
         ep_returns = data["next", "episode_reward"][done]
@@ -231,7 +289,7 @@ def train(cfg: dict) -> dict:
             history["frames"].append(frames)
             history["train_return"].append(scalars["train_return"])
         if (it + 1) % cfg["eval_every"] == 0 or frames >= cfg["total_frames"]:
-            ev = evaluate(eval_env, actor, cfg["eval_episodes"], seed=cfg["seed"] * 1000)
+            ev = evaluate(eval_env, actor, cfg["eval_episodes"], cfg["seed"] * 1000, max_steps)
             scalars.update({f"eval_{k}": v for k, v in ev.items()})
             history["eval_frames"].append(frames)
             history["success"].append(ev["success_rate"])
@@ -242,11 +300,15 @@ def train(cfg: dict) -> dict:
                         sps=f"{scalars['env_steps_per_s']:.0f}")
         if (it + 1) % cfg["checkpoint_every"] == 0:
             save(frames)
+        if cfg["max_minutes"] and time.perf_counter() - t_start > 60 * cfg["max_minutes"]:
+            print(f"stopping after {cfg['max_minutes']} min (max_minutes) at {frames} env steps; resume={out}/"
+                  f"checkpoints/last.pt continues the run")
+            break
     bar.close()
     collector.shutdown()
     save(frames)
 
-    final = evaluate(eval_env, actor, cfg["final_eval_episodes"], seed=cfg["seed"] * 1000 + 500)
+    final = evaluate(eval_env, actor, cfg["final_eval_episodes"], cfg["seed"] * 1000 + 500, max_steps)
     curves({"training episode return": (history["frames"], history["train_return"]),
             "held-out success rate": (history["eval_frames"], history["success"]),
             "held-out mean distance (m)": (history["eval_frames"], history["distance"])},

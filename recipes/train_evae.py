@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 
 from evrl import events as ev
 from evrl.config import parse_config, start_run
-from evrl.data import EventDataset, FixedCountWindows
+from evrl.data import EventDataset, FixedCountWindows, FixedTimeWindows
 from evrl.data.collect import collect_events
 from evrl.loggers import RunLoggers
 from evrl.modules import EventVAE, EventVAEConfig
@@ -43,6 +43,8 @@ DEFAULTS = dict(
     latent_dim=8,
     steps=20000,                    # optimiser steps
     batch_size=50,                  # windows per batch (paper: 50)
+    window="count",                 # "count": windows of events_per_window events (the paper); "step": one
+                                    # control period (1 / control_hz), the windows EventEncoder sees in control
     events_per_window=2000,         # events per window (paper: 2000)
     lr=1e-3,
     kl_warmup_steps=1000,
@@ -75,6 +77,15 @@ def load_or_collect_data(cfg) -> EventDataset:
     return EventDataset(path)
 
 
+def make_sampler(cfg, ds: EventDataset, batch_size: int, target_mode: str, seed: int):
+    """The training windows: fixed event count (the paper) or one control period (what a policy's encoder sees)."""
+    if cfg["window"] == "count":
+        return FixedCountWindows(ds, cfg["events_per_window"], batch_size, target_mode, seed=seed)
+    if cfg["window"] == "step":
+        return FixedTimeWindows(ds, 1.0 / cfg["control_hz"], batch_size, target_mode, seed=seed)
+    raise ValueError(f"window must be 'count' or 'step', got {cfg['window']!r}.")
+
+
 def build_model(cfg, sensor_size) -> EventVAE:
     return EventVAE(EventVAEConfig(
         sensor_size=sensor_size, use_polarity=cfg["representation"] == "full", widths=tuple(cfg["widths"]),
@@ -93,7 +104,7 @@ def write_figures(model: EventVAE, ds: EventDataset, cfg, out: pathlib.Path) -> 
     figs = {}
     with torch.no_grad():
         # (a) reconstructions of a fixed set of windows
-        batch = FixedCountWindows(ds, cfg["events_per_window"], 8, model.config.target_mode, seed=123).sample()
+        batch = make_sampler(cfg, ds, 8, model.config.target_mode, seed=123).sample()
         values, offsets = ev.to_csr(batch["events"])
         recon, _, _ = model(values, offsets, batch["event_window"], sample=False)
         figs["reconstructions"] = out / "reconstructions.png"
@@ -142,8 +153,7 @@ def train(cfg: dict) -> dict:
     # 2. model and optimiser (or the stopped run's, with its RNG states)
     ckpt = torch.load(cfg["resume"], weights_only=False) if cfg["resume"] else None
     model = EventVAE(EventVAEConfig.from_dict(ckpt["config"])) if ckpt else build_model(cfg, ds.sensor_size)
-    sampler = FixedCountWindows(ds, cfg["events_per_window"], cfg["batch_size"], model.config.target_mode,
-                                seed=cfg["seed"])
+    sampler = make_sampler(cfg, ds, cfg["batch_size"], model.config.target_mode, seed=cfg["seed"])
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg["lr"])
     start = 0
     if ckpt:
@@ -172,7 +182,7 @@ def train(cfg: dict) -> dict:
         if (step + 1) % cfg["log_every"] == 0 or step + 1 == cfg["steps"]:
             rate = n_events / (time.perf_counter() - t_last)
             t_last, n_events = time.perf_counter(), 0
-            scalars = {"recon": float(losses["recon"]), "kl": float(losses["kl"]),
+            scalars = {"recon": float(losses["recon"].detach()), "kl": float(losses["kl"].detach()),
                        "kl_weight": model.config.kl_weight(step), "events_per_s": rate}
             logs.log(scalars, step + 1)
             for k, v in (("step", step + 1), ("recon", scalars["recon"]), ("kl", scalars["kl"]), ("events_s", rate)):

@@ -39,7 +39,7 @@ def test_overfits_a_tiny_dataset(use_polarity):
         opt.zero_grad()
         losses["loss"].backward()
         opt.step()
-        first = float(losses["recon"]) if first is None else first
+        first = float(losses["recon"].detach()) if first is None else first
     with torch.no_grad():
         final = float(vae.loss(vae(values, offsets, window, sample=False)[0], target, mu, logvar, 0.0)["recon"])
     assert final < first / 20, (first, final)

@@ -61,14 +61,38 @@ def test_ppo_brp_quick_iterations(evae_run, tmp_path):
     ppo = _load("ppo_brp")
     args = ["preset=quick", f"evae={evae_out / 'checkpoints' / 'last.pt'}", f"out={tmp_path / 'ppo'}",
             "total_frames=256", "frames_per_batch=128", "minibatch_size=64", "epochs=2", "eval_every=2",
-            "eval_episodes=1", "final_eval_episodes=1", "progress=False", "wandb_mode=offline"]
+            "eval_episodes=1", "final_eval_episodes=3", "num_envs=2", "obs_norm_steps=64", "progress=False",
+            "wandb_mode=offline"]
     result = ppo.main(args)
     assert math.isfinite(result["last_loss"]) and result["frames"] == 256
     assert 0.0 <= result["final"]["success_rate"] <= 1.0 and result["final"]["mean_distance"] > 0
     assert result["history"]["eval_frames"] == [256]  # evaluation ran
     ckpt = torch.load(result["checkpoint"], weights_only=False)
     assert ckpt["frames"] == 256 and ckpt["config"]["total_frames"] == 256
+    loc, scale = ckpt["obs_norm"]  # the observation normalisation travels with the checkpoint
+    assert loc.shape == scale.shape == (24,) and bool((scale > 0).all())
     # the checkpoint loads into a fresh loss module and resumes
     resumed = ppo.main(args + ["total_frames=384", f"resume={result['checkpoint']}", "wandb_mode=disabled"])
     assert resumed["frames"] == 384
     assert (tmp_path / "ppo" / "learning_curve.png").stat().st_size > 5000
+
+
+@pytest.mark.slow
+def test_train_evae_step_windows_are_one_control_period(evae_run):
+    """``window=step`` trains on the windows EventEncoder sees in control: one period of 1 / control_hz."""
+    from evrl import events as ev
+    from evrl.data import EventDataset
+
+    out, _ = evae_run
+    train_evae = _load("train_evae")
+    cfg = train_evae.parse_config(train_evae.DEFAULTS, TINY_EVAE + ["window=step", "control_hz=200.0"])
+    batch = train_evae.make_sampler(cfg, EventDataset(out / "data"), 16, "time_weighted", seed=0).sample()
+    window = batch["event_window"]
+    span = window[:, 1] - window[:, 0]
+    assert bool((span <= 1 / 200 + 1e-9).all()) and bool((span > 1 / 200 - 1e-9).float().mean() > 0.5)
+    values, offsets = ev.to_csr(batch["events"])
+    seg = ev.segment_ids(offsets)
+    t = values[:, ev.T].double()
+    assert bool((t >= window[seg, 0] - 1e-6).all() and (t <= window[seg, 1] + 1e-6).all())
+    with pytest.raises(ValueError, match="window"):
+        train_evae.make_sampler({**cfg, "window": "seconds"}, EventDataset(out / "data"), 4, "time_weighted", 0)

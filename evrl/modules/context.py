@@ -66,17 +66,28 @@ class EventContextNetwork(nn.Module):
         self.register_buffer("shift", torch.tensor([1.0 - 1.0 / w, 1.0 - 1.0 / h, 0.0][:n_in]), persistent=False)
         self.out_features = int(widths[2])
 
-    def event_features(self, values: torch.Tensor, t_norm: torch.Tensor) -> torch.Tensor:
-        """Per-event features ``[E, C]`` (non-negative) from the table ``[E, 4]`` and normalised times ``[E]``."""
+    def event_features(self, values: torch.Tensor, t_norm: torch.Tensor, relu: bool = True) -> torch.Tensor:
+        """Per-event features ``[E, C]`` from the table ``[E, 4]`` and normalised times ``[E]``.
+
+        ``relu=False`` returns them before the final ReLU: the max-pool starts from 0, so
+        ``max(0, max_e h_e) = max_e relu(h_e)`` and the pool applies the ReLU for free.
+        """
         cols = [ev.X, ev.Y, ev.P] if self.use_polarity else [ev.X, ev.Y]
         x = values[:, cols] * self.scale - self.shift
         e = x.shape[0]
         if e < _MIN_ROWS:  # BLAS takes other kernels for very few rows; pad so every event's feature is
             x = torch.cat([x, x.new_zeros(_MIN_ROWS - e, x.shape[1])])  # computed the same way in any chunk
-        h = self.mlp(x)[:e]
-        if self.use_time:
-            h = h + self.time_code(t_norm)
-        return torch.relu(h)
+        last = self.mlp[-1]
+        h = self.mlp[:-1](x)
+        if self.use_time:  # the time code (plus the bias) is the addend of the last layer's matmul: one pass
+            code = self.time_code(t_norm)
+            if e < _MIN_ROWS:
+                code = torch.cat([code, code.new_zeros(_MIN_ROWS - e, code.shape[1])])
+            h = torch.addmm(code.add_(last.bias), h, last.weight.t())
+        else:
+            h = last(h)
+        h = h[:e]
+        return torch.relu(h) if relu else h
 
     def forward_ragged(self, values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
         """Contexts ``[N, C]`` of the ``N`` segments of a CSR table; ``window`` ``[N, 2]`` normalises time."""
@@ -102,9 +113,9 @@ class EventContextNetwork(nn.Module):
         out = values.new_zeros(n, self.out_features)
         kept = []
         for s in range(0, values.shape[0], self.chunk_size):  # a loop over chunks, not events
-            feats = self.event_features(values[s:s + self.chunk_size], t_norm[s:s + self.chunk_size])
+            feats = self.event_features(values[s:s + self.chunk_size], t_norm[s:s + self.chunk_size], relu=False)
             idx = seg[s:s + self.chunk_size, None].expand_as(feats)
-            out = out.scatter_reduce(0, idx, feats, "amax", include_self=True)
+            out = out.scatter_reduce(0, idx, feats, "amax", include_self=True)  # from 0: the final ReLU
             if keep:
                 kept.append((s, feats))
         return out, kept
