@@ -9,8 +9,9 @@
 Method: (1) the drone flies the training course; an EventSimulator turns its camera frames into events;
 (2) a frozen eVAE encoder (pretrained first with recipes/train_evae.py when none is given, and cached)
 maps each control step's events to an 8-d latent, and torchrl's CatFrames stacks the three latest into
-the 24-d observation; (3) PPO (TorchRL's Collector, GAE, ClipPPOLoss) trains two-layer 64-unit policy and
-value MLPs; (4) a deterministic evaluation on a held-out lane reports success rate and distance.
+the 24-d observation (standardised by TorchRL's ObservationNorm, statistics from a random-policy flight);
+8 courses are stepped together in a SerialEnv; (3) PPO (TorchRL's Collector, GAE, ClipPPOLoss) trains
+two-layer 64-unit policy and value MLPs; (4) a deterministic evaluation on a held-out lane reports success rate and distance.
 """
 from __future__ import annotations
 
@@ -223,7 +224,7 @@ def train(cfg: dict) -> dict:
     # 2. environments: training lanes, and the held-out lane for evaluation
     ckpt = torch.load(cfg["resume"], weights_only=False) if cfg["resume"] else None
     if ckpt:
-        obs_norm = ckpt["obs_norm"]
+        obs_norm = ckpt.get("obs_norm")  # checkpoints from before the normalisation have none
     else:
         obs_norm = observation_stats(cfg, evae_path, cfg["obs_norm_steps"]) if cfg["obs_norm_steps"] else None
     env_fn = functools.partial(make_env, cfg, evae_path, "train", cfg["seed"], cfg["num_envs"], obs_norm)
