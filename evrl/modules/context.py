@@ -77,13 +77,11 @@ class EventContextNetwork(nn.Module):
         e = x.shape[0]
         if e < _MIN_ROWS:  # BLAS takes other kernels for very few rows; pad so every event's feature is
             x = torch.cat([x, x.new_zeros(_MIN_ROWS - e, x.shape[1])])  # computed the same way in any chunk
+            t_norm = torch.cat([t_norm, t_norm.new_zeros(_MIN_ROWS - e)])
         last = self.mlp[-1]
         h = self.mlp[:-1](x)
         if self.use_time:  # the time code (plus the bias) is the addend of the last layer's matmul: one pass
-            code = self.time_code(t_norm)
-            if e < _MIN_ROWS:
-                code = torch.cat([code, code.new_zeros(_MIN_ROWS - e, code.shape[1])])
-            h = torch.addmm(code.add_(last.bias), h, last.weight.t())
+            h = torch.addmm(self.time_code(t_norm).add_(last.bias), h, last.weight.t())
         else:
             h = last(h)
         h = h[:e]

@@ -31,7 +31,6 @@ class TemporalEmbedding(nn.Module):
         self.dim = dim
         i = torch.arange(dim // 2, dtype=torch.float64)
         frequency = 100.0 / 1000.0 ** (i / dim)
-        self.register_buffer("frequency", frequency.float(), persistent=False)
         # one sin per channel: cos(x) = sin(x + pi / 2), frequencies and offsets interleaved
         self.register_buffer("_channel_frequency", frequency.repeat_interleave(2).float(), persistent=False)
         self.register_buffer("_channel_offset", torch.tensor([0.0, math.pi / 2]).repeat(dim // 2).float(),
