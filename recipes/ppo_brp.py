@@ -9,7 +9,9 @@
 Method: (1) the drone flies the training course; an EventSimulator turns its camera frames into events;
 (2) a frozen eVAE encoder (pretrained first with recipes/train_evae.py when none is given, and cached)
 maps each control step's events to an 8-d latent, and torchrl's CatFrames stacks the three latest into
-the 24-d observation (standardised by TorchRL's ObservationNorm, statistics from a random-policy flight);
+24 values, joined by the drone's lateral offset in its lane (the lane walls are invisible geofences, so
+only the drone's state estimate knows where they are; ``lateral_obs=False`` leaves it out) and
+standardised by TorchRL's ObservationNorm (statistics from a random-policy flight);
 8 courses are stepped together in a SerialEnv; (3) PPO (TorchRL's Collector, GAE, ClipPPOLoss) trains
 two-layer 64-unit policy and value MLPs; (4) a deterministic evaluation on a held-out lane reports success rate and distance.
 """
@@ -32,9 +34,11 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 from torchrl.envs import (
     CatFrames,
+    CatTensors,
     Compose,
     ExcludeTransform,
     ObservationNorm,
+    RewardScaling,
     RewardSum,
     SerialEnv,
     StepCounter,
@@ -68,14 +72,19 @@ DEFAULTS = dict(
     evae_out=None,                  # default: outputs/evae_{representation}[_{preset}]
     evae_overrides={},              # config overrides for the pretraining (see recipes/train_evae.py)
     frame_stack=3,
+    lateral_obs=True,               # append the drone's offset from its lane centre ("lateral", 1 value) to the
+                                    # 24 latents: the lane walls are invisible geofences; False: latents only
     obs_norm_steps=2000,            # random-policy steps to estimate the observation's mean and std (0: off)
     # PPO (paper: 5e5 steps, rollout 2048, batch 32, lr 1e-4, 8 epochs, gamma 0.99, lambda 0.95, clip 0.2)
     total_frames=500_000,
     num_envs=8,                     # training envs stepped together (TorchRL SerialEnv); the rollout is shared
     frames_per_batch=2048,
-    minibatch_size=32,
+    minibatch_size=64,              # paper: 32; 64 halves the update's cost (256 gradient steps per rollout)
     epochs=8,
-    lr=1e-4,
+    lr=3e-4,                        # paper: 1e-4; 3e-4 (SB3 / CleanRL's default), annealed (lr_schedule)
+    lr_schedule="linear",           # "linear": anneal to 0 over total_frames (SB3 / CleanRL's PPO); "constant"
+    reward_scale=0.01,              # PPO sees reward * reward_scale (progress 0.001/step, +-1 at the end): the
+                                    # critic regresses targets of order 1, not 100 (logged returns stay unscaled)
     gamma=0.99,
     gae_lambda=0.95,
     clip_epsilon=0.2,
@@ -149,14 +158,18 @@ def make_env(cfg, evae_path, lane="train", seed=0, num_envs=1, obs_norm=None):
     transforms = [
         EventSimulator(cfg["threshold"], seed=seed),
         EventEncoder.from_checkpoint(evae_path),
-        CatFrames(N=cfg["frame_stack"], dim=-1, in_keys=["latent"], out_keys=["observation"]),
+        CatFrames(N=cfg["frame_stack"], dim=-1, in_keys=["latent"],
+                  out_keys=["latent_stack" if cfg["lateral_obs"] else "observation"]),
         ExcludeTransform("events", "pixels", "latent"),
     ]
+    if cfg["lateral_obs"]:
+        transforms.append(CatTensors(in_keys=["latent_stack", "lateral"], out_key="observation"))
     if obs_norm is not None:
         transforms.append(ObservationNorm(loc=obs_norm[0], scale=obs_norm[1], in_keys=["observation"],
                                           standard_normal=True))
     env = TransformedEnv(base() if num_envs == 1 else SerialEnv(num_envs, base),
-                         Compose(*transforms, StepCounter(), RewardSum()))
+                         Compose(*transforms, StepCounter(), RewardSum(),  # episode_reward: the unscaled return
+                                 RewardScaling(loc=0.0, scale=cfg["reward_scale"])))
     env.set_seed(seed)
     return env
 
@@ -216,6 +229,10 @@ def evaluate(env, actor, episodes: int, seed: int, max_steps: int) -> dict:
 
 
 def train(cfg: dict) -> dict:
+    if cfg["lr_schedule"] not in ("linear", "constant"):
+        raise ValueError(f"lr_schedule must be 'linear' or 'constant', got {cfg['lr_schedule']!r}.")
+    if not cfg["reward_scale"] > 0:
+        raise ValueError(f"reward_scale must be positive, got {cfg['reward_scale']!r}.")
     out = start_run(cfg)  # run directory, threads, seed
 
     # 1. representation: a frozen eVAE encoder
@@ -267,6 +284,9 @@ def train(cfg: dict) -> dict:
     bar = tqdm(total=cfg["total_frames"], initial=start_frames, desc="PPO", unit="step", disable=not cfg["progress"])
     t_start, last_loss = time.perf_counter(), float("nan")
     for it, data in enumerate(collector, start=start_frames // cfg["frames_per_batch"]):
+        if cfg["lr_schedule"] == "linear":  # from the frames seen before this batch, so resume continues it
+            for group in optimizer.param_groups:
+                group["lr"] = cfg["lr"] * (1.0 - frames / cfg["total_frames"])
         frames += data.numel()
         for _ in range(cfg["epochs"]):
             with torch.no_grad():
@@ -283,7 +303,7 @@ def train(cfg: dict) -> dict:
         collector.update_policy_weights_()
         done = data["next", "done"].squeeze(-1)
         ep_returns = data["next", "episode_reward"][done]
-        scalars = {"loss": last_loss, "env_steps_per_s": (frames - start_frames) / (time.perf_counter() - t_start)}
+        scalars = {"loss": last_loss, "lr": optimizer.param_groups[0]["lr"], "env_steps_per_s": (frames - start_frames) / (time.perf_counter() - t_start)}
         if ep_returns.numel():
             scalars["train_return"] = float(ep_returns.mean())
             scalars["train_success"] = float(data["next", "success"][done].float().mean())

@@ -84,6 +84,18 @@ def test_step_length_and_time_per_control_rate(hz):
     assert env._pos[1] == pytest.approx(y_before)
 
 
+def test_lateral_is_the_offset_from_the_lane_centre_in_half_widths():
+    env = DroneObstacleEnv(course="empty", lane=2, **SMALL)  # lanes 14 m apart, 10 m wide
+    obs, _ = env.reset(seed=0, options={"start": (0.0, 2 * 14.0 + 1.0)})
+    assert obs["lateral"].dtype == np.float32 and obs["lateral"][0] == pytest.approx(1.0 / 5.0)
+    obs, *_ = env.step(1)  # 45 deg left: +0.1 sin(45 deg) m
+    assert obs["lateral"][0] == pytest.approx((1.0 + 0.1 * math.sin(math.pi / 4)) / 5.0, abs=1e-6)
+    # flying left, the drone (radius 0.2) meets the left wall (y = +5 m) at lateral (5 - 0.2) / 5 = 0.96
+    steps, _, _, term, info = _fly(env, 1)
+    lateral = (env._pos[1] - 28.0) / 5.0
+    assert term and info["collision"] and lateral == pytest.approx(0.96, abs=0.1 * math.sin(math.pi / 4) / 5 + 1e-6)
+
+
 def test_collision_terminates_with_minus_100():
     env = DroneObstacleEnv(course="empty", course_kwargs={"extra_obstacles": ((10.0, 0.0, 0.4),)}, **SMALL)
     env.reset(seed=0, options={"start": (0.0, 0.0)})

@@ -7,6 +7,7 @@ import pathlib
 
 import pytest
 import torch
+from torchrl.envs.utils import check_env_specs
 
 from evrl.modules import EventVAE
 
@@ -70,7 +71,7 @@ def test_ppo_brp_quick_iterations(evae_run, tmp_path):
     ckpt = torch.load(result["checkpoint"], weights_only=False)
     assert ckpt["frames"] == 256 and ckpt["config"]["total_frames"] == 256
     loc, scale = ckpt["obs_norm"]  # the observation normalisation travels with the checkpoint
-    assert loc.shape == scale.shape == (24,) and bool((scale > 0).all())
+    assert loc.shape == scale.shape == (25,) and bool((scale > 0).all())  # 3 x 8 latents + the lateral offset
     # the checkpoint loads into a fresh loss module and resumes
     resumed = ppo.main(args + ["total_frames=384", f"resume={result['checkpoint']}", "wandb_mode=disabled"])
     assert resumed["frames"] == 384
@@ -96,3 +97,28 @@ def test_train_evae_step_windows_are_one_control_period(evae_run):
     assert bool((t >= window[seg, 0] - 1e-6).all() and (t <= window[seg, 1] + 1e-6).all())
     with pytest.raises(ValueError, match="window"):
         train_evae.make_sampler({**cfg, "window": "seconds"}, EventDataset(out / "data"), 4, "time_weighted", 0)
+
+
+@pytest.mark.slow
+def test_ppo_brp_env_observes_latents_and_lateral_and_scales_the_reward(evae_run):
+    evae_out, _ = evae_run
+    ppo = _load("ppo_brp")
+    cfg = ppo.parse_config(ppo.DEFAULTS, ["reward_scale=0.01"])
+    env = ppo.make_env(cfg, evae_out / "checkpoints" / "last.pt", "train", seed=0, num_envs=1)
+    check_env_specs(env)
+    td = env.reset()
+    # the observation: the three latest latents (zeros before the first step's latent but one) + the lateral offset
+    g = env.base_env.gym_env
+    lateral = (g._pos[1] - g.layout.lane_y[g._lane_idx]) / (g.course_spec.lane_width / 2)
+    assert td["observation"].shape == (25,) and float(td["observation"][-1]) == pytest.approx(lateral, abs=1e-6)
+    td["action"] = torch.tensor(0)  # straight ahead: 20 m/s / 200 Hz = 0.1 m of progress, reward 0.1
+    nxt = env.step(td)["next"]
+    assert float(nxt["reward"]) == pytest.approx(0.1 * 0.01)
+    assert float(nxt["episode_reward"]) == pytest.approx(0.1)  # the logged return is in metres
+    env.close()
+
+
+@pytest.mark.parametrize("arg, match", [("lr_schedule=cosine", "lr_schedule"), ("reward_scale=0", "reward_scale")])
+def test_ppo_brp_rejects_bad_schedule_and_scale(arg, match):
+    with pytest.raises(ValueError, match=match):
+        _load("ppo_brp").main([arg, "wandb_mode=disabled"])

@@ -27,7 +27,10 @@ class DroneObstacleEnv(gym.Env):
 
     Each step moves the drone ``speed / control_hz`` metres along the chosen heading and advances the
     simulated time by ``1 / control_hz`` seconds. The camera (``"pixels"``, uint8 ``[H, W, 3]``) looks
-    along +x; ``"time"`` is the simulated time since reset. Reward: forward progress (m) per step, +100 on
+    along +x; ``"time"`` is the simulated time since reset; ``"lateral"`` is the drone's offset from its lane's
+    centre line in half lane widths (0 on the centre, +-1 on the left / right side walls), what a drone's
+    state estimate tells it about the geofence (the walls collide but are not drawn, so no camera sees them).
+    Reward: forward progress (m) per step, +100 on
     passing the goal line at ``x = length`` (success, terminated), -100 on any collision (terminated).
     Collisions are MuJoCo contacts of a capsule swept over the step's path with obstacles and lane walls,
     so no step can tunnel through an obstacle.
@@ -124,6 +127,7 @@ class DroneObstacleEnv(gym.Env):
         self.observation_space = gym.spaces.Dict(
             pixels=gym.spaces.Box(0, 255, shape=shape, dtype=np.uint8),
             time=gym.spaces.Box(0.0, np.inf, shape=(1,), dtype=np.float64),
+            lateral=gym.spaces.Box(-np.inf, np.inf, shape=(1,), dtype=np.float32),
         )
         self.action_space = (gym.spaces.Discrete(3) if action_type == "discrete"
                              else gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32))
@@ -169,7 +173,9 @@ class DroneObstacleEnv(gym.Env):
         rgb = self._renderer.render()
         if self.grayscale:
             rgb = np.rint(rgb @ np.array([0.299, 0.587, 0.114])).astype(np.uint8)
-        return {"pixels": rgb, "time": np.array([self._steps / self.control_hz], dtype=np.float64)}
+        lateral = (self._pos[1] - self.layout.lane_y[self._lane_idx]) / (self.course_spec.lane_width / 2)
+        return {"pixels": rgb, "time": np.array([self._steps / self.control_hz], dtype=np.float64),
+                "lateral": np.array([lateral], dtype=np.float32)}
 
     def _info(self, success=False, collision=False) -> dict:
         return {"distance": np.float64(self._pos[0] - self._x0), "success": np.bool_(success),

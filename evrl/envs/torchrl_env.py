@@ -15,7 +15,8 @@ INFO_KEYS = ("distance", "success", "collision")
 class DroneTorchEnv(EnvBase):
     """A native TorchRL env around :class:`~evrl.envs.drone.DroneObstacleEnv` (same arguments).
 
-    Observations: ``"pixels"`` (uint8), ``"time"`` (float64 ``[1]``, simulated seconds); per step also the
+    Observations: ``"pixels"`` (uint8), ``"time"`` (float64 ``[1]``, simulated seconds), ``"lateral"``
+    (float32 ``[1]``, offset from the lane centre in half lane widths); per step also the
     episode's ``"distance"`` (m), ``"success"`` and ``"collision"``. Writing TensorDicts directly costs about
     a tenth of a millisecond per step, against about one for ``GymWrapper`` (its info reader and spec
     conversions), which matters over half a million PPO steps. Compose it with
@@ -40,6 +41,7 @@ class DroneTorchEnv(EnvBase):
         self.observation_spec = Composite(
             pixels=Bounded(0, 255, shape=pix_shape, dtype=torch.uint8, device=device),
             time=Unbounded(shape=(1,), dtype=torch.float64, device=device),
+            lateral=Unbounded(shape=(1,), dtype=torch.float32, device=device),
             distance=Unbounded(shape=(1,), dtype=torch.float64, device=device),
             success=Binary(n=1, shape=(1,), dtype=torch.bool, device=device),
             collision=Binary(n=1, shape=(1,), dtype=torch.bool, device=device),
@@ -61,6 +63,7 @@ class DroneTorchEnv(EnvBase):
         return TensorDict(
             pixels=torch.from_numpy(np.ascontiguousarray(obs["pixels"])).to(dev),
             time=torch.from_numpy(obs["time"]).to(dev),
+            lateral=torch.from_numpy(obs["lateral"]).to(dev),
             distance=torch.tensor([float(info["distance"])], dtype=torch.float64, device=dev),
             success=torch.tensor([bool(info["success"])], device=dev),
             collision=torch.tensor([bool(info["collision"])], device=dev),
