@@ -1,11 +1,11 @@
 """Where a BRP PPO step's time goes: render, env (physics + bookkeeping), events, encoder, PPO update.
 
-Run: python benchmarks/profile_ppo.py [--steps 256] [--num-envs 8] [--evae PATH]
+Run: python benchmarks/profile_ppo.py [--steps 256] [--num-envs 8] [--minibatch 64] [--evae PATH]
 
 Times the pieces of the composed env with timers around each transform (the real env and transforms,
 stepping a random policy; ``--num-envs`` courses in a SerialEnv as ppo_brp.py does, ``--steps`` batched
-steps), then one PPO update pass (GAE + 8 epochs of minibatch 32) on the collected frames, and prints a
-table of ms per env step and the share of each part.
+steps), then one PPO update pass (GAE + 8 epochs of ``--minibatch``, 64 as in ppo_brp.py) on the collected
+frames, and prints a table of ms per env step and the share of each part.
 """
 from __future__ import annotations
 
@@ -47,6 +47,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=256)
     ap.add_argument("--evae", default=None, help="an eVAE checkpoint (default: random paper-sized weights)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--minibatch", type=int, default=64, help="PPO minibatch size (ppo_brp.py: 64)")
     ap.add_argument("--num-envs", type=int, default=8, help="envs stepped together (SerialEnv), as ppo_brp.py")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -83,7 +84,7 @@ def main() -> None:
     adv = GAE(gamma=0.99, lmbda=0.95, value_network=critic, average_gae=False)
     loss = ClipPPOLoss(actor, critic, clip_epsilon=0.2, normalize_advantage=True)
     opt = torch.optim.Adam(loss.parameters(), lr=1e-4)
-    rb = ReplayBuffer(storage=LazyTensorStorage(n), sampler=SamplerWithoutReplacement(), batch_size=32)
+    rb = ReplayBuffer(storage=LazyTensorStorage(n), sampler=SamplerWithoutReplacement(), batch_size=args.minibatch)
     t0 = time.perf_counter()
     for _ in range(8):
         with torch.no_grad():
@@ -98,7 +99,7 @@ def main() -> None:
 
     parts = dict(TIMES)
     parts["TorchRL env + transforms bookkeeping"] = total_env - sum(parts.values())
-    parts["PPO update (GAE + 8 epochs, mb 32)"] = update
+    parts[f"PPO update (GAE + 8 epochs, mb {args.minibatch})"] = update
     total = total_env + update
     print(f"{'part':<40} {'ms / env step':>13} {'share':>7}")
     print("-" * 62)

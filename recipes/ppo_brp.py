@@ -66,6 +66,8 @@ DEFAULTS = dict(
     control_hz=200.0,
     speed=20.0,
     threshold=0.2,
+    randomize_layout=False,         # training lanes get fresh obstacle positions at every reset (the held-out
+                                    # lane keeps its layout); False: the four fixed training layouts
     # representation
     representation="full",          # "full" (BRP-full: x, y, p) or "xy" (BRP-xy)
     evae=None,                      # eVAE checkpoint; None: pretrain one (cached under evae_out)
@@ -153,7 +155,7 @@ def make_env(cfg, evae_path, lane="train", seed=0, num_envs=1, obs_norm=None):
     """
     def base():
         return make_drone_env(course=cfg["course"], control_hz=cfg["control_hz"], speed=cfg["speed"], lane=lane,
-                              device="cpu")
+                              randomize_layout=cfg["randomize_layout"] and lane == "train", device="cpu")
 
     transforms = [
         EventSimulator(cfg["threshold"], seed=seed),

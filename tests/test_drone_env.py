@@ -218,3 +218,30 @@ def test_clear_error_without_an_opengl_backend():
                          env={**os.environ, "MUJOCO_GL": "no-such-backend"})
     assert out.returncode != 0
     assert "MUJOCO_GL=no-such-backend" in out.stderr and "libegl1" in out.stderr and "osmesa" in out.stderr
+
+
+def test_randomize_layout_moves_the_lanes_obstacles_and_their_collisions():
+    env = DroneObstacleEnv(course="poles", lane=0, randomize_layout=True, **SMALL)
+    fixed = DroneObstacleEnv(course="poles", lane=0, **SMALL)
+    lane0 = np.flatnonzero(env.layout.obstacle_lane == 0)
+    heldout = np.flatnonzero(env.layout.obstacle_lane == env.course_spec.num_lanes - 1)
+    ids = env._ob_ids
+    env.reset(seed=3)
+    xy3 = env.layout.obstacle_xy.copy()
+    assert np.allclose(env.data.geom_xpos[ids][:, :2], xy3)  # the geoms are where the layout says
+    assert not np.allclose(xy3[lane0], fixed.layout.obstacle_xy[lane0])  # moved from the built layout
+    assert np.allclose(xy3[heldout], fixed.layout.obstacle_xy[heldout])  # the held-out lane never moves
+    gaps = np.hypot(*(xy3[lane0, None] - xy3[None, lane0]).transpose(2, 0, 1))
+    assert gaps[~np.eye(len(lane0), dtype=bool)].min() >= 3.0  # the placement rules hold
+    assert np.abs(xy3[lane0, 1] - env.layout.lane_y[0]).max() <= 5.0 - 1.2
+    env.reset(seed=4)
+    assert not np.allclose(env.layout.obstacle_xy[lane0], xy3[lane0])
+    env.reset(seed=3)
+    assert np.allclose(env.layout.obstacle_xy, xy3)  # same seed, same layout
+    # fly straight at the nearest moved pole from 2.5 m before it (no other pole fits in that corridor)
+    j = lane0[np.argmin(xy3[lane0, 0])]
+    (x, y), r = xy3[j], float(env.model.geom_size[ids[j], 0])
+    env.reset(seed=3, options={"start": (x - 2.5, y)})
+    _, _, _, term, info = _fly(env, 0)
+    assert term and info["collision"]
+    assert float(info["distance"]) == pytest.approx(2.5 - r - 0.2, abs=0.1)

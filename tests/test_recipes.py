@@ -63,7 +63,7 @@ def test_ppo_brp_quick_iterations(evae_run, tmp_path):
     args = ["preset=quick", f"evae={evae_out / 'checkpoints' / 'last.pt'}", f"out={tmp_path / 'ppo'}",
             "total_frames=256", "frames_per_batch=128", "minibatch_size=64", "epochs=2", "eval_every=2",
             "eval_episodes=1", "final_eval_episodes=3", "num_envs=2", "obs_norm_steps=64", "progress=False",
-            "wandb_mode=offline"]
+            "wandb_mode=offline", "randomize_layout=True"]
     result = ppo.main(args)
     assert math.isfinite(result["last_loss"]) and result["frames"] == 256
     assert 0.0 <= result["final"]["success_rate"] <= 1.0 and result["final"]["mean_distance"] > 0

@@ -30,12 +30,14 @@ SKY_RGB = (0.6, 0.75, 0.9)
 
 @dataclass
 class CourseLayout:
-    """What was placed: one row per obstacle part (``x, y`` centre, ``lane``) and the lanes' centres."""
+    """What was placed: one row per obstacle part (``x, y`` centre, ``lane``, obstacle index within its lane,
+    -1 for ``extra_obstacles``) and the lanes' centres."""
 
     lane_y: np.ndarray
     obstacle_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     obstacle_lane: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     obstacle_geoms: list[str] = field(default_factory=list)
+    obstacle_index: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
 
 
 @dataclass
@@ -106,6 +108,11 @@ def _prism(points_xy: np.ndarray, half_height: float) -> list[float]:
 def _polygon(n: int, rx: float, ry: float, phase: float = 0.0) -> np.ndarray:
     a = phase + np.arange(n) * 2 * math.pi / n
     return np.c_[rx * np.cos(a), ry * np.sin(a)]
+
+
+def place_obstacles(cs: CourseSpec, rng: np.random.Generator, n: int) -> np.ndarray:
+    """Centres (lane frame: ``y`` from the lane's centre line) for ``n`` of the course's obstacles in one lane."""
+    return _place(rng, int(n), cs.length, cs.lane_width / 2 - 1.2, min_gap=3.0 if cs.course != "gates" else 5.0)
 
 
 def _place(rng: np.random.Generator, n: int, length: float, half_width: float, min_gap: float) -> np.ndarray:
@@ -180,13 +187,12 @@ def build_course(cs: CourseSpec, camera_size: tuple[int, int] = (64, 64), fovy: 
                            rgba=list(WALL_RGBA), contype=0, conaffinity=1, group=3)
 
     layout = CourseLayout(lane_y=lane_y)
-    xy, lanes, names = [], [], []
+    xy, lanes, names, index = [], [], [], []
     counts = list(cs.density) + [cs.heldout_density]
-    half_w = cs.lane_width / 2 - 1.2
     mesh_id = 0
     for lane, n in enumerate(counts):
         lane_rng = np.random.default_rng([cs.seed, lane])
-        pts = _place(lane_rng, int(n), cs.length, half_w, min_gap=3.0 if cs.course != "gates" else 5.0)
+        pts = place_obstacles(cs, lane_rng, n)
         for j, (x, y) in enumerate(pts):
             y = y + lane_y[lane]
             parts = _obstacle(spec, world, cs, lane_rng, f"ob_{lane}_{j}", x, y, mesh_id)
@@ -195,15 +201,18 @@ def build_course(cs: CourseSpec, camera_size: tuple[int, int] = (64, 64), fovy: 
                 xy.append((x, y))
                 lanes.append(lane)
                 names.append(name)
+                index.append(j)
     for j, (x, y, r) in enumerate(cs.extra_obstacles):
         world.add_geom(name=f"extra_{j}", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[r, 6.0, 0], pos=[x, y, 6.0],
                        material="obstacle", contype=0, conaffinity=1)
         xy.append((x, y))
         lanes.append(0)
         names.append(f"extra_{j}")
+        index.append(-1)
     layout.obstacle_xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     layout.obstacle_lane = np.asarray(lanes, dtype=int)
     layout.obstacle_geoms = names
+    layout.obstacle_index = np.asarray(index, dtype=int)
     del rng
 
     drone = world.add_body(name="drone", pos=[0, 0, cs.altitude])

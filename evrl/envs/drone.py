@@ -7,7 +7,7 @@ import gymnasium as gym
 import numpy as np
 
 from evrl.envs._mujoco import gl_error, mujoco
-from evrl.envs.courses import CourseSpec, build_course
+from evrl.envs.courses import CourseSpec, build_course, place_obstacles
 
 
 _HIDDEN_GROUP = 5  # obstacles outside the view distance are moved here and not drawn
@@ -52,6 +52,9 @@ class DroneObstacleEnv(gym.Env):
         render_mode: ``"rgb_array"`` makes :meth:`render` return a third-person view.
         render_size: side of the third-person image.
         course_kwargs: further :class:`~evrl.envs.courses.CourseSpec` fields (``length``, ``density``, ...).
+        randomize_layout: at each reset, place the episode's lane's obstacles afresh (same count and sizes,
+            new positions drawn from the reset's seed), so a policy cannot learn the training layouts by
+            heart; the held-out lane always keeps its own layout.
 
     Examples:
         >>> from evrl.envs.drone import DroneObstacleEnv
@@ -83,6 +86,7 @@ class DroneObstacleEnv(gym.Env):
         render_mode: str | None = None,
         render_size: int = 256,
         course_kwargs: dict | None = None,
+        randomize_layout: bool = False,
     ):
         super().__init__()
         if not control_hz > 0 or not speed > 0:
@@ -115,6 +119,13 @@ class DroneObstacleEnv(gym.Env):
         self._ob_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in self.layout.obstacle_geoms],
                                 dtype=int)
         self._ob_group = m.geom_group[self._ob_ids].copy() if self._ob_ids.size else np.zeros(0, dtype=int)
+        self.randomize_layout = bool(randomize_layout)
+        if self.randomize_layout:
+            # the world body's bounding-volume tree is built at compile time from the geoms' positions; moved
+            # obstacles would be missed by it, so test every world geom against the sweep (bounding spheres first)
+            m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_MIDPHASE)
+        self._ob_pos0 = m.geom_pos[self._ob_ids].copy() if self._ob_ids.size else np.zeros((0, 3))
+        self._ob_xy0 = self.layout.obstacle_xy.copy()
         self._renderer = make_renderer(m, self.height, self.width)
         self._scene_option = mujoco.MjvOption()
         self._scene_option.geomgroup[_HIDDEN_GROUP] = 0
@@ -152,6 +163,18 @@ class DroneObstacleEnv(gym.Env):
         s = math.sqrt(0.5)
         q[:3] = (self._pos[0] - delta[0] / 2, self._pos[1] - delta[1] / 2, self._pos[2])
         q[3:] = (s, -uy * s, ux * s, 0.0)  # rotates the capsule's z axis onto (ux, uy, 0)
+
+    def _relayout(self, lane: int) -> None:
+        """Move ``lane``'s obstacles (every part of each) to fresh positions drawn from ``np_random``."""
+        rows = np.flatnonzero((self.layout.obstacle_lane == lane) & (self.layout.obstacle_index >= 0))
+        if not rows.size:
+            return
+        index = self.layout.obstacle_index[rows]
+        centres = place_obstacles(self.course_spec, self.np_random, index.max() + 1)
+        centres[:, 1] += self.layout.lane_y[lane]
+        shift = centres[index] - self._ob_xy0[rows]
+        self.model.geom_pos[self._ob_ids[rows], :2] = self._ob_pos0[rows, :2] + shift
+        self.layout.obstacle_xy[rows] = centres[index]
 
     def _cull(self) -> None:
         if not self._ob_ids.size:
@@ -191,6 +214,8 @@ class DroneObstacleEnv(gym.Env):
             self._lane_idx = cs.num_lanes - 1
         else:
             self._lane_idx = int(self.lane)
+        if self.randomize_layout and self._lane_idx != cs.num_lanes - 1:
+            self._relayout(self._lane_idx)
         y0 = self.layout.lane_y[self._lane_idx] + self.np_random.uniform(-cs.lane_width / 4, cs.lane_width / 4)
         x0 = self.np_random.uniform(-2.0, 0.0)
         if options and "start" in options:
