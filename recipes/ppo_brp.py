@@ -305,7 +305,8 @@ def train(cfg: dict) -> dict:
         collector.update_policy_weights_()
         done = data["next", "done"].squeeze(-1)
         ep_returns = data["next", "episode_reward"][done]
-        scalars = {"loss": last_loss, "lr": optimizer.param_groups[0]["lr"], "env_steps_per_s": (frames - start_frames) / (time.perf_counter() - t_start)}
+        scalars = {"loss": last_loss, "lr": optimizer.param_groups[0]["lr"],
+                   "env_steps_per_s": (frames - start_frames) / (time.perf_counter() - t_start)}
         if ep_returns.numel():
             scalars["train_return"] = float(ep_returns.mean())
             scalars["train_success"] = float(data["next", "success"][done].float().mean())
