@@ -1,7 +1,7 @@
 """Train a bytestream-representation policy (BRP) with PPO: events -> eVAE latents (x3) -> PPO.
 
-    python recipes/ppo_brp.py                          # paper defaults: BRP-full, poles @ 200 Hz, 5e5 env steps
-    python recipes/ppo_brp.py preset=quick             # minutes: a small end-to-end run that still learns
+    python recipes/ppo_brp.py                          # BRP-full, poles @ 200 Hz, 5e5 env steps (see DEFAULTS)
+    python recipes/ppo_brp.py preset=quick             # minutes: a small end-to-end run of every component
     python recipes/ppo_brp.py representation=xy seed=1 # BRP-xy
     python recipes/ppo_brp.py evae=outputs/evae/checkpoints/last.pt   # use a pretrained eVAE
     python recipes/ppo_brp.py resume=outputs/ppo_brp/checkpoints/last.pt  # continue a stopped run

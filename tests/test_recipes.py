@@ -107,7 +107,7 @@ def test_ppo_brp_env_observes_latents_and_lateral_and_scales_the_reward(evae_run
     env = ppo.make_env(cfg, evae_out / "checkpoints" / "last.pt", "train", seed=0, num_envs=1)
     check_env_specs(env)
     td = env.reset()
-    # the observation: the three latest latents (zeros before the first step's latent but one) + the lateral offset
+    # the observation: the three latest latents (24 values), then the lateral offset
     g = env.base_env.gym_env
     lateral = (g._pos[1] - g.layout.lane_y[g._lane_idx]) / (g.course_spec.lane_width / 2)
     assert td["observation"].shape == (25,) and float(td["observation"][-1]) == pytest.approx(lateral, abs=1e-6)

@@ -30,8 +30,8 @@ class DroneObstacleEnv(gym.Env):
     along +x; ``"time"`` is the simulated time since reset; ``"lateral"`` is the drone's offset from its lane's
     centre line in half lane widths (0 on the centre, +-1 on the left / right side walls), what a drone's
     state estimate tells it about the geofence (the walls collide but are not drawn, so no camera sees them).
-    Reward: forward progress (m) per step, +100 on
-    passing the goal line at ``x = length`` (success, terminated), -100 on any collision (terminated).
+    Reward: forward progress (m) per step, +100 on passing the goal line at ``x = length`` (success,
+    terminated), -100 on any collision (terminated).
     Collisions are MuJoCo contacts of a capsule swept over the step's path with obstacles and lane walls,
     so no step can tunnel through an obstacle.
 
