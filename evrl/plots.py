@@ -77,17 +77,24 @@ def sparsity_curve(kept: Sequence[int], mean: Sequence[float], std: Sequence[flo
 
 
 def curves(series: Mapping[str, tuple[Sequence[float], Sequence[float]]], path: str | pathlib.Path,
-           xlabel: str, title: str = "", logy: Sequence[str] = ()) -> None:
-    """One panel per named ``(x, y)`` series."""
+           xlabel: str, title: str = "", logy: Sequence[str] = (),
+           ylim: Mapping[str, tuple[float, float]] | None = None) -> None:
+    """One panel per named ``(x, y)`` series; ``ylim`` fixes a panel's y range (e.g. a rate's ``(0, 1)``)."""
     plt = _plt()
+    from matplotlib.ticker import EngFormatter, MaxNLocator
+
     n = len(series)
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.4), squeeze=False)
     for ax, (name, (x, y)) in zip(axes[0], series.items()):
-        ax.plot(x, y, lw=1.3)
+        ax.plot(x, y, lw=1.3, marker="o" if len(x) <= 40 else None, ms=3)
         ax.set_title(name, fontsize=10)
         ax.set_xlabel(xlabel)
+        ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 200k, 1.5M: readable at any step count
+        ax.xaxis.set_major_locator(MaxNLocator(5))
         if name in logy:
             ax.set_yscale("log")
+        if ylim and name in ylim:
+            ax.set_ylim(*ylim[name])
         ax.grid(alpha=0.3)
     if title:
         fig.suptitle(title, fontsize=11)

@@ -281,7 +281,16 @@ def train(cfg: dict) -> dict:
                     "obs_norm": obs_norm,
                     "wandb_run_id": logs.run_id}, out / "checkpoints" / "last.pt")
 
-    # 4. collect, train, evaluate
+    # 4. collect, train, evaluate (a fresh run first evaluates the untrained policy: the curve's baseline)
+    def held_out(at: int) -> dict:
+        ev = evaluate(eval_env, actor, cfg["eval_episodes"], cfg["seed"] * 1000, max_steps)
+        history["eval_frames"].append(at)
+        history["success"].append(ev["success_rate"])
+        history["distance"].append(ev["mean_distance"])
+        return {f"eval_{k}": v for k, v in ev.items()}
+
+    if not ckpt:
+        logs.log(held_out(0), 0)
     frames = start_frames
     bar = tqdm(total=cfg["total_frames"], initial=start_frames, desc="PPO", unit="step", disable=not cfg["progress"])
     t_start, last_loss = time.perf_counter(), float("nan")
@@ -313,11 +322,7 @@ def train(cfg: dict) -> dict:
             history["frames"].append(frames)
             history["train_return"].append(scalars["train_return"])
         if (it + 1) % cfg["eval_every"] == 0 or frames >= cfg["total_frames"]:
-            ev = evaluate(eval_env, actor, cfg["eval_episodes"], cfg["seed"] * 1000, max_steps)
-            scalars.update({f"eval_{k}": v for k, v in ev.items()})
-            history["eval_frames"].append(frames)
-            history["success"].append(ev["success_rate"])
-            history["distance"].append(ev["mean_distance"])
+            scalars.update(held_out(frames))
         logs.log(scalars, frames)
         bar.update(data.numel())
         bar.set_postfix(loss=f"{last_loss:.3f}", ret=f"{scalars.get('train_return', float('nan')):.1f}",
@@ -336,13 +341,16 @@ def train(cfg: dict) -> dict:
     curves({"training episode return": (history["frames"], history["train_return"]),
             "held-out success rate": (history["eval_frames"], history["success"]),
             "held-out mean distance (m)": (history["eval_frames"], history["distance"])},
-           out / "learning_curve.png", "env steps", f"BRP-{cfg['representation']} PPO on {cfg['course']}")
+           out / "learning_curve.png", "env steps", f"BRP-{cfg['representation']} PPO on {cfg['course']}",
+           ylim={"held-out success rate": (-0.03, 1.03)})
     logs.log({f"final_{k}": v for k, v in final.items()}, frames)
     logs.close()
     wall = time.perf_counter() - t_start
+    baseline = (f" (untrained: {history['success'][0]:.2f}, {history['distance'][0]:.1f} m)"
+                if history["eval_frames"][:1] == [0] else "")
     print(f"BRP-{cfg['representation']} seed {cfg['seed']}: {frames} env steps in {wall / 60:.1f} min "
           f"({(frames - start_frames) / wall:.0f} steps/s); held-out success {final['success_rate']:.2f} over "
-          f"{cfg['final_eval_episodes']} episodes, mean distance {final['mean_distance']:.1f} m; "
+          f"{cfg['final_eval_episodes']} episodes, mean distance {final['mean_distance']:.1f} m{baseline}; "
           f"curve {out / 'learning_curve.png'}")
     return {"final": final, "history": history, "frames": frames, "wall_s": wall, "last_loss": last_loss,
             "checkpoint": out / "checkpoints" / "last.pt", "evae": evae_path}

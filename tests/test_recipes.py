@@ -67,14 +67,14 @@ def test_ppo_brp_quick_iterations(evae_run, tmp_path):
     result = ppo.main(args)
     assert math.isfinite(result["last_loss"]) and result["frames"] == 256
     assert 0.0 <= result["final"]["success_rate"] <= 1.0 and result["final"]["mean_distance"] > 0
-    assert result["history"]["eval_frames"] == [256]  # evaluation ran
+    assert result["history"]["eval_frames"] == [0, 256]  # the untrained baseline, then the evaluation
     ckpt = torch.load(result["checkpoint"], weights_only=False)
     assert ckpt["frames"] == 256 and ckpt["config"]["total_frames"] == 256
     loc, scale = ckpt["obs_norm"]  # the observation normalisation travels with the checkpoint
     assert loc.shape == scale.shape == (25,) and bool((scale > 0).all())  # 3 x 8 latents + the lateral offset
     # the checkpoint loads into a fresh loss module and resumes
     resumed = ppo.main(args + ["total_frames=384", f"resume={result['checkpoint']}", "wandb_mode=disabled"])
-    assert resumed["frames"] == 384
+    assert resumed["frames"] == 384 and resumed["history"]["eval_frames"] == [0, 256, 384]
     assert (tmp_path / "ppo" / "learning_curve.png").stat().st_size > 5000
 
 
