@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import importlib.util
+import itertools
 import os
 import pathlib
 import sys
@@ -199,12 +200,33 @@ def make_models(cfg, obs_dim: int, action_spec):
     return actor, critic
 
 
+def make_loss(cfg, actor, critic) -> ClipPPOLoss:
+    return ClipPPOLoss(actor, critic, clip_epsilon=cfg["clip_epsilon"], entropy_coeff=cfg["entropy_coeff"],
+                       critic_coeff=cfg["critic_coeff"], normalize_advantage=True)
+
+
+def load_policy(path: str | pathlib.Path, lane: str = "heldout", seed: int = 10_000, num_envs: int | None = None,
+                **overrides) -> tuple[ProbabilisticActor, TransformedEnv, dict]:
+    """A trained checkpoint's policy and an env to fly it in (the checkpoint's own config and eVAE).
+
+    ``lane`` is ``"heldout"`` or ``"train"``; ``overrides`` change the env config (``randomize_layout=True``
+    gives the training lanes unseen layouts). Returns ``(actor, env, cfg)``.
+    """
+    ckpt = torch.load(path, weights_only=False)
+    cfg = {**DEFAULTS, **ckpt["config"], **overrides}
+    env = make_env(cfg, ckpt["evae"], lane, seed=seed, num_envs=num_envs or cfg["num_envs"], obs_norm=ckpt["obs_norm"])
+    actor, critic = make_models(cfg, env.observation_spec["observation"].shape[-1], env.action_spec)
+    make_loss(cfg, actor, critic).load_state_dict(ckpt["loss_module"])  # the loss module shares the weights
+    return actor, env, cfg
+
+
 @torch.no_grad()
-def evaluate(env, actor, episodes: int, seed: int, max_steps: int) -> dict:
+def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None) -> dict:
     """Deterministic (greedy) episodes on the held-out lane: success rate and mean distance.
 
     ``env`` may hold several envs (a ``SerialEnv``): each round seeds them, flies every one until its first
-    episode ends and keeps that episode; rounds repeat until ``episodes`` episodes are done.
+    episode ends and keeps that episode; rounds repeat until ``episodes`` episodes are done. ``max_steps``
+    bounds a round (None: the env's own truncation ends every episode).
     """
     n = env.batch_size.numel() if env.batch_size else 1
     success, distance = [], []
@@ -214,7 +236,7 @@ def evaluate(env, actor, episodes: int, seed: int, max_steps: int) -> dict:
             td = env.reset()
             finished = torch.zeros(n, dtype=torch.bool)
             ok, dist = torch.zeros(n, dtype=torch.bool), torch.zeros(n)
-            for _ in range(max_steps):
+            for _ in range(max_steps) if max_steps else itertools.count():
                 td, td_next = env.step_and_maybe_reset(actor(td))
                 done = td["next", "done"].reshape(n)
                 new = done & ~finished
@@ -258,8 +280,7 @@ def train(cfg: dict) -> dict:
 
     # 3. PPO: GAE advantages, clipped surrogate, minibatches without replacement
     advantage = GAE(gamma=cfg["gamma"], lmbda=cfg["gae_lambda"], value_network=critic, average_gae=False)
-    loss_module = ClipPPOLoss(actor, critic, clip_epsilon=cfg["clip_epsilon"], entropy_coeff=cfg["entropy_coeff"],
-                              critic_coeff=cfg["critic_coeff"], normalize_advantage=True)
+    loss_module = make_loss(cfg, actor, critic)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg["lr"])
     buffer = ReplayBuffer(storage=LazyTensorStorage(cfg["frames_per_batch"]), sampler=SamplerWithoutReplacement(),
                           batch_size=cfg["minibatch_size"])

@@ -72,6 +72,12 @@ def test_ppo_brp_quick_iterations(evae_run, tmp_path):
     assert ckpt["frames"] == 256 and ckpt["config"]["total_frames"] == 256
     loc, scale = ckpt["obs_norm"]  # the observation normalisation travels with the checkpoint
     assert loc.shape == scale.shape == (25,) and bool((scale > 0).all())  # 3 x 8 latents + the lateral offset
+    # evaluate_brp.py rebuilds the policy from the checkpoint alone: the same episodes give the same result
+    ev = _load("evaluate_brp").main([f"checkpoint={result['checkpoint']}", "episodes=3", "num_envs=2", "seed=500",
+                                     f"out={tmp_path / 'eval'}", "threads=1"])  # the final evaluation's seed
+    assert ev["success_rate"] == result["final"]["success_rate"]
+    assert ev["mean_distance"] == pytest.approx(result["final"]["mean_distance"], rel=1e-6)
+    assert (tmp_path / "eval" / "eval_heldout.json").is_file()
     # the checkpoint loads into a fresh loss module and resumes
     resumed = ppo.main(args + ["total_frames=384", f"resume={result['checkpoint']}", "wandb_mode=disabled"])
     assert resumed["frames"] == 384 and resumed["history"]["eval_frames"] == [0, 256, 384]
@@ -122,3 +128,13 @@ def test_ppo_brp_env_observes_latents_and_lateral_and_scales_the_reward(evae_run
 def test_ppo_brp_rejects_bad_schedule_and_scale(arg, match):
     with pytest.raises(ValueError, match=match):
         _load("ppo_brp").main([arg, "wandb_mode=disabled"])
+
+
+@pytest.mark.parametrize("arg, match", [("lane=test", "lane"), ("episodes=0", "episodes")])
+def test_evaluate_brp_rejects_bad_arguments(tmp_path, arg, match):
+    ckpt = tmp_path / "last.pt"
+    ckpt.write_bytes(b"")  # exists: the argument checks come before the checkpoint is read
+    with pytest.raises(ValueError, match=match):
+        _load("evaluate_brp").main([f"checkpoint={ckpt}", arg])
+    with pytest.raises(ValueError, match="checkpoint"):
+        _load("evaluate_brp").main([f"checkpoint={tmp_path / 'missing.pt'}"])

@@ -1,0 +1,79 @@
+"""Evaluate a trained BRP policy: deterministic episodes on the held-out lane or on unseen training layouts.
+
+    python recipes/evaluate_brp.py checkpoint=outputs/ppo_brp/checkpoints/last.pt             # held-out lane
+    python recipes/evaluate_brp.py checkpoint=outputs/ppo_brp/checkpoints/last.pt lane=train  # fresh layouts
+
+Method: (1) the checkpoint's own config, eVAE and observation normalisation rebuild the env the policy was
+trained in (events -> eVAE latents x3 [+ lateral]); (2) the greedy policy flies ``episodes`` episodes, on the
+held-out lane (``lane=heldout``: one fixed layout, start positions drawn from ``seed``) or on the training
+lanes with obstacles placed afresh at every reset (``lane=train``: layouts the policy has not seen, drawn from
+the same distribution); (3) success rate and mean distance are printed and written to
+``{run}/eval_{lane}.json`` beside the checkpoint's run.
+"""
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import pathlib
+import sys
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before torchrl / mujoco are imported
+
+import torch
+
+from evrl.config import parse_config
+
+DEFAULTS = {
+    "checkpoint": None,     # a ppo_brp.py checkpoint (checkpoints/last.pt)
+    "lane": "heldout",      # "heldout": the held-out lane; "train": the training lanes with unseen random layouts
+    "episodes": 40,
+    "seed": 20_000,         # start positions (and, for lane=train, layouts) are drawn from seed + episode
+    "num_envs": 8,          # episodes flown together (SerialEnv)
+    "threads": 2,
+    "out": None,            # where eval_{lane}.json goes; None: the checkpoint's run directory
+}
+
+
+def _ppo_brp():
+    path = pathlib.Path(__file__).with_name("ppo_brp.py")
+    spec = importlib.util.spec_from_file_location("ppo_brp", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def run(cfg: dict) -> dict:
+    if not cfg["checkpoint"] or not pathlib.Path(cfg["checkpoint"]).is_file():
+        raise ValueError(f"checkpoint must be a ppo_brp.py checkpoint file, got {cfg['checkpoint']!r}.")
+    if cfg["lane"] not in ("heldout", "train"):
+        raise ValueError(f"lane must be 'heldout' or 'train', got {cfg['lane']!r}.")
+    if not (isinstance(cfg["episodes"], int) and cfg["episodes"] > 0):
+        raise ValueError(f"episodes must be a positive integer, got {cfg['episodes']!r}.")
+    torch.set_num_threads(int(cfg["threads"]))
+    ppo = _ppo_brp()
+    ckpt = pathlib.Path(cfg["checkpoint"])
+    actor, env, train_cfg = ppo.load_policy(ckpt, cfg["lane"], seed=cfg["seed"], num_envs=cfg["num_envs"],
+                                            randomize_layout=cfg["lane"] == "train")
+    t0 = time.perf_counter()
+    result = ppo.evaluate(env, actor, cfg["episodes"], cfg["seed"])
+    env.close()
+    result.update(lane=cfg["lane"], episodes=cfg["episodes"], seed=cfg["seed"], checkpoint=str(ckpt),
+                  wall_s=time.perf_counter() - t0)
+    out = pathlib.Path(cfg["out"]) if cfg["out"] else ckpt.parent.parent
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"eval_{cfg['lane']}.json"
+    path.write_text(json.dumps(result, indent=2))
+    print(f"BRP-{train_cfg['representation']} seed {train_cfg['seed']} ({ckpt}): success {result['success_rate']:.2f} "
+          f"over {cfg['episodes']} episodes on the {cfg['lane']} lane(s), mean distance {result['mean_distance']:.1f} m "
+          f"({result['wall_s']:.0f} s); {path}")
+    return result
+
+
+def main(argv=None) -> dict:
+    return run(parse_config(DEFAULTS, sys.argv[1:] if argv is None else argv))
+
+
+if __name__ == "__main__":
+    main()
