@@ -201,6 +201,7 @@ def make_models(cfg, obs_dim: int, action_spec):
 
 
 def make_loss(cfg, actor, critic) -> ClipPPOLoss:
+    """PPO's clipped surrogate + value + entropy loss; it holds the actor's and critic's weights."""
     return ClipPPOLoss(actor, critic, clip_epsilon=cfg["clip_epsilon"], entropy_coeff=cfg["entropy_coeff"],
                        critic_coeff=cfg["critic_coeff"], normalize_advantage=True)
 
