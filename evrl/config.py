@@ -3,6 +3,10 @@ from __future__ import annotations
 
 import ast
 import copy
+import importlib.util
+import os
+import pathlib
+import types
 from collections.abc import Mapping, Sequence
 
 
@@ -58,8 +62,6 @@ def parse_config(defaults: Mapping, argv: Sequence[str], presets: Mapping[str, M
 
 def start_run(cfg: Mapping):
     """Create the run directory ``cfg["out"]``, set torch's thread count and seed; return the directory."""
-    import pathlib
-
     import torch
 
     out = pathlib.Path(cfg["out"])
@@ -67,3 +69,18 @@ def start_run(cfg: Mapping):
     torch.set_num_threads(int(cfg["threads"]))
     torch.manual_seed(int(cfg["seed"]))
     return out
+
+
+def load_recipe(name: str, directory: str | os.PathLike) -> types.ModuleType:
+    """Import the recipe ``{directory}/{name}.py`` as a module (recipes are scripts, not a package).
+
+    A recipe that builds on another (``ppo_brp.py`` pretrains with ``train_evae.py``) calls
+    ``load_recipe("train_evae", pathlib.Path(__file__).parent)``.
+    """
+    path = pathlib.Path(directory) / f"{name}.py"
+    if not path.is_file():
+        raise FileNotFoundError(f"recipe {name!r}: no file {path}.")
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

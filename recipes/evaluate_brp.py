@@ -12,7 +12,6 @@ the same distribution); (3) success rate and mean distance are printed and writt
 """
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import pathlib
@@ -23,7 +22,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before torchrl / mujoco are importe
 
 import torch
 
-from evrl.config import parse_config
+from evrl.config import load_recipe, parse_config
 
 DEFAULTS = {
     "checkpoint": None,     # a ppo_brp.py checkpoint (checkpoints/last.pt)
@@ -36,14 +35,6 @@ DEFAULTS = {
 }
 
 
-def _ppo_brp():
-    path = pathlib.Path(__file__).with_name("ppo_brp.py")
-    spec = importlib.util.spec_from_file_location("ppo_brp", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def run(cfg: dict) -> dict:
     if not cfg["checkpoint"] or not pathlib.Path(cfg["checkpoint"]).is_file():
         raise ValueError(f"checkpoint must be a ppo_brp.py checkpoint file, got {cfg['checkpoint']!r}.")
@@ -52,7 +43,7 @@ def run(cfg: dict) -> dict:
     if not (isinstance(cfg["episodes"], int) and cfg["episodes"] > 0):
         raise ValueError(f"episodes must be a positive integer, got {cfg['episodes']!r}.")
     torch.set_num_threads(int(cfg["threads"]))
-    ppo = _ppo_brp()
+    ppo = load_recipe("ppo_brp", pathlib.Path(__file__).parent)
     ckpt = pathlib.Path(cfg["checkpoint"])
     actor, env, train_cfg = ppo.load_policy(ckpt, cfg["lane"], seed=cfg["seed"], num_envs=cfg["num_envs"],
                                             randomize_layout=cfg["lane"] == "train")

@@ -18,7 +18,6 @@ two-layer 64-unit policy and value MLPs; (4) a deterministic evaluation on a hel
 from __future__ import annotations
 
 import functools
-import importlib.util
 import itertools
 import os
 import pathlib
@@ -51,7 +50,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 from tqdm.auto import tqdm
 
-from evrl.config import parse_config, start_run
+from evrl.config import load_recipe, parse_config, start_run
 from evrl.envs import make_drone_env
 from evrl.loggers import RunLoggers
 from evrl.plots import curves
@@ -117,14 +116,6 @@ PRESETS = {
 }
 
 
-def _train_evae_module():
-    path = pathlib.Path(__file__).with_name("train_evae.py")
-    spec = importlib.util.spec_from_file_location("train_evae", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def pretrained_evae(cfg) -> pathlib.Path:
     """The eVAE checkpoint to use: the given one, the cached one, or a freshly pretrained one."""
     if cfg["evae"]:
@@ -132,7 +123,7 @@ def pretrained_evae(cfg) -> pathlib.Path:
     suffix = f"_{cfg['preset']}" if cfg.get("preset") else ""
     out = pathlib.Path(cfg["evae_out"] or f"outputs/evae_{cfg['representation']}{suffix}")
     ckpt = out / "checkpoints" / "last.pt"
-    train_evae = _train_evae_module()
+    train_evae = load_recipe("train_evae", pathlib.Path(__file__).parent)
     evae_cfg = {**train_evae.DEFAULTS, **EVAE_PIPELINE, **cfg["evae_overrides"], "out": str(out),
                 "representation": cfg["representation"], "seed": cfg["seed"], "threshold": cfg["threshold"],
                 "control_hz": cfg["control_hz"], "wandb_mode": cfg["wandb_mode"], "progress": cfg["progress"]}

@@ -1,7 +1,6 @@
 """Integration: the recipes run end to end through the real components (tiny sizes), checkpoint and resume."""
 from __future__ import annotations
 
-import importlib.util
 import math
 import pathlib
 
@@ -9,16 +8,14 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
+from evrl.config import load_recipe
 from evrl.modules import EventVAE
 
 RECIPES = pathlib.Path(__file__).resolve().parents[1] / "recipes"
 
 
 def _load(name):
-    spec = importlib.util.spec_from_file_location(name, RECIPES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_recipe(name, RECIPES)
 
 
 TINY_EVAE = ["collect_steps=300", "steps=30", "batch_size=4", "events_per_window=200", "widths=(16, 32, 64)",
