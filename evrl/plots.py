@@ -76,17 +76,25 @@ def sparsity_curve(kept: Sequence[int], mean: Sequence[float], std: Sequence[flo
     plt.close(fig)
 
 
-def curves(series: Mapping[str, tuple[Sequence[float], Sequence[float]]], path: str | pathlib.Path,
+Series = tuple[Sequence[float], Sequence[float]]
+
+
+def curves(series: Mapping[str, Series | Mapping[str, Series]], path: str | pathlib.Path,
            xlabel: str, title: str = "", logy: Sequence[str] = (),
            ylim: Mapping[str, tuple[float, float]] | None = None) -> None:
-    """One panel per named ``(x, y)`` series; ``ylim`` fixes a panel's y range (e.g. a rate's ``(0, 1)``)."""
+    """One panel per named ``(x, y)`` series, or per mapping ``{label: (x, y)}`` of lines drawn together
+    (e.g. one per seed, with a legend); ``ylim`` fixes a panel's y range (e.g. a rate's ``(0, 1)``)."""
     plt = _plt()
     from matplotlib.ticker import EngFormatter, MaxNLocator
 
     n = len(series)
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.4), squeeze=False)
-    for ax, (name, (x, y)) in zip(axes[0], series.items()):
-        ax.plot(x, y, lw=1.3, marker="o" if len(x) <= 40 else None, ms=3)
+    for ax, (name, lines) in zip(axes[0], series.items()):
+        labelled = isinstance(lines, Mapping)
+        for label, (x, y) in (lines.items() if labelled else [(None, lines)]):
+            ax.plot(x, y, lw=1.3, marker="o" if len(x) <= 40 else None, ms=3, label=label)
+        if labelled and lines:
+            ax.legend(fontsize=8)
         ax.set_title(name, fontsize=10)
         ax.set_xlabel(xlabel)
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 200k, 1.5M: readable at any step count

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import json
 import os
 import pathlib
 import sys
@@ -361,12 +362,20 @@ def train(cfg: dict) -> dict:
     wall = time.perf_counter() - t_start
     baseline = (f" (untrained: {history['success'][0]:.2f}, {history['distance'][0]:.1f} m)"
                 if history["eval_frames"][:1] == [0] else "")
+    summary = {"representation": cfg["representation"], "seed": cfg["seed"], "frames": frames,
+               "frames_this_run": frames - start_frames, "wall_s": wall,
+               "env_steps_per_s": (frames - start_frames) / wall, "final_episodes": cfg["final_eval_episodes"],
+               **{f"final_{k}": v for k, v in final.items()},
+               "untrained": ({"success_rate": history["success"][0], "mean_distance": history["distance"][0]}
+                             if history["eval_frames"][:1] == [0] else None),
+               "checkpoint": str(out / "checkpoints" / "last.pt"), "evae": str(evae_path)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))  # what recipes/compare_runs.py tabulates
     print(f"BRP-{cfg['representation']} seed {cfg['seed']}: {frames} env steps in {wall / 60:.1f} min "
           f"({(frames - start_frames) / wall:.0f} steps/s); held-out success {final['success_rate']:.2f} over "
           f"{cfg['final_eval_episodes']} episodes, mean distance {final['mean_distance']:.1f} m{baseline}; "
           f"curve {out / 'learning_curve.png'}")
     return {"final": final, "history": history, "frames": frames, "wall_s": wall, "last_loss": last_loss,
-            "checkpoint": out / "checkpoints" / "last.pt", "evae": evae_path}
+            "checkpoint": out / "checkpoints" / "last.pt", "evae": evae_path, "summary": summary}
 
 
 def main(argv=None) -> dict:

@@ -1,6 +1,7 @@
 """Integration: the recipes run end to end through the real components (tiny sizes), checkpoint and resume."""
 from __future__ import annotations
 
+import json
 import math
 import pathlib
 
@@ -79,6 +80,17 @@ def test_ppo_brp_quick_iterations(evae_run, tmp_path):
     resumed = ppo.main(args + ["total_frames=384", f"resume={result['checkpoint']}", "wandb_mode=disabled"])
     assert resumed["frames"] == 384 and resumed["history"]["eval_frames"] == [0, 256, 384]
     assert (tmp_path / "ppo" / "learning_curve.png").stat().st_size > 5000
+    # summary.json: the finished run's numbers, as the run returned them
+    summary = json.loads((tmp_path / "ppo" / "summary.json").read_text())
+    assert summary["frames"] == 384 and summary["frames_this_run"] == 128
+    assert summary["final_success_rate"] == resumed["final"]["success_rate"]
+    assert summary["untrained"]["mean_distance"] == resumed["history"]["distance"][0]
+    # compare_runs.py tabulates and plots runs from their directories alone
+    cmp = _load("compare_runs").main([f"runs={[str(tmp_path / 'ppo')]}", f"out={tmp_path / 'cmp' / 'seeds.png'}",
+                                      "labels=['quick']"])
+    row = cmp["table"].splitlines()[2].split(" | ")
+    assert row[:4] == ["| quick", "384", f"{summary['final_success_rate']:.2f}", f"{summary['final_mean_distance']:.1f}"]
+    assert (tmp_path / "cmp" / "seeds.png").stat().st_size > 5000 and (tmp_path / "cmp" / "seeds.md").is_file()
 
 
 @pytest.mark.slow
@@ -135,3 +147,13 @@ def test_evaluate_brp_rejects_bad_arguments(tmp_path, arg, match):
         _load("evaluate_brp").main([f"checkpoint={ckpt}", arg])
     with pytest.raises(ValueError, match="checkpoint"):
         _load("evaluate_brp").main([f"checkpoint={tmp_path / 'missing.pt'}"])
+
+
+def test_compare_runs_rejects_bad_arguments(tmp_path):
+    cmp = _load("compare_runs")
+    with pytest.raises(ValueError, match="runs"):
+        cmp.main(["runs=[]"])
+    with pytest.raises(FileNotFoundError, match="checkpoints/last.pt"):
+        cmp.main([f"runs={[str(tmp_path)]}"])
+    with pytest.raises(ValueError, match="smooth"):
+        cmp.main([f"runs={[str(tmp_path)]}", "smooth=0"])
