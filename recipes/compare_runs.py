@@ -5,8 +5,8 @@
 
 Method: (1) each run directory's ``checkpoints/last.pt`` gives its config and history (training returns, the
 periodic held-out evaluations); its ``summary.json`` (written when a run finishes) gives the final 40-episode
-evaluation, wall time and env steps/s, and ``eval_train.json`` (``evaluate_brp.py lane=train``) the success
-on unseen layouts, where present; (2) the curves of all runs are drawn on shared panels (training return,
+evaluation, wall time and env steps/s, and ``eval_heldout_fresh.json`` / ``eval_train.json``
+(``evaluate_brp.py layouts=fresh`` / ``lane=train``) the success on unseen layouts, where present; (2) the curves of all runs are drawn on shared panels (training return,
 held-out success, held-out distance); (3) the table is printed (markdown) and written beside the figure.
 """
 from __future__ import annotations
@@ -43,7 +43,8 @@ def load_run(run: str | pathlib.Path) -> dict:
     if summary.get("untrained") is None and h["eval_frames"][:1] == [0]:  # the step-0 evaluation
         summary["untrained"] = {"success_rate": h["success"][0], "mean_distance": h["distance"][0]}
     return {"dir": run, "config": ckpt["config"], "frames": int(ckpt["frames"]), "history": ckpt["history"],
-            "summary": summary, "eval_train": read(run / "eval_train.json")}
+            "summary": summary, "eval_train": read(run / "eval_train.json"),
+            "eval_fresh": read(run / "eval_heldout_fresh.json")}
 
 
 def _final_from_csv(run: pathlib.Path) -> dict | None:
@@ -77,17 +78,18 @@ def table(runs: dict[str, dict]) -> str:
         return "-" if value is None else format(value, fmt)
 
     header = ("| run | env steps | final success | final mean distance (m) | untrained (success, m) | "
-              "wall (min) | env steps/s | unseen layouts (success) | periodic success |")
-    rows = [header, "|---|---|---|---|---|---|---|---|---|"]
+              "wall (min) | env steps/s | held-out, fresh layouts | training lanes, unseen layouts | "
+              "periodic success |")
+    rows = [header, "|---|---|---|---|---|---|---|---|---|---|"]
     for label, r in runs.items():
-        s, t = r["summary"], r["eval_train"] or {}
+        s, t, f = r["summary"], r["eval_train"] or {}, r["eval_fresh"] or {}
         base = s.get("untrained")
         rows.append(" | ".join([
             f"| {label}", f"{r['frames']:,}", cell(s.get("final_success_rate"), ".2f"),
             cell(s.get("final_mean_distance"), ".1f"),
             f"{base['success_rate']:.2f}, {base['mean_distance']:.1f}" if base else "-",
             cell(s["wall_s"] / 60 if "wall_s" in s else None, ".0f"), cell(s.get("env_steps_per_s"), ".0f"),
-            cell(t.get("success_rate"), ".2f"),
+            cell(f.get("success_rate"), ".2f"), cell(t.get("success_rate"), ".2f"),
             " ".join(_rate(v) for v in r["history"]["success"]) + " |"]))
     return "\n".join(rows)
 

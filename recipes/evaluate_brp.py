@@ -2,13 +2,16 @@
 
     python recipes/evaluate_brp.py checkpoint=outputs/ppo_brp/checkpoints/last.pt             # held-out lane
     python recipes/evaluate_brp.py checkpoint=outputs/ppo_brp/checkpoints/last.pt lane=train  # fresh layouts
+    python recipes/evaluate_brp.py checkpoint=outputs/ppo_brp/checkpoints/last.pt layouts=fresh  # held-out lane,
+                                                                                 # a new layout every episode
 
 Method: (1) the checkpoint's own config, eVAE and observation normalisation rebuild the env the policy was
 trained in (events -> eVAE latents x3 [+ lateral]); (2) the greedy policy flies ``episodes`` episodes, on the
-held-out lane (``lane=heldout``: one fixed layout, start positions drawn from ``seed``) or on the training
-lanes with obstacles placed afresh at every reset (``lane=train``: layouts the policy has not seen, drawn from
-the same distribution); (3) success rate and mean distance are printed and written to
-``{run}/eval_{lane}.json`` beside the checkpoint's run.
+held-out lane (``lane=heldout``: one fixed layout, start positions drawn from ``seed``; ``layouts=fresh``: a
+held-out-lane layout of its own for every episode) or on the training lanes with obstacles placed afresh at
+every reset (``lane=train``: layouts the policy has not seen, drawn from the same distribution); (3) success
+rate and mean distance are printed and written to ``{run}/eval_{lane}.json`` (``eval_{lane}_{layouts}.json``
+for the lane's non-default layouts) beside the checkpoint's run.
 """
 from __future__ import annotations
 
@@ -27,6 +30,8 @@ from evrl.config import load_recipe, parse_config
 DEFAULTS = {
     "checkpoint": None,     # a ppo_brp.py checkpoint (checkpoints/last.pt)
     "lane": "heldout",      # "heldout": the held-out lane; "train": the training lanes with unseen random layouts
+    "layouts": None,        # "fixed": the lane's built layout(s); "fresh": a new layout every episode;
+                            # None: "fixed" on the held-out lane, "fresh" on the training lanes
     "episodes": 40,
     "seed": 20_000,         # start positions (and, for lane=train, layouts) are drawn from seed + episode
     "num_envs": 8,          # episodes flown together (SerialEnv)
@@ -42,22 +47,26 @@ def run(cfg: dict) -> dict:
         raise ValueError(f"lane must be 'heldout' or 'train', got {cfg['lane']!r}.")
     if not (isinstance(cfg["episodes"], int) and cfg["episodes"] > 0):
         raise ValueError(f"episodes must be a positive integer, got {cfg['episodes']!r}.")
+    default = "fixed" if cfg["lane"] == "heldout" else "fresh"
+    layouts = cfg["layouts"] or default
+    if layouts not in ("fixed", "fresh"):
+        raise ValueError(f"layouts must be 'fixed', 'fresh' or None, got {cfg['layouts']!r}.")
     torch.set_num_threads(int(cfg["threads"]))
     ppo = load_recipe("ppo_brp", pathlib.Path(__file__).parent)
     ckpt = pathlib.Path(cfg["checkpoint"])
     actor, env, train_cfg = ppo.load_policy(ckpt, cfg["lane"], seed=cfg["seed"], num_envs=cfg["num_envs"],
-                                            randomize_layout=cfg["lane"] == "train")
+                                            randomize_layout=layouts == "fresh", heldout_layouts=layouts)
     t0 = time.perf_counter()
     result = ppo.evaluate(env, actor, cfg["episodes"], cfg["seed"])
     env.close()
-    result.update(lane=cfg["lane"], episodes=cfg["episodes"], seed=cfg["seed"], checkpoint=str(ckpt),
-                  wall_s=time.perf_counter() - t0)
+    result.update(lane=cfg["lane"], layouts=layouts, episodes=cfg["episodes"], seed=cfg["seed"],
+                  checkpoint=str(ckpt), wall_s=time.perf_counter() - t0)
     out = pathlib.Path(cfg["out"]) if cfg["out"] else ckpt.parent.parent
     out.mkdir(parents=True, exist_ok=True)
-    path = out / f"eval_{cfg['lane']}.json"
+    path = out / (f"eval_{cfg['lane']}.json" if layouts == default else f"eval_{cfg['lane']}_{layouts}.json")
     path.write_text(json.dumps(result, indent=2))
     print(f"BRP-{train_cfg['representation']} seed {train_cfg['seed']} ({ckpt}): success {result['success_rate']:.2f} "
-          f"over {cfg['episodes']} episodes on the {cfg['lane']} lane(s), mean distance {result['mean_distance']:.1f} m "
+          f"over {cfg['episodes']} episodes on the {cfg['lane']} lane(s) ({layouts} layouts), mean distance {result['mean_distance']:.1f} m "
           f"({result['wall_s']:.0f} s); {path}")
     return result
 

@@ -13,7 +13,8 @@ maps each control step's events to an 8-d latent, and torchrl's CatFrames stacks
 only the drone's state estimate knows where they are; ``lateral_obs=False`` leaves it out) and
 standardised by TorchRL's ObservationNorm (statistics from a random-policy flight);
 8 courses are stepped together in a SerialEnv; (3) PPO (TorchRL's Collector, GAE, ClipPPOLoss) trains
-two-layer 64-unit policy and value MLPs; (4) a deterministic evaluation on a held-out lane reports success rate and distance.
+two-layer 64-unit policy and value MLPs; (4) a deterministic evaluation on a held-out lane reports success rate and distance
+(periodically, and over ``final_eval_episodes`` at the end: the summary line, ``summary.json`` and learning_curve.png).
 """
 from __future__ import annotations
 
@@ -69,6 +70,8 @@ DEFAULTS = dict(
     threshold=0.2,
     randomize_layout=False,         # training lanes get fresh obstacle positions at every reset (the held-out
                                     # lane keeps its layout); False: the four fixed training layouts
+    heldout_layouts="fixed",        # evaluation: "fixed" (the held-out lane's one layout) or "fresh" (every
+                                    # evaluation episode its own held-out-lane layout: a rate, not one layout)
     # representation
     representation="full",          # "full" (BRP-full: x, y, p) or "xy" (BRP-xy)
     evae=None,                      # eVAE checkpoint; None: pretrain one (cached under evae_out)
@@ -146,9 +149,11 @@ def make_env(cfg, evae_path, lane="train", seed=0, num_envs=1, obs_norm=None):
     and the policy then run once per step on the whole batch. ``obs_norm`` is ``(loc, scale)`` of the
     stacked latents (see :func:`observation_stats`).
     """
+    randomize = cfg["randomize_layout"] if lane == "train" else cfg.get("heldout_layouts", "fixed") == "fresh"
+
     def base():
         return make_drone_env(course=cfg["course"], control_hz=cfg["control_hz"], speed=cfg["speed"], lane=lane,
-                              randomize_layout=cfg["randomize_layout"] and lane == "train", device="cpu")
+                              randomize_layout=randomize, device="cpu")
 
     transforms = [
         EventSimulator(cfg["threshold"], seed=seed),
@@ -203,7 +208,8 @@ def load_policy(path: str | pathlib.Path, lane: str = "heldout", seed: int = 10_
     """A trained checkpoint's policy and an env to fly it in (the checkpoint's own config and eVAE).
 
     ``lane`` is ``"heldout"`` or ``"train"``; ``overrides`` change the env config (``randomize_layout=True``
-    gives the training lanes unseen layouts). Returns ``(actor, env, cfg)``.
+    gives the training lanes unseen layouts, ``heldout_layouts="fresh"`` the held-out lane). Returns
+    ``(actor, env, cfg)``.
     """
     ckpt = torch.load(path, weights_only=False)
     cfg = {**DEFAULTS, **ckpt["config"], **overrides}
@@ -250,6 +256,8 @@ def train(cfg: dict) -> dict:
         raise ValueError(f"lr_schedule must be 'linear' or 'constant', got {cfg['lr_schedule']!r}.")
     if not cfg["reward_scale"] > 0:
         raise ValueError(f"reward_scale must be positive, got {cfg['reward_scale']!r}.")
+    if cfg["heldout_layouts"] not in ("fixed", "fresh"):
+        raise ValueError(f"heldout_layouts must be 'fixed' or 'fresh', got {cfg['heldout_layouts']!r}.")
     out = start_run(cfg)  # run directory, threads, seed
 
     # 1. representation: a frozen eVAE encoder

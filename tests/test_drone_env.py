@@ -245,3 +245,18 @@ def test_randomize_layout_moves_the_lanes_obstacles_and_their_collisions():
     _, _, _, term, info = _fly(env, 0)
     assert term and info["collision"]
     assert float(info["distance"]) == pytest.approx(2.5 - r - 0.2, abs=0.1)
+
+
+def test_randomize_layout_on_the_heldout_lane_gives_each_episode_its_own_layout():
+    env = DroneObstacleEnv(course="poles", lane="heldout", randomize_layout=True, **SMALL)
+    fixed = DroneObstacleEnv(course="poles", lane="heldout", **SMALL)
+    lanes = env.layout.obstacle_lane
+    heldout, others = np.flatnonzero(lanes == env.course_spec.num_lanes - 1), np.flatnonzero(lanes < 4)
+    assert heldout.size == 17  # HELDOUT_DENSITY["poles"]
+    env.reset(seed=1)
+    first = env.layout.obstacle_xy[heldout].copy()
+    env.reset(seed=2)
+    assert not np.allclose(first, fixed.layout.obstacle_xy[heldout])
+    assert not np.allclose(env.layout.obstacle_xy[heldout], first)
+    assert np.allclose(env.layout.obstacle_xy[others], fixed.layout.obstacle_xy[others])  # training lanes stay
+    assert np.allclose(env.data.geom_xpos[env._ob_ids[heldout]][:, :2], env.layout.obstacle_xy[heldout])

@@ -76,6 +76,9 @@ def test_ppo_brp_quick_iterations(evae_run, tmp_path):
     assert ev["success_rate"] == result["final"]["success_rate"]
     assert ev["mean_distance"] == pytest.approx(result["final"]["mean_distance"], rel=1e-6)
     assert (tmp_path / "eval" / "eval_heldout.json").is_file()
+    fresh = _load("evaluate_brp").main([f"checkpoint={result['checkpoint']}", "episodes=2", "num_envs=2", "seed=500",
+                                        "layouts=fresh", f"out={tmp_path / 'ppo'}", "threads=1"])
+    assert fresh["layouts"] == "fresh" and (tmp_path / "ppo" / "eval_heldout_fresh.json").is_file()
     # the checkpoint loads into a fresh loss module and resumes
     resumed = ppo.main(args + ["total_frames=384", f"resume={result['checkpoint']}", "wandb_mode=disabled"])
     assert resumed["frames"] == 384 and resumed["history"]["eval_frames"] == [0, 256, 384]
@@ -90,6 +93,7 @@ def test_ppo_brp_quick_iterations(evae_run, tmp_path):
                                       "labels=['quick']"])
     row = cmp["table"].splitlines()[2].split(" | ")
     assert row[:4] == ["| quick", "384", f"{summary['final_success_rate']:.2f}", f"{summary['final_mean_distance']:.1f}"]
+    assert row[7] == f"{fresh['success_rate']:.2f}"  # the held-out lane with fresh layouts (evaluate_brp.py)
     assert (tmp_path / "cmp" / "seeds.png").stat().st_size > 5000 and (tmp_path / "cmp" / "seeds.md").is_file()
 
 
@@ -139,7 +143,7 @@ def test_ppo_brp_rejects_bad_schedule_and_scale(arg, match):
         _load("ppo_brp").main([arg, "wandb_mode=disabled"])
 
 
-@pytest.mark.parametrize("arg, match", [("lane=test", "lane"), ("episodes=0", "episodes")])
+@pytest.mark.parametrize("arg, match", [("lane=test", "lane"), ("episodes=0", "episodes"), ("layouts=random", "layouts")])
 def test_evaluate_brp_rejects_bad_arguments(tmp_path, arg, match):
     ckpt = tmp_path / "last.pt"
     ckpt.write_bytes(b"")  # exists: the argument checks come before the checkpoint is read

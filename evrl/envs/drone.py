@@ -54,7 +54,8 @@ class DroneObstacleEnv(gym.Env):
         course_kwargs: further :class:`~evrl.envs.courses.CourseSpec` fields (``length``, ``density``, ...).
         randomize_layout: at each reset, place the episode's lane's obstacles afresh (same count and sizes,
             new positions drawn from the reset's seed), so a policy cannot learn the training layouts by
-            heart; the held-out lane always keeps its own layout.
+            heart. Only the lane flown moves: with ``lane="train"`` the held-out lane keeps its layout; with
+            ``lane="heldout"`` every evaluation episode gets a held-out-lane layout of its own.
 
     Examples:
         >>> from evrl.envs.drone import DroneObstacleEnv
@@ -214,7 +215,7 @@ class DroneObstacleEnv(gym.Env):
             self._lane_idx = cs.num_lanes - 1
         else:
             self._lane_idx = int(self.lane)
-        if self.randomize_layout and self._lane_idx != cs.num_lanes - 1:
+        if self.randomize_layout:
             self._relayout(self._lane_idx)
         y0 = self.layout.lane_y[self._lane_idx] + self.np_random.uniform(-cs.lane_width / 4, cs.lane_width / 4)
         x0 = self.np_random.uniform(-2.0, 0.0)
