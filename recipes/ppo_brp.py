@@ -368,14 +368,13 @@ def train(cfg: dict) -> dict:
     logs.log({f"final_{k}": v for k, v in final.items()}, frames)
     logs.close()
     wall = time.perf_counter() - t_start
-    baseline = (f" (untrained: {history['success'][0]:.2f}, {history['distance'][0]:.1f} m)"
-                if history["eval_frames"][:1] == [0] else "")
+    untrained = ({"success_rate": history["success"][0], "mean_distance": history["distance"][0]}
+                 if history["eval_frames"][:1] == [0] else None)  # the step-0 evaluation (runs since it exists)
+    baseline = f" (untrained: {untrained['success_rate']:.2f}, {untrained['mean_distance']:.1f} m)" if untrained else ""
     summary = {"representation": cfg["representation"], "seed": cfg["seed"], "frames": frames,
                "frames_this_run": frames - start_frames, "wall_s": wall,
                "env_steps_per_s": (frames - start_frames) / wall, "final_episodes": cfg["final_eval_episodes"],
-               **{f"final_{k}": v for k, v in final.items()},
-               "untrained": ({"success_rate": history["success"][0], "mean_distance": history["distance"][0]}
-                             if history["eval_frames"][:1] == [0] else None),
+               **{f"final_{k}": v for k, v in final.items()}, "untrained": untrained,
                "checkpoint": str(out / "checkpoints" / "last.pt"), "evae": str(evae_path)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))  # what recipes/compare_runs.py tabulates
     print(f"BRP-{cfg['representation']} seed {cfg['seed']}: {frames} env steps in {wall / 60:.1f} min "
