@@ -11,6 +11,7 @@ held-out success, held-out distance); (3) the table is printed (markdown) and wr
 """
 from __future__ import annotations
 
+import functools
 import json
 import pathlib
 import sys
@@ -18,7 +19,7 @@ import sys
 import numpy as np
 import torch
 
-from evrl.config import parse_config
+from evrl.config import load_recipe, parse_config
 from evrl.plots import curves
 
 DEFAULTS = {
@@ -39,12 +40,17 @@ def load_run(run: str | pathlib.Path) -> dict:
     ckpt = torch.load(ckpt_path, weights_only=False)
     read = (lambda p: json.loads(p.read_text()) if p.is_file() else None)
     summary = read(run / "summary.json") or _final_from_csv(run) or {}
-    h = ckpt["history"]
-    if summary.get("untrained") is None and h["eval_frames"][:1] == [0]:  # the step-0 evaluation
-        summary["untrained"] = {"success_rate": h["success"][0], "mean_distance": h["distance"][0]}
+    if summary.get("untrained") is None:  # runs that finished before summary.json existed
+        summary["untrained"] = _ppo_brp().untrained_baseline(ckpt["history"])
     return {"dir": run, "config": ckpt["config"], "frames": int(ckpt["frames"]), "history": ckpt["history"],
             "summary": summary, "eval_train": read(run / "eval_train.json"),
             "eval_fresh": read(run / "eval_heldout_fresh.json")}
+
+
+@functools.cache
+def _ppo_brp():
+    """recipes/ppo_brp.py, the owner of the run-history format."""
+    return load_recipe("ppo_brp", pathlib.Path(__file__).parent)
 
 
 def _final_from_csv(run: pathlib.Path) -> dict | None:

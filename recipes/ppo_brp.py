@@ -149,7 +149,7 @@ def make_env(cfg, evae_path, lane="train", seed=0, num_envs=1, obs_norm=None):
     and the policy then run once per step on the whole batch. ``obs_norm`` is ``(loc, scale)`` of the
     stacked latents (see :func:`observation_stats`).
     """
-    randomize = cfg["randomize_layout"] if lane == "train" else cfg.get("heldout_layouts", "fixed") == "fresh"
+    randomize = cfg["randomize_layout"] if lane == "train" else cfg["heldout_layouts"] == "fresh"
 
     def base():
         return make_drone_env(course=cfg["course"], control_hz=cfg["control_hz"], speed=cfg["speed"], lane=lane,
@@ -249,6 +249,13 @@ def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None)
             distance += dist.tolist()
     success, distance = success[:episodes], distance[:episodes]
     return {"success_rate": sum(success) / len(success), "mean_distance": sum(distance) / len(distance)}
+
+
+def untrained_baseline(history: dict) -> dict | None:
+    """The step-0 evaluation of a run's history (fresh runs make one; runs from before it have none)."""
+    if history["eval_frames"][:1] != [0]:
+        return None
+    return {"success_rate": history["success"][0], "mean_distance": history["distance"][0]}
 
 
 def train(cfg: dict) -> dict:
@@ -368,8 +375,7 @@ def train(cfg: dict) -> dict:
     logs.log({f"final_{k}": v for k, v in final.items()}, frames)
     logs.close()
     wall = time.perf_counter() - t_start
-    untrained = ({"success_rate": history["success"][0], "mean_distance": history["distance"][0]}
-                 if history["eval_frames"][:1] == [0] else None)  # the step-0 evaluation (runs since it exists)
+    untrained = untrained_baseline(history)
     baseline = f" (untrained: {untrained['success_rate']:.2f}, {untrained['mean_distance']:.1f} m)" if untrained else ""
     summary = {"representation": cfg["representation"], "seed": cfg["seed"], "frames": frames,
                "frames_this_run": frames - start_frames, "wall_s": wall,
