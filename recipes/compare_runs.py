@@ -78,6 +78,16 @@ def _rate(v: float) -> str:
     return "0" if v == 0 else "1" if v == 1 else f"{v:.2f}".lstrip("0")
 
 
+def _wall(summary: dict, frames: int) -> str:
+    """The run's training wall time in minutes, over all its resumes where known, else its last part's."""
+    this = summary.get("wall_s_this_run", summary.get("wall_s"))  # summaries before resumes were counted: one run
+    total = summary.get("wall_s") if "wall_s_this_run" in summary else None
+    part = summary.get("frames_this_run", frames)
+    if total is not None or (this is not None and part == frames):
+        return f"{(total if total is not None else this) / 60:.0f}"
+    return "-" if this is None else f"{this / 60:.0f} (last {part:,} steps)"
+
+
 def table(runs: dict[str, dict]) -> str:
     """Markdown: one row per run (missing numbers are "-": a run that has not finished has no summary)."""
     def cell(value, fmt):
@@ -94,7 +104,7 @@ def table(runs: dict[str, dict]) -> str:
             f"| {label}", f"{r['frames']:,}", cell(s.get("final_success_rate"), ".2f"),
             cell(s.get("final_mean_distance"), ".1f"),
             f"{base['success_rate']:.2f}, {base['mean_distance']:.1f}" if base else "-",
-            cell(s["wall_s"] / 60 if "wall_s" in s else None, ".0f"), cell(s.get("env_steps_per_s"), ".0f"),
+            _wall(s, r["frames"]), cell(s.get("env_steps_per_s"), ".0f"),
             cell(f.get("success_rate"), ".2f"), cell(t.get("success_rate"), ".2f"),
             " ".join(_rate(v) for v in r["history"]["success"]) + " |"]))
     return "\n".join(rows)

@@ -298,6 +298,8 @@ def train(cfg: dict) -> dict:
         optimizer.load_state_dict(ckpt["optimizer"])
         start_frames, history = int(ckpt["frames"]), ckpt["history"]
         torch.set_rng_state(ckpt["torch_rng"])
+    # training wall time of the earlier runs this one resumes (None: a checkpoint older than this record)
+    wall_before, runs = (ckpt.get("wall_s"), ckpt.get("runs", 1) + 1) if ckpt else (0.0, 1)
     collector = Collector(env_fn, actor, frames_per_batch=cfg["frames_per_batch"],
                           total_frames=cfg["total_frames"] - start_frames, device=cfg["device"])
     logs = RunLoggers(out, "ppo_brp", cfg["wandb_mode"], config={**cfg, "evae": str(evae_path)},
@@ -307,8 +309,9 @@ def train(cfg: dict) -> dict:
         (out / "checkpoints").mkdir(exist_ok=True)
         torch.save({"config": cfg, "evae": str(evae_path), "frames": frames, "loss_module": loss_module.state_dict(),
                     "optimizer": optimizer.state_dict(), "history": history, "torch_rng": torch.get_rng_state(),
-                    "obs_norm": obs_norm,
-                    "wandb_run_id": logs.run_id}, out / "checkpoints" / "last.pt")
+                    "obs_norm": obs_norm, "wandb_run_id": logs.run_id, "runs": runs,
+                    "wall_s": None if wall_before is None else wall_before + time.perf_counter() - t_start},
+                   out / "checkpoints" / "last.pt")
 
     # 4. collect, train, evaluate (a fresh run first evaluates the untrained policy: the curve's baseline)
     def held_out(at: int) -> dict:
@@ -375,16 +378,20 @@ def train(cfg: dict) -> dict:
     logs.log({f"final_{k}": v for k, v in final.items()}, frames)
     logs.close()
     wall = time.perf_counter() - t_start
+    wall_total = None if wall_before is None else wall_before + wall
     untrained = untrained_baseline(history)
     baseline = f" (untrained: {untrained['success_rate']:.2f}, {untrained['mean_distance']:.1f} m)" if untrained else ""
     summary = {"representation": cfg["representation"], "seed": cfg["seed"], "frames": frames,
-               "frames_this_run": frames - start_frames, "wall_s": wall,
-               "env_steps_per_s": (frames - start_frames) / wall, "final_episodes": cfg["final_eval_episodes"],
+               "frames_this_run": frames - start_frames, "runs": runs, "wall_s": wall_total,
+               "wall_s_this_run": wall, "env_steps_per_s": (frames - start_frames) / wall, "final_episodes": cfg["final_eval_episodes"],
                **{f"final_{k}": v for k, v in final.items()}, "untrained": untrained,
                "checkpoint": str(out / "checkpoints" / "last.pt"), "evae": str(evae_path)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))  # what recipes/compare_runs.py tabulates
-    print(f"BRP-{cfg['representation']} seed {cfg['seed']}: {frames} env steps in {wall / 60:.1f} min "
-          f"({(frames - start_frames) / wall:.0f} steps/s); held-out success {final['success_rate']:.2f} over "
+    resumed = "" if runs == 1 else (f", this run {frames - start_frames} steps in {wall / 60:.1f} min, "
+                                    f"run {runs} of the training")
+    total = "?" if wall_total is None else f"{wall_total / 60:.1f}"
+    print(f"BRP-{cfg['representation']} seed {cfg['seed']}: {frames} env steps in {total} min "
+          f"({(frames - start_frames) / wall:.0f} steps/s{resumed}); held-out success {final['success_rate']:.2f} over "
           f"{cfg['final_eval_episodes']} episodes, mean distance {final['mean_distance']:.1f} m{baseline}; "
           f"curve {out / 'learning_curve.png'}")
     return {"final": final, "history": history, "frames": frames, "wall_s": wall, "last_loss": last_loss,

@@ -85,7 +85,10 @@ def test_ppo_brp_quick_iterations(evae_run, tmp_path):
     assert (tmp_path / "ppo" / "learning_curve.png").stat().st_size > 5000
     # summary.json: the finished run's numbers, as the run returned them
     summary = json.loads((tmp_path / "ppo" / "summary.json").read_text())
-    assert summary["frames"] == 384 and summary["frames_this_run"] == 128
+    assert summary["frames"] == 384 and summary["frames_this_run"] == 128 and summary["runs"] == 2
+    # the wall time counts both runs: the first run's, stored in its checkpoint, plus this one's
+    assert summary["wall_s"] == pytest.approx(ckpt["wall_s"] + summary["wall_s_this_run"])
+    assert ckpt["runs"] == 1 and 0 < ckpt["wall_s"] < result["wall_s"]  # saved before the final evaluation
     assert summary["final_success_rate"] == resumed["final"]["success_rate"]
     assert summary["untrained"]["mean_distance"] == resumed["history"]["distance"][0]
     # compare_runs.py tabulates and plots runs from their directories alone
@@ -93,6 +96,7 @@ def test_ppo_brp_quick_iterations(evae_run, tmp_path):
                                       "labels=['quick']"])
     row = cmp["table"].splitlines()[2].split(" | ")
     assert row[:4] == ["| quick", "384", f"{summary['final_success_rate']:.2f}", f"{summary['final_mean_distance']:.1f}"]
+    assert row[5] == f"{summary['wall_s'] / 60:.0f}"  # both runs' minutes
     assert row[7] == f"{fresh['success_rate']:.2f}"  # the held-out lane with fresh layouts (evaluate_brp.py)
     assert (tmp_path / "cmp" / "seeds.png").stat().st_size > 5000 and (tmp_path / "cmp" / "seeds.md").is_file()
 
