@@ -383,7 +383,8 @@ def train(cfg: dict) -> dict:
     baseline = f" (untrained: {untrained['success_rate']:.2f}, {untrained['mean_distance']:.1f} m)" if untrained else ""
     summary = {"representation": cfg["representation"], "seed": cfg["seed"], "frames": frames,
                "frames_this_run": frames - start_frames, "runs": runs, "wall_s": wall_total,
-               "wall_s_this_run": wall, "env_steps_per_s": (frames - start_frames) / wall, "final_episodes": cfg["final_eval_episodes"],
+               "wall_s_this_run": wall, "env_steps_per_s": (frames - start_frames) / wall,
+               "final_episodes": cfg["final_eval_episodes"],
                **{f"final_{k}": v for k, v in final.items()}, "untrained": untrained,
                "checkpoint": str(out / "checkpoints" / "last.pt"), "evae": str(evae_path)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))  # what recipes/compare_runs.py tabulates
