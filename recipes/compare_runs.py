@@ -83,8 +83,10 @@ def _wall(summary: dict, frames: int) -> str:
     this = summary.get("wall_s_this_run", summary.get("wall_s"))  # summaries before resumes were counted: one run
     total = summary.get("wall_s") if "wall_s_this_run" in summary else None
     part = summary.get("frames_this_run", frames)
-    if total is not None or (this is not None and part == frames):
-        return f"{(total if total is not None else this) / 60:.0f}"
+    if total is None and part == frames:  # one run from step 0: its time is the whole
+        total = this
+    if total is not None:
+        return f"{total / 60:.0f}"
     return "-" if this is None else f"{this / 60:.0f} (last {part:,} steps)"
 
 

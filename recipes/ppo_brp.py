@@ -392,7 +392,7 @@ def train(cfg: dict) -> dict:
                                     f"run {runs} of the training")
     total = "?" if wall_total is None else f"{wall_total / 60:.1f}"
     print(f"BRP-{cfg['representation']} seed {cfg['seed']}: {frames} env steps in {total} min "
-          f"({(frames - start_frames) / wall:.0f} steps/s{resumed}); held-out success {final['success_rate']:.2f} over "
+          f"({summary['env_steps_per_s']:.0f} steps/s{resumed}); held-out success {final['success_rate']:.2f} over "
           f"{cfg['final_eval_episodes']} episodes, mean distance {final['mean_distance']:.1f} m{baseline}; "
           f"curve {out / 'learning_curve.png'}")
     return {"final": final, "history": history, "frames": frames, "wall_s": wall, "last_loss": last_loss,
