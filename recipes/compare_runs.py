@@ -4,10 +4,11 @@
     python recipes/compare_runs.py runs="['outputs/a', 'outputs/b']" labels="['lr 3e-4', 'lr 1e-4']" out=cmp.png
 
 Method: (1) each run directory's ``checkpoints/last.pt`` gives its config and history (training returns, the
-periodic held-out evaluations); its ``summary.json`` (written when a run finishes) gives the final 40-episode
-evaluation, wall time and env steps/s, and ``eval_heldout_fresh.json`` / ``eval_train.json``
+periodic evaluations: validation on fresh held-out-lane layouts, or the held-out test's episodes for runs with
+``select=last``); its ``summary.json`` (written when a run finishes) gives the final 40-episode test of the delivered
+policy (and of the last one, where the run selected an earlier one on validation), wall time and env steps/s, and ``eval_heldout_fresh.json`` / ``eval_train.json``
 (``evaluate_brp.py layouts=fresh`` / ``lane=train``) the success on unseen layouts, where present; (2) the curves of all runs are drawn on shared panels (training return,
-held-out success, held-out distance); (3) the table is printed (markdown) and written beside the figure.
+periodic success, periodic distance); (3) the table is printed (markdown) and written beside the figure.
 """
 from __future__ import annotations
 
@@ -42,9 +43,17 @@ def load_run(run: str | pathlib.Path) -> dict:
     summary = read(run / "summary.json") or _final_from_csv(run) or {}
     if summary.get("untrained") is None:  # runs that finished before summary.json existed
         summary["untrained"] = _ppo_brp().untrained_baseline(ckpt["history"])
+    name = _evaluate_brp().result_name  # the unseen-layout evaluations of the policy the run delivered
+    delivered = summary.get("checkpoint", "last.pt")
     return {"dir": run, "config": ckpt["config"], "frames": int(ckpt["frames"]), "history": ckpt["history"],
-            "summary": summary, "eval_train": read(run / "eval_train.json"),
-            "eval_fresh": read(run / "eval_heldout_fresh.json")}
+            "summary": summary, "eval_train": read(run / name("train", "fresh", delivered)),
+            "eval_fresh": read(run / name("heldout", "fresh", delivered))}
+
+
+@functools.cache
+def _evaluate_brp():
+    """recipes/evaluate_brp.py, which names the evaluation files."""
+    return load_recipe("evaluate_brp", pathlib.Path(__file__).parent)
 
 
 @functools.cache
@@ -90,6 +99,14 @@ def _wall(summary: dict, frames: int) -> str:
     return "-" if this is None else f"{this / 60:.0f} (last {part:,} steps)"
 
 
+def _selected(summary: dict) -> str:
+    """Where a run that selects on validation took its policy, and the last policy's test beside it."""
+    if summary.get("select") != "validation" or summary.get("selected_validation") is None:
+        return "last"
+    return (f"{summary['selected_frames']:,} ({summary['last_success_rate']:.2f}, "
+            f"{summary['last_mean_distance']:.1f})")
+
+
 def table(runs: dict[str, dict]) -> str:
     """Markdown: one row per run (missing numbers are "-": a run that has not finished has no summary)."""
     def cell(value, fmt):
@@ -97,8 +114,8 @@ def table(runs: dict[str, dict]) -> str:
 
     header = ("| run | env steps | final success | final mean distance (m) | untrained (success, m) | "
               "wall (min) | env steps/s | held-out, fresh layouts | training lanes, unseen layouts | "
-              "periodic success |")
-    rows = [header, "|---|---|---|---|---|---|---|---|---|---|"]
+              "selected at step (last policy: success, m) | periodic success |")
+    rows = [header, "|---|---|---|---|---|---|---|---|---|---|---|"]
     for label, r in runs.items():
         s, t, f = r["summary"], r["eval_train"] or {}, r["eval_fresh"] or {}
         base = s.get("untrained")
@@ -107,7 +124,7 @@ def table(runs: dict[str, dict]) -> str:
             cell(s.get("final_mean_distance"), ".1f"),
             f"{base['success_rate']:.2f}, {base['mean_distance']:.1f}" if base else "-",
             _wall(s, r["frames"]), cell(s.get("env_steps_per_s"), ".0f"),
-            cell(f.get("success_rate"), ".2f"), cell(t.get("success_rate"), ".2f"),
+            cell(f.get("success_rate"), ".2f"), cell(t.get("success_rate"), ".2f"), _selected(s),
             " ".join(_rate(v) for v in r["history"]["success"]) + " |"]))
     return "\n".join(rows)
 
@@ -131,12 +148,12 @@ def compare(cfg: dict) -> dict:
     first = loaded[0]["config"]
     curves({f"training episode return (mean of {smooth} rollouts)" if smooth > 1 else "training episode return":
             {k: _running_mean(r["history"]["frames"], r["history"]["train_return"], smooth) for k, r in runs.items()},
-            "held-out success rate": {k: (r["history"]["eval_frames"], r["history"]["success"])
+            "periodic success rate": {k: (r["history"]["eval_frames"], r["history"]["success"])
                                       for k, r in runs.items()},
-            "held-out mean distance (m)": {k: (r["history"]["eval_frames"], r["history"]["distance"])
+            "periodic mean distance (m)": {k: (r["history"]["eval_frames"], r["history"]["distance"])
                                            for k, r in runs.items()}},
            out, "env steps", cfg["title"] or f"BRP-{first['representation']} PPO on {first['course']}",
-           ylim={"held-out success rate": (-0.03, 1.03)})
+           ylim={"periodic success rate": (-0.03, 1.03)})
     text = table(runs)
     out.with_suffix(".md").write_text(text + "\n")
     print(text)

@@ -1,8 +1,8 @@
 """Evaluate a trained BRP policy: deterministic episodes on the held-out lane or on unseen training layouts.
 
-    python recipes/evaluate_brp.py checkpoint=outputs/ppo_brp/checkpoints/last.pt             # held-out lane
-    python recipes/evaluate_brp.py checkpoint=outputs/ppo_brp/checkpoints/last.pt lane=train  # fresh layouts
-    python recipes/evaluate_brp.py checkpoint=outputs/ppo_brp/checkpoints/last.pt layouts=fresh  # held-out lane,
+    python recipes/evaluate_brp.py checkpoint=outputs/ppo_brp/checkpoints/best.pt             # held-out lane
+    python recipes/evaluate_brp.py checkpoint=outputs/ppo_brp/checkpoints/best.pt lane=train  # fresh layouts
+    python recipes/evaluate_brp.py checkpoint=outputs/ppo_brp/checkpoints/best.pt layouts=fresh  # held-out lane,
                                                                                  # a new layout every episode
 
 Method: (1) the checkpoint's own config, eVAE and observation normalisation rebuild the env the policy was
@@ -11,7 +11,8 @@ held-out lane (``lane=heldout``: one fixed layout, start positions drawn from ``
 held-out-lane layout of its own for every episode) or on the training lanes with obstacles placed afresh at
 every reset (``lane=train``: layouts the policy has not seen, drawn from the same distribution); (3) success
 rate and mean distance are printed and written to ``{run}/eval_{lane}.json`` (``eval_{lane}_{layouts}.json``
-for the lane's non-default layouts) beside the checkpoint's run.
+for the lane's non-default layouts; ``..._best.json`` etc. for a checkpoint other than ``last.pt``, such as the
+validation-selected ``best.pt``) beside the checkpoint's run.
 """
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ import torch
 from evrl.config import load_recipe, parse_config
 
 DEFAULTS = {
-    "checkpoint": None,     # a ppo_brp.py checkpoint (checkpoints/last.pt)
+    "checkpoint": None,     # a ppo_brp.py checkpoint (checkpoints/best.pt: the delivered policy; last.pt)
     "lane": "heldout",      # "heldout": the held-out lane; "train": the training lanes with unseen random layouts
     "layouts": None,        # "fixed": the lane's built layout(s); "fresh": a new layout every episode;
                             # None: "fixed" on the held-out lane, "fresh" on the training lanes
@@ -38,6 +39,14 @@ DEFAULTS = {
     "threads": 2,
     "out": None,            # where eval_{lane}.json goes; None: the checkpoint's run directory
 }
+
+
+def result_name(lane: str, layouts: str, checkpoint: str | pathlib.Path) -> str:
+    """``eval_{lane}[_{layouts}][_{checkpoint}].json``: the lane's default layouts and ``last.pt`` add nothing."""
+    default = "fixed" if lane == "heldout" else "fresh"
+    stem = pathlib.Path(checkpoint).stem
+    return f"eval_{lane}" + ("" if layouts == default else f"_{layouts}") + ("" if stem == "last" else f"_{stem}") + \
+        ".json"
 
 
 def run(cfg: dict) -> dict:
@@ -63,7 +72,7 @@ def run(cfg: dict) -> dict:
                   checkpoint=str(ckpt), wall_s=time.perf_counter() - t0)
     out = pathlib.Path(cfg["out"]) if cfg["out"] else ckpt.parent.parent
     out.mkdir(parents=True, exist_ok=True)
-    path = out / (f"eval_{cfg['lane']}.json" if layouts == default else f"eval_{cfg['lane']}_{layouts}.json")
+    path = out / result_name(cfg["lane"], layouts, ckpt)
     path.write_text(json.dumps(result, indent=2))
     print(f"BRP-{train_cfg['representation']} seed {train_cfg['seed']} ({ckpt}): success {result['success_rate']:.2f} "
           f"over {cfg['episodes']} episodes on the {cfg['lane']} lane(s) ({layouts} layouts), mean distance {result['mean_distance']:.1f} m "

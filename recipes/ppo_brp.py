@@ -13,8 +13,10 @@ maps each control step's events to an 8-d latent, and torchrl's CatFrames stacks
 only the drone's state estimate knows where they are; ``lateral_obs=False`` leaves it out) and
 standardised by TorchRL's ObservationNorm (statistics from a random-policy flight);
 8 courses are stepped together in a SerialEnv; (3) PPO (TorchRL's Collector, GAE, ClipPPOLoss) trains
-two-layer 64-unit policy and value MLPs; (4) a deterministic evaluation on a held-out lane reports success rate and distance
-(periodically, and over ``final_eval_episodes`` at the end: the summary line, ``summary.json`` and learning_curve.png).
+two-layer 64-unit policy and value MLPs; (4) periodic deterministic validation flies the held-out lane on fresh
+layouts (never the test's) and keeps the best policy (checkpoints/best.pt; ``select=last`` keeps the last one); the
+test flies it over ``final_eval_episodes`` on the held-out lane: success rate and distance (the summary line,
+``summary.json``, with the last policy's test beside it, and learning_curve.png).
 """
 from __future__ import annotations
 
@@ -99,6 +101,10 @@ DEFAULTS = dict(
     max_grad_norm=0.5,
     hidden=(64, 64),
     # evaluation on the held-out lane
+    select="validation",            # the policy the run delivers and tests: "validation": the one with the best
+                                    # periodic validation success (held-out-lane episodes, each on a fresh layout of
+                                    # its own, never the test's), kept as checkpoints/best.pt; "last": the last one
+                                    # (the periodic evaluations then fly the test episodes' lane and layouts)
     eval_every=10,                  # collector iterations between evaluations
     eval_episodes=8,
     final_eval_episodes=40,
@@ -118,6 +124,10 @@ PRESETS = {
                   evae_overrides=dict(collect_steps=1500, steps=300, batch_size=32, events_per_window=500,
                                       kl_warmup_steps=100, kl_anneal_steps=100, log_every=20, checkpoint_every=100)),
 }
+
+
+# periodic evaluations reset from seeds seed * 1000 + [0, eval_episodes), the final test from seed * 1000 + 500 + ...
+VALIDATION_EPISODES_MAX = 500
 
 
 def pretrained_evae(cfg) -> pathlib.Path:
@@ -142,18 +152,20 @@ def pretrained_evae(cfg) -> pathlib.Path:
     return ckpt
 
 
-def make_env(cfg, evae_path, lane="train", seed=0, num_envs=1, obs_norm=None):
+def make_env(cfg, evae_path, lane="train", seed=0, num_envs=1, obs_norm=None, fresh_layouts: bool | None = None):
     """Drone course(s) -> events -> frozen eVAE latent -> stack of the last three latents -> normalised.
 
     ``num_envs > 1`` steps that many courses together (a ``SerialEnv``): the event simulator, the encoder
     and the policy then run once per step on the whole batch. ``obs_norm`` is ``(loc, scale)`` of the
-    stacked latents (see :func:`observation_stats`).
+    stacked latents (see :func:`observation_stats`). ``fresh_layouts`` (None: from ``cfg``, by lane) gives
+    every episode a layout of its own.
     """
-    randomize = cfg["randomize_layout"] if lane == "train" else cfg["heldout_layouts"] == "fresh"
+    if fresh_layouts is None:
+        fresh_layouts = cfg["randomize_layout"] if lane == "train" else cfg["heldout_layouts"] == "fresh"
 
     def base():
         return make_drone_env(course=cfg["course"], control_hz=cfg["control_hz"], speed=cfg["speed"], lane=lane,
-                              randomize_layout=randomize, device="cpu")
+                              randomize_layout=fresh_layouts, device="cpu")
 
     transforms = [
         EventSimulator(cfg["threshold"], seed=seed),
@@ -265,6 +277,11 @@ def train(cfg: dict) -> dict:
         raise ValueError(f"reward_scale must be positive, got {cfg['reward_scale']!r}.")
     if cfg["heldout_layouts"] not in ("fixed", "fresh"):
         raise ValueError(f"heldout_layouts must be 'fixed' or 'fresh', got {cfg['heldout_layouts']!r}.")
+    if cfg["select"] not in ("validation", "last"):
+        raise ValueError(f"select must be 'validation' or 'last', got {cfg['select']!r}.")
+    if not 0 < int(cfg["eval_episodes"]) <= VALIDATION_EPISODES_MAX:
+        raise ValueError(f"eval_episodes must be in [1, {VALIDATION_EPISODES_MAX}] (its reset seeds must not reach "
+                         f"the final test's), got {cfg['eval_episodes']!r}.")
     out = start_run(cfg)  # run directory, threads, seed
 
     # 1. representation: a frozen eVAE encoder
@@ -283,8 +300,12 @@ def train(cfg: dict) -> dict:
     actor(probe.reset())  # materialise parameters before the collector copies the policy
     max_steps = probe.base_env.gym_env.max_steps
     probe.close()
-    eval_env = make_env(cfg, evae_path, "heldout", seed=10_000 + cfg["seed"], num_envs=cfg["num_envs"],
+    test_env = make_env(cfg, evae_path, "heldout", seed=10_000 + cfg["seed"], num_envs=cfg["num_envs"],
                         obs_norm=obs_norm)
+    select_on_validation = cfg["select"] == "validation"
+    # validation: the held-out lane, every episode on a fresh layout (the test's layout is never flown in training)
+    periodic_env = make_env(cfg, evae_path, "heldout", seed=10_000 + cfg["seed"], num_envs=cfg["num_envs"],
+                            obs_norm=obs_norm, fresh_layouts=True) if select_on_validation else test_env
 
     # 3. PPO: GAE advantages, clipped surrogate, minibatches without replacement
     advantage = GAE(gamma=cfg["gamma"], lmbda=cfg["gae_lambda"], value_network=critic, average_gae=False)
@@ -293,10 +314,12 @@ def train(cfg: dict) -> dict:
     buffer = ReplayBuffer(storage=LazyTensorStorage(cfg["frames_per_batch"]), sampler=SamplerWithoutReplacement(),
                           batch_size=cfg["minibatch_size"])
     start_frames, history = 0, {"frames": [], "train_return": [], "eval_frames": [], "success": [], "distance": []}
+    best = None  # the best periodic validation so far: {"frames", "success", "distance"}
     if ckpt:
         loss_module.load_state_dict(ckpt["loss_module"])
         optimizer.load_state_dict(ckpt["optimizer"])
         start_frames, history = int(ckpt["frames"]), ckpt["history"]
+        best = ckpt.get("best")
         torch.set_rng_state(ckpt["torch_rng"])
     # training wall time of the earlier runs this one resumes (None: a checkpoint older than this record)
     wall_before, runs = (ckpt.get("wall_s"), ckpt.get("runs", 1) + 1) if ckpt else (0.0, 1)
@@ -305,27 +328,34 @@ def train(cfg: dict) -> dict:
     logs = RunLoggers(out, "ppo_brp", cfg["wandb_mode"], config={**cfg, "evae": str(evae_path)},
                       run_id=ckpt.get("wandb_run_id") if ckpt else None)
 
-    def save(frames):
-        (out / "checkpoints").mkdir(exist_ok=True)
+    checkpoints = out / "checkpoints"
+
+    def save(frames, name="last.pt"):
+        checkpoints.mkdir(exist_ok=True)
         torch.save({"config": cfg, "evae": str(evae_path), "frames": frames, "loss_module": loss_module.state_dict(),
                     "optimizer": optimizer.state_dict(), "history": history, "torch_rng": torch.get_rng_state(),
-                    "obs_norm": obs_norm, "wandb_run_id": logs.run_id, "runs": runs,
+                    "obs_norm": obs_norm, "wandb_run_id": logs.run_id, "runs": runs, "best": best,
                     "wall_s": None if wall_before is None else wall_before + time.perf_counter() - t_start},
-                   out / "checkpoints" / "last.pt")
+                   checkpoints / name)
 
     # 4. collect, train, evaluate (a fresh run first evaluates the untrained policy: the curve's baseline)
-    def held_out(at: int) -> dict:
-        ev = evaluate(eval_env, actor, cfg["eval_episodes"], cfg["seed"] * 1000, max_steps)
+    def periodic(at: int) -> dict:
+        nonlocal best
+        ev = evaluate(periodic_env, actor, cfg["eval_episodes"], cfg["seed"] * 1000, max_steps)
         history["eval_frames"].append(at)
         history["success"].append(ev["success_rate"])
         history["distance"].append(ev["mean_distance"])
+        score = (ev["success_rate"], ev["mean_distance"])
+        if select_on_validation and (best is None or score >= (best["success"], best["distance"])):
+            best = {"frames": at, "success": score[0], "distance": score[1]}  # ties: the later, longer-trained one
+            save(at, "best.pt")
         return {f"eval_{k}": v for k, v in ev.items()}
 
+    t_start, last_loss = time.perf_counter(), float("nan")
     if not ckpt:
-        logs.log(held_out(0), 0)
+        logs.log(periodic(0), 0)
     frames = start_frames
     bar = tqdm(total=cfg["total_frames"], initial=start_frames, desc="PPO", unit="step", disable=not cfg["progress"])
-    t_start, last_loss = time.perf_counter(), float("nan")
     for it, data in enumerate(collector, start=start_frames // cfg["frames_per_batch"]):
         if cfg["lr_schedule"] == "linear":  # from the frames seen before this batch, so resume continues it
             for group in optimizer.param_groups:
@@ -354,7 +384,7 @@ def train(cfg: dict) -> dict:
             history["frames"].append(frames)
             history["train_return"].append(scalars["train_return"])
         if (it + 1) % cfg["eval_every"] == 0 or frames >= cfg["total_frames"]:
-            scalars.update(held_out(frames))
+            scalars.update(periodic(frames))
         logs.log(scalars, frames)
         bar.update(data.numel())
         bar.set_postfix(loss=f"{last_loss:.3f}", ret=f"{scalars.get('train_return', float('nan')):.1f}",
@@ -369,13 +399,26 @@ def train(cfg: dict) -> dict:
     collector.shutdown()
     save(frames)
 
-    final = evaluate(eval_env, actor, cfg["final_eval_episodes"], cfg["seed"] * 1000 + 500, max_steps)
+    # the test: the held-out lane's episodes (its layout, or fresh ones with heldout_layouts="fresh"), flown by the
+    # selected policy, and by the last one when that is another
+    def test() -> dict:
+        return evaluate(test_env, actor, cfg["final_eval_episodes"], cfg["seed"] * 1000 + 500, max_steps)
+
+    last = test()
+    use_best = select_on_validation and best is not None  # None: no validation yet (stopped by max_minutes)
+    selected = checkpoints / ("best.pt" if use_best else "last.pt")
+    if use_best and best["frames"] != frames:
+        loss_module.load_state_dict(torch.load(selected, weights_only=False)["loss_module"])
+        final = test()
+    else:
+        final = last
+    kind = "validation" if select_on_validation else "held-out"
     curves({"training episode return": (history["frames"], history["train_return"]),
-            "held-out success rate": (history["eval_frames"], history["success"]),
-            "held-out mean distance (m)": (history["eval_frames"], history["distance"])},
+            f"{kind} success rate": (history["eval_frames"], history["success"]),
+            f"{kind} mean distance (m)": (history["eval_frames"], history["distance"])},
            out / "learning_curve.png", "env steps", f"BRP-{cfg['representation']} PPO on {cfg['course']}",
-           ylim={"held-out success rate": (-0.03, 1.03)})
-    logs.log({f"final_{k}": v for k, v in final.items()}, frames)
+           ylim={f"{kind} success rate": (-0.03, 1.03)})
+    logs.log({**{f"final_{k}": v for k, v in final.items()}, **{f"last_{k}": v for k, v in last.items()}}, frames)
     logs.close()
     wall = time.perf_counter() - t_start
     wall_total = None if wall_before is None else wall_before + wall
@@ -386,17 +429,23 @@ def train(cfg: dict) -> dict:
                "wall_s_this_run": wall, "env_steps_per_s": (frames - start_frames) / wall,
                "final_episodes": cfg["final_eval_episodes"],
                **{f"final_{k}": v for k, v in final.items()}, "untrained": untrained,
-               "checkpoint": str(out / "checkpoints" / "last.pt"), "evae": str(evae_path)}
+               "select": cfg["select"], "selected_frames": best["frames"] if use_best else frames,
+               "selected_validation": best, **{f"last_{k}": v for k, v in last.items()},
+               "checkpoint": str(selected), "last_checkpoint": str(checkpoints / "last.pt"), "evae": str(evae_path)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))  # what recipes/compare_runs.py tabulates
     resumed = "" if runs == 1 else (f", this run {frames - start_frames} steps in {wall / 60:.1f} min, "
                                     f"run {runs} of the training")
     total = "?" if wall_total is None else f"{wall_total / 60:.1f}"
+    chosen = "" if not use_best else (
+        f" (the policy of step {best['frames']}, best validation success {best['success']:.2f}; the last policy: "
+        f"{last['success_rate']:.2f}, {last['mean_distance']:.1f} m)")
     print(f"BRP-{cfg['representation']} seed {cfg['seed']}: {frames} env steps in {total} min "
           f"({summary['env_steps_per_s']:.0f} steps/s{resumed}); held-out success {final['success_rate']:.2f} over "
-          f"{cfg['final_eval_episodes']} episodes, mean distance {final['mean_distance']:.1f} m{baseline}; "
+          f"{cfg['final_eval_episodes']} episodes, mean distance {final['mean_distance']:.1f} m{chosen}{baseline}; "
           f"curve {out / 'learning_curve.png'}")
-    return {"final": final, "history": history, "frames": frames, "wall_s": wall, "last_loss": last_loss,
-            "checkpoint": out / "checkpoints" / "last.pt", "evae": evae_path, "summary": summary}
+    return {"final": final, "last": last, "history": history, "frames": frames, "wall_s": wall,
+            "last_loss": last_loss, "checkpoint": selected, "last_checkpoint": checkpoints / "last.pt",
+            "evae": evae_path, "summary": summary}
 
 
 def main(argv=None) -> dict:

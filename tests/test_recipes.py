@@ -66,8 +66,26 @@ def test_ppo_brp_quick_iterations(evae_run, tmp_path):
     assert math.isfinite(result["last_loss"]) and result["frames"] == 256
     assert 0.0 <= result["final"]["success_rate"] <= 1.0 and result["final"]["mean_distance"] > 0
     assert result["history"]["eval_frames"] == [0, 256]  # the untrained baseline, then the evaluation
-    ckpt = torch.load(result["checkpoint"], weights_only=False)
+    ckpt = torch.load(result["last_checkpoint"], weights_only=False)
     assert ckpt["frames"] == 256 and ckpt["config"]["total_frames"] == 256
+    # the delivered policy is the best validation's (ties: the later one), saved when it was evaluated
+    history, best = result["history"], ckpt["best"]
+    i = max(range(2), key=lambda k: (history["success"][k], history["distance"][k], k))
+    assert best == {"frames": history["eval_frames"][i], "success": history["success"][i],
+                    "distance": history["distance"][i]}
+    assert result["checkpoint"].name == "best.pt" and torch.load(result["checkpoint"], weights_only=False)["frames"] \
+        == best["frames"]
+    # validation flew the held-out lane on fresh layouts from seeds seed * 1000 + k: evaluate_brp.py, given the same,
+    # gets the same numbers from best.pt
+    val = _load("evaluate_brp").main([f"checkpoint={result['checkpoint']}", "episodes=1", "num_envs=2", "seed=0",
+                                      "layouts=fresh", f"out={tmp_path / 'val'}", "threads=1"])
+    assert (val["success_rate"], val["mean_distance"]) == pytest.approx((best["success"], best["distance"]), rel=1e-6)
+    if best["frames"] != 256:  # the last policy's test is reported beside the selected one's
+        last = _load("evaluate_brp").main([f"checkpoint={result['last_checkpoint']}", "episodes=3", "num_envs=2",
+                                           "seed=500", f"out={tmp_path / 'last'}", "threads=1"])
+        assert last["success_rate"] == result["last"]["success_rate"]
+    else:
+        assert result["last"] == result["final"]
     loc, scale = ckpt["obs_norm"]  # the observation normalisation travels with the checkpoint
     assert loc.shape == scale.shape == (25,) and bool((scale > 0).all())  # 3 x 8 latents + the lateral offset
     # evaluate_brp.py rebuilds the policy from the checkpoint alone: the same episodes give the same result
@@ -75,12 +93,12 @@ def test_ppo_brp_quick_iterations(evae_run, tmp_path):
                                      f"out={tmp_path / 'eval'}", "threads=1"])  # the final evaluation's seed
     assert ev["success_rate"] == result["final"]["success_rate"]
     assert ev["mean_distance"] == pytest.approx(result["final"]["mean_distance"], rel=1e-6)
-    assert (tmp_path / "eval" / "eval_heldout.json").is_file()
+    assert (tmp_path / "eval" / "eval_heldout_best.json").is_file()  # named after the checkpoint
     fresh = _load("evaluate_brp").main([f"checkpoint={result['checkpoint']}", "episodes=2", "num_envs=2", "seed=500",
                                         "layouts=fresh", f"out={tmp_path / 'ppo'}", "threads=1"])
-    assert fresh["layouts"] == "fresh" and (tmp_path / "ppo" / "eval_heldout_fresh.json").is_file()
+    assert fresh["layouts"] == "fresh" and (tmp_path / "ppo" / "eval_heldout_fresh_best.json").is_file()
     # the checkpoint loads into a fresh loss module and resumes
-    resumed = ppo.main(args + ["total_frames=384", f"resume={result['checkpoint']}", "wandb_mode=disabled"])
+    resumed = ppo.main(args + ["total_frames=384", f"resume={result['last_checkpoint']}", "wandb_mode=disabled"])
     assert resumed["frames"] == 384 and resumed["history"]["eval_frames"] == [0, 256, 384]
     assert (tmp_path / "ppo" / "learning_curve.png").stat().st_size > 5000
     # summary.json: the finished run's numbers, as the run returned them
@@ -141,8 +159,9 @@ def test_ppo_brp_env_observes_latents_and_lateral_and_scales_the_reward(evae_run
     env.close()
 
 
-@pytest.mark.parametrize("arg, match", [("lr_schedule=cosine", "lr_schedule"), ("reward_scale=0", "reward_scale")])
-def test_ppo_brp_rejects_bad_schedule_and_scale(arg, match):
+@pytest.mark.parametrize("arg, match", [("lr_schedule=cosine", "lr_schedule"), ("reward_scale=0", "reward_scale"),
+                                        ("select=best", "select"), ("eval_episodes=501", "eval_episodes")])
+def test_ppo_brp_rejects_bad_arguments(arg, match):
     with pytest.raises(ValueError, match=match):
         _load("ppo_brp").main([arg, "wandb_mode=disabled"])
 
