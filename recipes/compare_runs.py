@@ -6,7 +6,8 @@
 Method: (1) each run directory's ``checkpoints/last.pt`` gives its config and history (training returns, the
 periodic evaluations: validation on fresh held-out-lane layouts, or the held-out test's episodes for runs with
 ``select=last``); its ``summary.json`` (written when a run finishes) gives the final 40-episode test of the delivered
-policy (and of the last one, where the run selected an earlier one on validation), wall time and env steps/s, and ``eval_heldout_fresh.json`` / ``eval_train.json``
+policy (and of the last one, where the run selected an earlier one on validation), wall time and env steps/s, and
+the delivered checkpoint's ``eval_heldout_fresh[_best].json`` / ``eval_train[_best].json``
 (``evaluate_brp.py layouts=fresh`` / ``lane=train``) the success on unseen layouts, where present; (2) the curves of all runs are drawn on shared panels (training return,
 periodic success, periodic distance); (3) the table is printed (markdown) and written beside the figure.
 """
@@ -101,7 +102,7 @@ def _wall(summary: dict, frames: int) -> str:
 
 def _selected(summary: dict) -> str:
     """Where a run that selects on validation took its policy, and the last policy's test beside it."""
-    if summary.get("select") != "validation" or summary.get("selected_validation") is None:
+    if summary.get("selected_validation") is None:  # select=last, or a run from before the selection
         return "last"
     return (f"{summary['selected_frames']:,} ({summary['last_success_rate']:.2f}, "
             f"{summary['last_mean_distance']:.1f})")

@@ -41,12 +41,15 @@ DEFAULTS = {
 }
 
 
+# a lane's layouts when none are asked for: the held-out lane's own layout; the training lanes' moved afresh
+DEFAULT_LAYOUTS = {"heldout": "fixed", "train": "fresh"}
+
+
 def result_name(lane: str, layouts: str, checkpoint: str | pathlib.Path) -> str:
     """``eval_{lane}[_{layouts}][_{checkpoint}].json``: the lane's default layouts and ``last.pt`` add nothing."""
-    default = "fixed" if lane == "heldout" else "fresh"
     stem = pathlib.Path(checkpoint).stem
-    return f"eval_{lane}" + ("" if layouts == default else f"_{layouts}") + ("" if stem == "last" else f"_{stem}") + \
-        ".json"
+    return (f"eval_{lane}" + ("" if layouts == DEFAULT_LAYOUTS[lane] else f"_{layouts}")
+            + ("" if stem == "last" else f"_{stem}") + ".json")
 
 
 def run(cfg: dict) -> dict:
@@ -56,8 +59,7 @@ def run(cfg: dict) -> dict:
         raise ValueError(f"lane must be 'heldout' or 'train', got {cfg['lane']!r}.")
     if not (isinstance(cfg["episodes"], int) and cfg["episodes"] > 0):
         raise ValueError(f"episodes must be a positive integer, got {cfg['episodes']!r}.")
-    default = "fixed" if cfg["lane"] == "heldout" else "fresh"
-    layouts = cfg["layouts"] or default
+    layouts = cfg["layouts"] or DEFAULT_LAYOUTS[cfg["lane"]]
     if layouts not in ("fixed", "fresh"):
         raise ValueError(f"layouts must be 'fixed', 'fresh' or None, got {cfg['layouts']!r}.")
     torch.set_num_threads(int(cfg["threads"]))
