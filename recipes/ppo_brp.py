@@ -99,6 +99,9 @@ DEFAULTS = dict(
     entropy_coeff=0.01,             # SB3's default is 0; without it a seed's greedy policy collapsed onto one heading
     critic_coeff=0.5,
     max_grad_norm=0.5,
+    target_kl=0.01,                 # stop a rollout's epochs once a minibatch's KL(old || new) passes 1.5 x this (SB3's
+                                    # rule; k3 estimator, never negative); one rollout cannot drag the policy far
+                                    # from the one that collected it. None: all epochs always run
     hidden=(64, 64),
     # evaluation on the held-out lane
     select="validation",            # the policy the run delivers and tests: "validation": the one with the best
@@ -263,6 +266,14 @@ def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None)
     return {"success_rate": sum(success) / len(success), "mean_distance": sum(distance) / len(distance)}
 
 
+def policy_kl(actor, batch, log_prob_key) -> float:
+    """KL(collecting policy || current policy) on a minibatch, by the k3 estimator mean((r - 1) - log r) with
+    r = pi_new(a) / pi_old(a): unbiased and never negative (the k1 estimator, -mean(log r), can be)."""
+    with torch.no_grad():
+        log_r = actor.get_dist(batch).log_prob(batch["action"]) - batch[log_prob_key]
+        return float((log_r.exp() - 1 - log_r).mean())
+
+
 def untrained_baseline(history: dict) -> dict | None:
     """The step-0 evaluation of a run's history (fresh runs make one; runs from before it have none)."""
     if history["eval_frames"][:1] != [0]:
@@ -275,6 +286,8 @@ def train(cfg: dict) -> dict:
         raise ValueError(f"lr_schedule must be 'linear' or 'constant', got {cfg['lr_schedule']!r}.")
     if not cfg["reward_scale"] > 0:
         raise ValueError(f"reward_scale must be positive, got {cfg['reward_scale']!r}.")
+    if cfg["target_kl"] is not None and not cfg["target_kl"] > 0:
+        raise ValueError(f"target_kl must be positive or None, got {cfg['target_kl']!r}.")
     if cfg["heldout_layouts"] not in ("fixed", "fresh"):
         raise ValueError(f"heldout_layouts must be 'fixed' or 'fresh', got {cfg['heldout_layouts']!r}.")
     if cfg["select"] not in ("validation", "last"):
@@ -361,11 +374,16 @@ def train(cfg: dict) -> dict:
             for group in optimizer.param_groups:
                 group["lr"] = cfg["lr"] * (1.0 - frames / cfg["total_frames"])
         frames += data.numel()
+        steps_done, kls, stopped = 0, [], False
         for _ in range(cfg["epochs"]):
             with torch.no_grad():
                 advantage(data)
             buffer.extend(data.reshape(-1))
             for batch in buffer:
+                kls.append(policy_kl(actor, batch, loss_module.tensor_keys.sample_log_prob))
+                if cfg["target_kl"] is not None and kls[-1] > 1.5 * cfg["target_kl"]:
+                    stopped = True
+                    break
                 losses = loss_module(batch)
                 loss = losses["loss_objective"] + losses["loss_critic"] + losses.get("loss_entropy", 0.0)
                 optimizer.zero_grad()
@@ -373,10 +391,15 @@ def train(cfg: dict) -> dict:
                 torch.nn.utils.clip_grad_norm_(loss_module.parameters(), cfg["max_grad_norm"])
                 optimizer.step()
                 last_loss = float(loss.detach())
+                steps_done += 1
+            if stopped:
+                break
         collector.update_policy_weights_()
         done = data["next", "done"].squeeze(-1)
         ep_returns = data["next", "episode_reward"][done]
-        scalars = {"loss": last_loss, "lr": optimizer.param_groups[0]["lr"],
+        steps_per_epoch = -(-data.numel() // cfg["minibatch_size"])
+        scalars = {"loss": last_loss, "lr": optimizer.param_groups[0]["lr"], "approx_kl": max(kls),
+                   "epochs_run": steps_done / steps_per_epoch,
                    "env_steps_per_s": (frames - start_frames) / (time.perf_counter() - t_start)}
         if ep_returns.numel():
             scalars["train_return"] = float(ep_returns.mean())

@@ -54,6 +54,12 @@ def test_train_evae_resume_continues_the_run(evae_run, tmp_path):
     assert torch.load(out / "checkpoints" / "last.pt", weights_only=False)["step"] == 40
 
 
+def _csv(path) -> list[tuple[int, float]]:
+    """A TorchRL CSVLogger scalar file as (step, value) rows."""
+    rows = [line.split(",") for line in path.read_text().split()]
+    return [(int(step), float(value)) for step, value in rows]
+
+
 @pytest.mark.slow
 def test_ppo_brp_quick_iterations(evae_run, tmp_path):
     evae_out, _ = evae_run
@@ -98,8 +104,15 @@ def test_ppo_brp_quick_iterations(evae_run, tmp_path):
                                         "layouts=fresh", f"out={tmp_path / 'ppo'}", "threads=1"])
     assert fresh["layouts"] == "fresh" and (tmp_path / "ppo" / "eval_heldout_fresh_best.json").is_file()
     # the checkpoint loads into a fresh loss module and resumes
-    resumed = ppo.main(args + ["total_frames=384", f"resume={result['last_checkpoint']}", "wandb_mode=disabled"])
+    scalars = tmp_path / "ppo" / "csv" / "ppo_brp" / "scalars"
+    assert _csv(scalars / "epochs_run.csv") == [(128, 2.0), (256, 2.0)]  # KL stayed under 1.5 x target_kl=0.01
+    # the checkpoint loads into a fresh loss module and resumes; a target_kl no update can keep (its first minibatch
+    # meets the collecting policy, KL 0; the second, one gradient step later, stops the rollout) runs 1 of 2 steps
+    resumed = ppo.main(args + ["total_frames=384", f"resume={result['last_checkpoint']}", "wandb_mode=disabled",
+                               "target_kl=1e-12"])
     assert resumed["frames"] == 384 and resumed["history"]["eval_frames"] == [0, 256, 384]
+    assert _csv(scalars / "epochs_run.csv")[-1] == (384, 0.5)
+    assert all(kl >= 0 for _, kl in _csv(scalars / "approx_kl.csv"))  # the k3 estimator is never negative
     assert (tmp_path / "ppo" / "learning_curve.png").stat().st_size > 5000
     # summary.json: the finished run's numbers, as the run returned them
     summary = json.loads((tmp_path / "ppo" / "summary.json").read_text())
@@ -160,7 +173,7 @@ def test_ppo_brp_env_observes_latents_and_lateral_and_scales_the_reward(evae_run
 
 
 @pytest.mark.parametrize("arg, match", [("lr_schedule=cosine", "lr_schedule"), ("reward_scale=0", "reward_scale"),
-                                        ("select=best", "select"), ("eval_episodes=501", "eval_episodes")])
+                                        ("select=best", "select"), ("target_kl=0", "target_kl"), ("eval_episodes=501", "eval_episodes")])
 def test_ppo_brp_rejects_bad_arguments(arg, match):
     with pytest.raises(ValueError, match=match):
         _load("ppo_brp").main([arg, "wandb_mode=disabled"])
