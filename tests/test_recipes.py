@@ -103,7 +103,6 @@ def test_ppo_brp_quick_iterations(evae_run, tmp_path):
     fresh = _load("evaluate_brp").main([f"checkpoint={result['checkpoint']}", "episodes=2", "num_envs=2", "seed=500",
                                         "layouts=fresh", f"out={tmp_path / 'ppo'}", "threads=1"])
     assert fresh["layouts"] == "fresh" and (tmp_path / "ppo" / "eval_heldout_fresh_best.json").is_file()
-    # the checkpoint loads into a fresh loss module and resumes
     scalars = tmp_path / "ppo" / "csv" / "ppo_brp" / "scalars"
     assert _csv(scalars / "epochs_run.csv") == [(128, 2.0), (256, 2.0)]  # KL stayed under 1.5 x target_kl=0.01
     # the checkpoint loads into a fresh loss module and resumes; a target_kl no update can keep (its first minibatch
@@ -173,7 +172,8 @@ def test_ppo_brp_env_observes_latents_and_lateral_and_scales_the_reward(evae_run
 
 
 @pytest.mark.parametrize("arg, match", [("lr_schedule=cosine", "lr_schedule"), ("reward_scale=0", "reward_scale"),
-                                        ("select=best", "select"), ("target_kl=0", "target_kl"), ("eval_episodes=501", "eval_episodes")])
+                                        ("select=best", "select"), ("target_kl=0", "target_kl"),
+                                        ("eval_episodes=501", "eval_episodes")])
 def test_ppo_brp_rejects_bad_arguments(arg, match):
     with pytest.raises(ValueError, match=match):
         _load("ppo_brp").main([arg, "wandb_mode=disabled"])
