@@ -266,11 +266,12 @@ def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None)
     return {"success_rate": sum(success) / len(success), "mean_distance": sum(distance) / len(distance)}
 
 
-def policy_kl(actor, batch, log_prob_key) -> float:
+def policy_kl(actor, batch, keys) -> float:
     """KL(collecting policy || current policy) on a minibatch, by the k3 estimator mean((r - 1) - log r) with
-    r = pi_new(a) / pi_old(a): unbiased and never negative (the k1 estimator, -mean(log r), can be)."""
+    r = pi_new(a) / pi_old(a): unbiased and never negative (the k1 estimator, -mean(log r), can be). ``keys``: the
+    loss module's ``tensor_keys``, so the action and its log-prob are read where the loss reads them."""
     with torch.no_grad():
-        log_r = actor.get_dist(batch).log_prob(batch["action"]) - batch[log_prob_key]
+        log_r = actor.get_dist(batch).log_prob(batch[keys.action]) - batch[keys.sample_log_prob]
         return float((log_r.exp() - 1 - log_r).mean())
 
 
@@ -380,7 +381,7 @@ def train(cfg: dict) -> dict:
                 advantage(data)
             buffer.extend(data.reshape(-1))
             for batch in buffer:
-                kls.append(policy_kl(actor, batch, loss_module.tensor_keys.sample_log_prob))
+                kls.append(policy_kl(actor, batch, loss_module.tensor_keys))
                 if cfg["target_kl"] is not None and kls[-1] > 1.5 * cfg["target_kl"]:
                     stopped = True
                     break

@@ -111,7 +111,8 @@ def test_ppo_brp_quick_iterations(evae_run, tmp_path):
                                "target_kl=1e-12"])
     assert resumed["frames"] == 384 and resumed["history"]["eval_frames"] == [0, 256, 384]
     assert _csv(scalars / "epochs_run.csv")[-1] == (384, 0.5)
-    assert all(kl >= 0 for _, kl in _csv(scalars / "approx_kl.csv"))  # the k3 estimator is never negative
+    # the k3 estimator is never negative; a NaN (a broken log-prob) fails here too
+    assert all(math.isfinite(kl) and kl >= 0 for _, kl in _csv(scalars / "approx_kl.csv"))
     assert (tmp_path / "ppo" / "learning_curve.png").stat().st_size > 5000
     # summary.json: the finished run's numbers, as the run returned them
     summary = json.loads((tmp_path / "ppo" / "summary.json").read_text())
