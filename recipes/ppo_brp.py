@@ -70,8 +70,8 @@ DEFAULTS = dict(
     control_hz=200.0,
     speed=20.0,
     threshold=0.2,
-    randomize_layout=False,         # training lanes get fresh obstacle positions at every reset (the held-out
-                                    # lane keeps its layout); False: the four fixed training layouts
+    randomize_layout=True,          # training lanes get fresh obstacle positions at every reset, so the policy
+                                    # cannot learn their layouts by heart; False: the four fixed training layouts
     heldout_layouts="fixed",        # evaluation: "fixed" (the held-out lane's one layout) or "fresh" (every
                                     # evaluation episode its own held-out-lane layout: a rate, not one layout)
     # representation
@@ -131,6 +131,8 @@ PRESETS = {
 
 # periodic evaluations reset from seeds seed * 1000 + [0, eval_episodes), the final test from seed * 1000 + 500 + ...
 VALIDATION_EPISODES_MAX = 500
+# how evaluation episodes choose actions: the most likely one, or drawn from the policy as in training
+EVAL_POLICIES = {"greedy": ExplorationType.DETERMINISTIC, "sampled": ExplorationType.RANDOM}
 
 
 def pretrained_evae(cfg) -> pathlib.Path:
@@ -235,16 +237,21 @@ def load_policy(path: str | pathlib.Path, lane: str = "heldout", seed: int = 10_
 
 
 @torch.no_grad()
-def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None) -> dict:
-    """Deterministic (greedy) episodes on the held-out lane: success rate and mean distance.
+def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None, policy: str = "greedy") -> dict:
+    """Episodes on the held-out lane: success rate and mean distance.
 
     ``env`` may hold several envs (a ``SerialEnv``): each round seeds them, flies every one until its first
     episode ends and keeps that episode; rounds repeat until ``episodes`` episodes are done. ``max_steps``
-    bounds a round (None: the env's own truncation ends every episode).
+    bounds a round (None: the env's own truncation ends every episode). ``policy="greedy"`` flies the most
+    likely action (TorchRL's ``ExplorationType.DETERMINISTIC``); ``"sampled"`` draws actions from the policy's
+    distribution as in training, from torch's RNG seeded with ``seed`` (the caller's RNG state is restored).
     """
+    if policy not in EVAL_POLICIES:
+        raise ValueError(f"policy must be one of {sorted(EVAL_POLICIES)}, got {policy!r}.")
     n = env.batch_size.numel() if env.batch_size else 1
     success, distance = [], []
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
+    with torch.random.fork_rng(), set_exploration_type(EVAL_POLICIES[policy]):
+        torch.manual_seed(seed)
         for r in range(-(-episodes // n)):
             env.set_seed(seed + r * n)
             td = env.reset()
@@ -411,8 +418,9 @@ def train(cfg: dict) -> dict:
             scalars.update(periodic(frames))
         logs.log(scalars, frames)
         bar.update(data.numel())
-        bar.set_postfix(loss=f"{last_loss:.3f}", ret=f"{scalars.get('train_return', float('nan')):.1f}",
-                        sps=f"{scalars['env_steps_per_s']:.0f}")
+        # ret: the mean return of the episodes that ended in the latest rollout that ended any (none: "-")
+        ret = f"{history['train_return'][-1]:.1f}" if history["train_return"] else "-"
+        bar.set_postfix(loss=f"{last_loss:.3f}", ret=ret, sps=f"{scalars['env_steps_per_s']:.0f}")
         if (it + 1) % cfg["checkpoint_every"] == 0:
             save(frames)
         if cfg["max_minutes"] and time.perf_counter() - t_start > 60 * cfg["max_minutes"]:

@@ -103,6 +103,12 @@ def test_ppo_brp_quick_iterations(evae_run, tmp_path):
     fresh = _load("evaluate_brp").main([f"checkpoint={result['checkpoint']}", "episodes=2", "num_envs=2", "seed=500",
                                         "layouts=fresh", f"out={tmp_path / 'ppo'}", "threads=1"])
     assert fresh["layouts"] == "fresh" and (tmp_path / "ppo" / "eval_heldout_fresh_best.json").is_file()
+    # actions drawn from the policy (as in training) come from torch's RNG seeded with the episodes' seed
+    sampled = [_load("evaluate_brp").main([f"checkpoint={result['checkpoint']}", "episodes=2", "num_envs=2",
+                                           "seed=500", "policy=sampled", f"out={tmp_path / 'eval'}", "threads=1"])
+               for _ in range(2)]
+    assert sampled[0]["policy"] == "sampled" and (tmp_path / "eval" / "eval_heldout_best_sampled.json").is_file()
+    assert sampled[0]["mean_distance"] == sampled[1]["mean_distance"]
     scalars = tmp_path / "ppo" / "csv" / "ppo_brp" / "scalars"
     assert _csv(scalars / "epochs_run.csv") == [(128, 2.0), (256, 2.0)]  # KL stayed under 1.5 x target_kl=0.01
     # the checkpoint loads into a fresh loss module and resumes; a target_kl no update can keep (its first minibatch
@@ -180,7 +186,8 @@ def test_ppo_brp_rejects_bad_arguments(arg, match):
         _load("ppo_brp").main([arg, "wandb_mode=disabled"])
 
 
-@pytest.mark.parametrize("arg, match", [("lane=test", "lane"), ("episodes=0", "episodes"), ("layouts=random", "layouts")])
+@pytest.mark.parametrize("arg, match", [("lane=test", "lane"), ("episodes=0", "episodes"), ("layouts=random", "layouts"),
+                                        ("policy=mode", "policy")])
 def test_evaluate_brp_rejects_bad_arguments(tmp_path, arg, match):
     ckpt = tmp_path / "last.pt"
     ckpt.write_bytes(b"")  # exists: the argument checks come before the checkpoint is read
