@@ -6,8 +6,8 @@
                                                                                  # a new layout every episode
 
 Method: (1) the checkpoint's own config, eVAE and observation normalisation rebuild the env the policy was
-trained in (events -> eVAE latents x3 [+ lateral]); (2) the policy flies ``episodes`` episodes (``policy=greedy``: the most likely action; ``policy=sampled``:
-actions drawn from it, as in training), on the
+trained in (events -> eVAE latents x3 [+ lateral]); (2) the policy flies ``episodes`` episodes
+(``policy=greedy``: the most likely action; ``policy=sampled``: actions drawn from it, as in training) on the
 held-out lane (``lane=heldout``: one fixed layout, start positions drawn from ``seed``; ``layouts=fresh``: a
 held-out-lane layout of its own for every episode) or on the training lanes with obstacles placed afresh at
 every reset (``lane=train``: layouts the policy has not seen, drawn from the same distribution); (3) success

@@ -244,14 +244,16 @@ def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None,
     episode ends and keeps that episode; rounds repeat until ``episodes`` episodes are done. ``max_steps``
     bounds a round (None: the env's own truncation ends every episode). ``policy="greedy"`` flies the most
     likely action (TorchRL's ``ExplorationType.DETERMINISTIC``); ``"sampled"`` draws actions from the policy's
-    distribution as in training, from torch's RNG seeded with ``seed`` (the caller's RNG state is restored).
+    distribution as in training, from torch's RNG seeded with ``seed`` (the caller's RNG state is restored after).
     """
     if policy not in EVAL_POLICIES:
         raise ValueError(f"policy must be one of {sorted(EVAL_POLICIES)}, got {policy!r}.")
     n = env.batch_size.numel() if env.batch_size else 1
     success, distance = [], []
-    with torch.random.fork_rng(), set_exploration_type(EVAL_POLICIES[policy]):
-        torch.manual_seed(seed)
+    sampled = policy == "sampled"  # greedy episodes draw nothing from torch's RNG: a training run's stays as it was
+    with torch.random.fork_rng(enabled=sampled), set_exploration_type(EVAL_POLICIES[policy]):
+        if sampled:
+            torch.manual_seed(seed)
         for r in range(-(-episodes // n)):
             env.set_seed(seed + r * n)
             td = env.reset()
