@@ -65,10 +65,10 @@ def run(cfg: dict) -> dict:
     layouts = cfg["layouts"] or DEFAULT_LAYOUTS[cfg["lane"]]
     if layouts not in ("fixed", "fresh"):
         raise ValueError(f"layouts must be 'fixed', 'fresh' or None, got {cfg['layouts']!r}.")
-    if cfg["policy"] not in ("greedy", "sampled"):
-        raise ValueError(f"policy must be 'greedy' or 'sampled', got {cfg['policy']!r}.")
-    torch.set_num_threads(int(cfg["threads"]))
     ppo = load_recipe("ppo_brp", pathlib.Path(__file__).parent)
+    if cfg["policy"] not in ppo.EVAL_POLICIES:
+        raise ValueError(f"policy must be one of {sorted(ppo.EVAL_POLICIES)}, got {cfg['policy']!r}.")
+    torch.set_num_threads(int(cfg["threads"]))
     ckpt = pathlib.Path(cfg["checkpoint"])
     actor, env, train_cfg = ppo.load_policy(ckpt, cfg["lane"], seed=cfg["seed"], num_envs=cfg["num_envs"],
                                             randomize_layout=layouts == "fresh", heldout_layouts=layouts)
