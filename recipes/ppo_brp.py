@@ -97,6 +97,9 @@ DEFAULTS = dict(
     gae_lambda=0.95,
     clip_epsilon=0.2,
     entropy_coeff=0.01,             # SB3's default is 0; without it a seed's greedy policy collapsed onto one heading
+    entropy_schedule="linear",      # "linear": entropy_coeff anneals to 0 with the lr (the bonus explores early, then
+                                    # lets the policy sharpen: at 200 Hz one step's advantage is small and a fixed
+                                    # bonus kept the policies near-uniform); "constant": entropy_coeff throughout
     critic_coeff=0.5,
     max_grad_norm=0.5,
     target_kl=0.01,                 # stop a rollout's epochs once a minibatch's KL(old || new) passes 1.5 x this (SB3's
@@ -294,6 +297,8 @@ def untrained_baseline(history: dict) -> dict | None:
 def train(cfg: dict) -> dict:
     if cfg["lr_schedule"] not in ("linear", "constant"):
         raise ValueError(f"lr_schedule must be 'linear' or 'constant', got {cfg['lr_schedule']!r}.")
+    if cfg["entropy_schedule"] not in ("linear", "constant"):
+        raise ValueError(f"entropy_schedule must be 'linear' or 'constant', got {cfg['entropy_schedule']!r}.")
     if not cfg["reward_scale"] > 0:
         raise ValueError(f"reward_scale must be positive, got {cfg['reward_scale']!r}.")
     if cfg["target_kl"] is not None and not cfg["target_kl"] > 0:
@@ -380,11 +385,14 @@ def train(cfg: dict) -> dict:
     frames = start_frames
     bar = tqdm(total=cfg["total_frames"], initial=start_frames, desc="PPO", unit="step", disable=not cfg["progress"])
     for it, data in enumerate(collector, start=start_frames // cfg["frames_per_batch"]):
-        if cfg["lr_schedule"] == "linear":  # from the frames seen before this batch, so resume continues it
+        decay = 1.0 - frames / cfg["total_frames"]  # from the frames seen before this batch, so resume continues it
+        if cfg["lr_schedule"] == "linear":
             for group in optimizer.param_groups:
-                group["lr"] = cfg["lr"] * (1.0 - frames / cfg["total_frames"])
+                group["lr"] = cfg["lr"] * decay
+        if cfg["entropy_schedule"] == "linear":  # ClipPPOLoss keeps the coefficient as a buffer
+            loss_module.entropy_coeff.fill_(cfg["entropy_coeff"] * decay)
         frames += data.numel()
-        steps_done, kls, stopped = 0, [], False
+        steps_done, kls, entropies, stopped = 0, [], [], False
         for _ in range(cfg["epochs"]):
             with torch.no_grad():
                 advantage(data)
@@ -401,6 +409,7 @@ def train(cfg: dict) -> dict:
                 torch.nn.utils.clip_grad_norm_(loss_module.parameters(), cfg["max_grad_norm"])
                 optimizer.step()
                 last_loss = float(loss.detach())
+                entropies.append(float(losses["entropy"]))
                 steps_done += 1
             if stopped:
                 break
@@ -409,6 +418,9 @@ def train(cfg: dict) -> dict:
         ep_returns = data["next", "episode_reward"][done]
         steps_per_epoch = -(-data.numel() // cfg["minibatch_size"])
         scalars = {"loss": last_loss, "lr": optimizer.param_groups[0]["lr"], "approx_kl": max(kls),
+                   "entropy_coeff": float(loss_module.entropy_coeff),
+                   # the policy's mean entropy over the minibatches it trained on (nats; ln 3 = 1.10 is uniform)
+                   **({"entropy": sum(entropies) / len(entropies)} if entropies else {}),
                    "epochs_run": steps_done / steps_per_epoch,
                    "env_steps_per_s": (frames - start_frames) / (time.perf_counter() - t_start)}
         if ep_returns.numel():

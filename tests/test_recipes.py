@@ -117,6 +117,12 @@ def test_ppo_brp_quick_iterations(evae_run, tmp_path):
                                "target_kl=1e-12"])
     assert resumed["frames"] == 384 and resumed["history"]["eval_frames"] == [0, 256, 384]
     assert _csv(scalars / "epochs_run.csv")[-1] == (384, 0.5)
+    # the entropy bonus anneals linearly to 0 with the lr, from the frames before each rollout: 0 and 128 of 256,
+    # then 256 of the resumed run's 384
+    coeffs = _csv(scalars / "entropy_coeff.csv")
+    assert [f for f, _ in coeffs] == [128, 256, 384]
+    assert [c for _, c in coeffs] == pytest.approx([0.01, 0.005, 0.01 / 3])
+    assert all(0 < h <= math.log(3) + 1e-6 for _, h in _csv(scalars / "entropy.csv"))  # 3 headings: at most ln 3
     # the k3 estimator is never negative; a NaN (a broken log-prob) fails here too
     assert all(math.isfinite(kl) and kl >= 0 for _, kl in _csv(scalars / "approx_kl.csv"))
     assert (tmp_path / "ppo" / "learning_curve.png").stat().st_size > 5000
@@ -180,7 +186,8 @@ def test_ppo_brp_env_observes_latents_and_lateral_and_scales_the_reward(evae_run
 
 @pytest.mark.parametrize("arg, match", [("lr_schedule=cosine", "lr_schedule"), ("reward_scale=0", "reward_scale"),
                                         ("select=best", "select"), ("target_kl=0", "target_kl"),
-                                        ("eval_episodes=501", "eval_episodes")])
+                                        ("eval_episodes=501", "eval_episodes"),
+                                        ("entropy_schedule=cosine", "entropy_schedule")])
 def test_ppo_brp_rejects_bad_arguments(arg, match):
     with pytest.raises(ValueError, match=match):
         _load("ppo_brp").main([arg, "wandb_mode=disabled"])
