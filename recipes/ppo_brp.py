@@ -389,8 +389,8 @@ def train(cfg: dict) -> dict:
         if cfg["lr_schedule"] == "linear":
             for group in optimizer.param_groups:
                 group["lr"] = cfg["lr"] * decay
-        if cfg["entropy_schedule"] == "linear":  # ClipPPOLoss keeps the coefficient as a buffer
-            loss_module.entropy_coeff.fill_(cfg["entropy_coeff"] * decay)
+        # ClipPPOLoss keeps the coefficient as a buffer, which a resumed checkpoint restores: set it either way
+        loss_module.entropy_coeff.fill_(cfg["entropy_coeff"] * (decay if cfg["entropy_schedule"] == "linear" else 1.0))
         frames += data.numel()
         steps_done, kls, entropies, stopped = 0, [], [], False
         for _ in range(cfg["epochs"]):

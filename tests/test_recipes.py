@@ -122,6 +122,7 @@ def test_ppo_brp_quick_iterations(evae_run, tmp_path):
     coeffs = _csv(scalars / "entropy_coeff.csv")
     assert [f for f, _ in coeffs] == [128, 256, 384]
     assert [c for _, c in coeffs] == pytest.approx([0.01, 0.005, 0.01 / 3])
+    assert [lr for _, lr in _csv(scalars / "lr.csv")] == pytest.approx([3e-4, 1.5e-4, 1e-4])  # the lr alike
     assert all(0 < h <= math.log(3) + 1e-6 for _, h in _csv(scalars / "entropy.csv"))  # 3 headings: at most ln 3
     # the k3 estimator is never negative; a NaN (a broken log-prob) fails here too
     assert all(math.isfinite(kl) and kl >= 0 for _, kl in _csv(scalars / "approx_kl.csv"))
