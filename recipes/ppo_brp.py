@@ -4,7 +4,7 @@
     python recipes/ppo_brp.py preset=quick             # minutes: a small end-to-end run of every component
     python recipes/ppo_brp.py representation=xy seed=1 # BRP-xy
     python recipes/ppo_brp.py evae=outputs/evae/checkpoints/last.pt   # use a pretrained eVAE
-    python recipes/ppo_brp.py resume=outputs/ppo_brp/checkpoints/last.pt  # continue a stopped run
+    python recipes/ppo_brp.py resume=outputs/ppo_brp/checkpoints/last.pt  # continue a stopped run, its config
 
 Method: (1) the drone flies the training course; an EventSimulator turns its camera frames into events;
 (2) a frozen eVAE encoder (pretrained first with recipes/train_evae.py when none is given, and cached)
@@ -494,8 +494,26 @@ def train(cfg: dict) -> dict:
             "evae": evae_path, "summary": summary}
 
 
+# what a checkpoint saved before a config key existed was trained with (newer defaults differ)
+LEGACY_CONFIG = {"entropy_schedule": "constant"}
+
+
+def resolve_config(argv: list[str]) -> dict:
+    """The run's config from ``key=value`` arguments. With ``resume=PATH`` the checkpoint's own config is the base
+    (the run goes on as it started: same ``out``, seed, schedules) and the arguments override it key by key;
+    keys the checkpoint predates take ``LEGACY_CONFIG``'s value, then ``DEFAULTS``'."""
+    cfg = parse_config(DEFAULTS, argv, PRESETS)
+    if not cfg["resume"]:
+        return cfg
+    path = pathlib.Path(cfg["resume"])
+    if not path.is_file():
+        raise ValueError(f"resume must be a checkpoint file (checkpoints/last.pt of a run), got {str(path)!r}.")
+    saved = torch.load(path, weights_only=False)["config"]
+    return parse_config({**DEFAULTS, **LEGACY_CONFIG, **saved}, argv, PRESETS)
+
+
 def main(argv=None) -> dict:
-    return train(parse_config(DEFAULTS, sys.argv[1:] if argv is None else argv, PRESETS))
+    return train(resolve_config(sys.argv[1:] if argv is None else list(argv)))
 
 
 if __name__ == "__main__":

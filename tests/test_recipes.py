@@ -111,6 +111,10 @@ def test_ppo_brp_quick_iterations(evae_run, tmp_path):
     assert sampled[0]["mean_distance"] == sampled[1]["mean_distance"]
     scalars = tmp_path / "ppo" / "csv" / "ppo_brp" / "scalars"
     assert _csv(scalars / "epochs_run.csv") == [(128, 2.0), (256, 2.0)]  # KL stayed under 1.5 x target_kl=0.01
+    # resume= alone continues the run as it started (its out, its rollout size); arguments override key by key
+    cfg = ppo.resolve_config([f"resume={result['last_checkpoint']}", "total_frames=384"])
+    assert cfg["out"] == str(tmp_path / "ppo") and cfg["frames_per_batch"] == 128 and cfg["num_envs"] == 2
+    assert cfg["total_frames"] == 384 and cfg["entropy_schedule"] == "linear"
     # the checkpoint loads into a fresh loss module and resumes; a target_kl no update can keep (its first minibatch
     # meets the collecting policy, KL 0; the second, one gradient step later, stops the rollout) runs 1 of 2 steps
     resumed = ppo.main(args + ["total_frames=384", f"resume={result['last_checkpoint']}", "wandb_mode=disabled",
@@ -188,10 +192,22 @@ def test_ppo_brp_env_observes_latents_and_lateral_and_scales_the_reward(evae_run
 @pytest.mark.parametrize("arg, match", [("lr_schedule=cosine", "lr_schedule"), ("reward_scale=0", "reward_scale"),
                                         ("select=best", "select"), ("target_kl=0", "target_kl"),
                                         ("eval_episodes=501", "eval_episodes"),
-                                        ("entropy_schedule=cosine", "entropy_schedule")])
+                                        ("entropy_schedule=cosine", "entropy_schedule"),
+                                        ("resume=no/such/last.pt", "resume")])
 def test_ppo_brp_rejects_bad_arguments(arg, match):
     with pytest.raises(ValueError, match=match):
         _load("ppo_brp").main([arg, "wandb_mode=disabled"])
+
+
+def test_ppo_brp_resume_takes_the_checkpoints_config(tmp_path):
+    ppo = _load("ppo_brp")
+    # a checkpoint from before entropy_schedule existed was trained with a fixed bonus: resuming it keeps that
+    saved = {k: v for k, v in ppo.DEFAULTS.items() if k != "entropy_schedule"}
+    torch.save({"config": {**saved, "seed": 3, "out": str(tmp_path / "run"), "lr": 1e-4}}, tmp_path / "last.pt")
+    cfg = ppo.resolve_config([f"resume={tmp_path / 'last.pt'}", "lr=2e-4"])
+    assert (cfg["seed"], cfg["out"], cfg["lr"]) == (3, str(tmp_path / "run"), 2e-4)
+    assert cfg["entropy_schedule"] == "constant" and cfg["resume"] == str(tmp_path / "last.pt")
+    assert ppo.resolve_config(["seed=5"])["entropy_schedule"] == "linear"  # a fresh run: today's defaults
 
 
 @pytest.mark.parametrize("arg, match", [("lane=test", "lane"), ("episodes=0", "episodes"), ("layouts=random", "layouts"),
