@@ -136,6 +136,14 @@ PRESETS = {
 VALIDATION_EPISODES_MAX = 500
 # how evaluation episodes choose actions: the most likely one, or drawn from the policy as in training
 EVAL_POLICIES = {"greedy": ExplorationType.DETERMINISTIC, "sampled": ExplorationType.RANDOM}
+# what a checkpoint saved before a config key existed was trained with (newer defaults differ)
+LEGACY_CONFIG = {"entropy_schedule": "constant"}
+
+
+def checkpoint_config(ckpt: dict) -> dict:
+    """The full config a checkpoint was trained with: its saved one, and for keys it predates their old value
+    (``LEGACY_CONFIG``), else ``DEFAULTS``'."""
+    return {**DEFAULTS, **LEGACY_CONFIG, **ckpt["config"]}
 
 
 def pretrained_evae(cfg) -> pathlib.Path:
@@ -232,7 +240,7 @@ def load_policy(path: str | pathlib.Path, lane: str = "heldout", seed: int = 10_
     ``(actor, env, cfg)``.
     """
     ckpt = torch.load(path, weights_only=False)
-    cfg = {**DEFAULTS, **ckpt["config"], **overrides}
+    cfg = {**checkpoint_config(ckpt), **overrides}
     env = make_env(cfg, ckpt["evae"], lane, seed=seed, num_envs=num_envs or cfg["num_envs"], obs_norm=ckpt["obs_norm"])
     actor, critic = make_models(cfg, env.observation_spec["observation"].shape[-1], env.action_spec)
     make_loss(cfg, actor, critic).load_state_dict(ckpt["loss_module"])  # the loss module shares the weights
@@ -494,22 +502,17 @@ def train(cfg: dict) -> dict:
             "evae": evae_path, "summary": summary}
 
 
-# what a checkpoint saved before a config key existed was trained with (newer defaults differ)
-LEGACY_CONFIG = {"entropy_schedule": "constant"}
-
-
 def resolve_config(argv: list[str]) -> dict:
     """The run's config from ``key=value`` arguments. With ``resume=PATH`` the checkpoint's own config is the base
-    (the run goes on as it started: same ``out``, seed, schedules) and the arguments override it key by key;
-    keys the checkpoint predates take ``LEGACY_CONFIG``'s value, then ``DEFAULTS``'."""
+    (``checkpoint_config``: the run goes on as it started, same ``out``, seed, schedules) and the arguments
+    override it key by key."""
     cfg = parse_config(DEFAULTS, argv, PRESETS)
     if not cfg["resume"]:
         return cfg
     path = pathlib.Path(cfg["resume"])
     if not path.is_file():
         raise ValueError(f"resume must be a checkpoint file (checkpoints/last.pt of a run), got {str(path)!r}.")
-    saved = torch.load(path, weights_only=False)["config"]
-    return parse_config({**DEFAULTS, **LEGACY_CONFIG, **saved}, argv, PRESETS)
+    return parse_config(checkpoint_config(torch.load(path, weights_only=False)), argv, PRESETS)
 
 
 def main(argv=None) -> dict:
