@@ -84,7 +84,7 @@ def test_checkpoint_round_trip(tmp_path):
     assert torch.equal(loaded.encode(values, offsets, window)[0], vae.encode(values, offsets, window)[0])
     assert torch.load(tmp_path / "m.pt", weights_only=False)["step"] == 7
     torch.save({"weights": 1}, tmp_path / "bad.pt")
-    with pytest.raises(ValueError, match="not an EventVAE checkpoint"):
+    with pytest.raises(ValueError, match="bad.pt has no 'kind' entry.*expected an 'evae' checkpoint"):
         EventVAE.load(tmp_path / "bad.pt")
 
 

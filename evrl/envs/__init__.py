@@ -14,19 +14,21 @@ from evrl.envs.synthetic import MovingBarEnv
 from evrl.envs.torchrl_env import DroneTorchEnv, make_drone_env
 
 _ENTRY = "evrl.envs.drone:DroneObstacleEnv"
+# the id (with its version, see DroneObstacleEnv's version history) that policy checkpoints record and check
+ENV_ID = f"evrl/DroneObstacles-v{DroneObstacleEnv.VERSION}"
 
 
 def _register() -> None:
-    if "evrl/DroneObstacles-v0" in gym.registry:
+    if ENV_ID in gym.registry:
         return
-    gym.register(id="evrl/DroneObstacles-v0", entry_point=_ENTRY)
+    gym.register(id=ENV_ID, entry_point=_ENTRY)
     for course in ("poles", "cones", "gates"):
         for variant, tag in (("train", ""), ("texture", "Texture"), ("shape", "Shape"),
                              ("texture_shape", "TextureShape")):
-            gym.register(id=f"evrl/Drone{course.capitalize()}{tag}-v0", entry_point=_ENTRY,
+            gym.register(id=f"evrl/Drone{course.capitalize()}{tag}-v{DroneObstacleEnv.VERSION}", entry_point=_ENTRY,
                          kwargs={"course": course, "variant": variant})
 
 
 _register()
 
-__all__ = ["DroneObstacleEnv", "DroneTorchEnv", "MovingBarEnv", "make_drone_env"]
+__all__ = ["ENV_ID", "DroneObstacleEnv", "DroneTorchEnv", "MovingBarEnv", "make_drone_env"]

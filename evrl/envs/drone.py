@@ -57,6 +57,11 @@ class DroneObstacleEnv(gym.Env):
             heart. Only the lane flown moves: with ``lane="train"`` the held-out lane keeps its layout; with
             ``lane="heldout"`` every evaluation episode gets a held-out-lane layout of its own.
 
+    Version History:
+        * v0: the first versioned env (2026-12-16): swept-capsule collisions, ``"lateral"`` in the observation,
+          ``randomize_layout``, obstacles culled beyond ``view_distance``. Policy checkpoints record the id
+          they were trained on and are refused, with a message, by an evrl whose env has another version.
+
     Examples:
         >>> from evrl.envs.drone import DroneObstacleEnv
         >>> env = DroneObstacleEnv(course="poles", control_hz=200, camera_size=32)
@@ -69,6 +74,7 @@ class DroneObstacleEnv(gym.Env):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+    VERSION = 0  # the ids' -vN: bumped (and written in the version history) whenever a behaviour changes
 
     def __init__(
         self,

@@ -167,18 +167,39 @@ class EventVAE(nn.Module):
 
     # ------------------------------------------------------------------ checkpoints
     def save(self, path: str | pathlib.Path, **extra) -> None:
-        """Write weights with the full config (and any ``extra`` entries, e.g. the training step)."""
-        torch.save({"config": dataclasses.asdict(self.config), "state_dict": self.state_dict(), **extra}, path)
+        """Write weights with the full config (and any ``extra`` entries, e.g. the training step), atomically."""
+        from evrl.checkpoints import atomic_save
+
+        atomic_save({"kind": "evae", "format": 1, **self.payload(), **extra}, path)
+
+    def payload(self) -> dict:
+        """What rebuilds this model anywhere: its config and weights (:meth:`from_payload` reads it)."""
+        return {"config": dataclasses.asdict(self.config), "state_dict": self.state_dict()}
+
+    @classmethod
+    def from_payload(cls, payload: dict) -> EventVAE:
+        """The model of a :meth:`payload` dict (a checkpoint's, or one embedded in a policy checkpoint)."""
+        model = cls(EventVAEConfig.from_dict(payload["config"]))
+        model.load_state_dict(payload["state_dict"])
+        return model
 
     @classmethod
     def load(cls, path: str | pathlib.Path, map_location: str | torch.device = "cpu") -> EventVAE:
-        """Rebuild a model from a checkpoint written by :meth:`save` (needs nothing else)."""
-        ckpt = torch.load(path, map_location=map_location, weights_only=False)
-        if "config" not in ckpt or "state_dict" not in ckpt:
-            raise ValueError(f"{path} is not an EventVAE checkpoint (keys: {sorted(ckpt)[:6]}).")
-        model = cls(EventVAEConfig.from_dict(ckpt["config"]))
-        model.load_state_dict(ckpt["state_dict"])
-        return model
+        """Rebuild a model from a checkpoint written by :meth:`save` (needs nothing else).
+
+        A missing, empty, truncated or foreign file (a policy checkpoint, say) is an error naming the file.
+        """
+        from evrl.checkpoints import load_checkpoint
+
+        try:
+            ckpt = load_checkpoint(path, "evae", map_location=map_location)
+        except ValueError as exc:
+            if "has no 'kind' entry" not in str(exc):
+                raise
+            ckpt = torch.load(path, map_location=map_location, weights_only=False)  # written before "kind" existed
+            if "config" not in ckpt or "state_dict" not in ckpt:
+                raise
+        return cls.from_payload(ckpt)
 
 
 class _MeanEncoder(nn.Module):

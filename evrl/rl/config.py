@@ -1,0 +1,360 @@
+"""Typed configs of evrl's recipes (Hydra structured configs): one dataclass per concern, checked at start.
+
+Hydra composes the YAML under ``recipes/config/`` over these schemas, so a wrong type or an unknown key fails
+before any work starts, naming the key; the ranges no type can express are checked in ``__post_init__``, which
+:func:`to_config` runs. A run saves its resolved config with every checkpoint (:func:`as_dict`), and
+:func:`from_dict` rebuilds it, refusing keys a checkpoint predates unless they are given.
+
+Examples:
+    >>> from omegaconf import OmegaConf
+    >>> cfg = to_config(OmegaConf.merge(OmegaConf.structured(PPOBRPConfig), OmegaConf.from_dotlist(["ppo.lr=1e-4"])))
+    >>> cfg.ppo.lr, value(cfg.env.course), cfg.ppo.lr_schedule == "linear"
+    (0.0001, 'poles', True)
+    >>> from_dict(PPOBRPConfig, as_dict(cfg)) == cfg
+    True
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+import hashlib
+import json
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+from omegaconf import DictConfig, OmegaConf
+
+T = TypeVar("T")
+
+
+class Course(str, enum.Enum):
+    poles = "poles"
+    cones = "cones"
+    gates = "gates"
+
+
+class Variant(str, enum.Enum):
+    train = "train"
+    texture = "texture"
+    shape = "shape"
+    texture_shape = "texture_shape"
+
+
+class Layouts(str, enum.Enum):
+    fixed = "fixed"
+    fresh = "fresh"
+
+
+class Schedule(str, enum.Enum):
+    linear = "linear"
+    constant = "constant"
+
+
+class Select(str, enum.Enum):
+    validation = "validation"
+    last = "last"
+
+
+class EvalPolicy(str, enum.Enum):
+    greedy = "greedy"
+    sampled = "sampled"
+
+
+class Window(str, enum.Enum):
+    count = "count"
+    step = "step"
+
+
+class CriticLoss(str, enum.Enum):
+    smooth_l1 = "smooth_l1"  # TorchRL ClipPPOLoss's default
+    l2 = "l2"                # Stable-Baselines3's (the paper's code)
+
+
+class Lane(str, enum.Enum):
+    heldout = "heldout"
+    train = "train"
+
+
+class WandbMode(str, enum.Enum):
+    offline = "offline"
+    online = "online"
+    disabled = "disabled"
+
+
+def _positive(name: str, value, allow_none: bool = False) -> None:
+    if value is None and allow_none:
+        return
+    if value is None or not value > 0:
+        raise ValueError(f"{name} must be positive{' or None' if allow_none else ''}, got {value!r}.")
+
+
+@dataclass
+class EnvConfig:
+    """The drone course a policy flies and the event camera it sees it with."""
+
+    course: Course = Course.poles
+    variant: Variant = Variant.train    # texture / shape / texture_shape: the evaluation variants
+    control_hz: float = 200.0
+    speed: float = 20.0                 # m/s
+    threshold: float = 0.2              # event camera contrast threshold (log intensity)
+    train_lane: int | None = None       # None: a random training lane per episode; k: lane k alone (the paper's code)
+    randomize_layout: bool = True       # training lanes get fresh obstacle positions at every reset
+    heldout_layouts: Layouts = Layouts.fixed  # evaluation: the held-out lane's one layout, or a fresh one per episode
+    dead_pixels: float = 0.0            # fraction of dead pixels (PixelDropout, one mask per episode)
+    background_rate_hz: float = 0.0     # background-activity noise per pixel (BackgroundActivity)
+    num_envs: int = 8                   # courses stepped together (a SerialEnv)
+
+    def __post_init__(self):
+        _positive("env.control_hz", self.control_hz)
+        _positive("env.speed", self.speed)
+        _positive("env.threshold", self.threshold)
+        _positive("env.num_envs", self.num_envs)
+        if not 0.0 <= self.dead_pixels <= 1.0:
+            raise ValueError(f"env.dead_pixels must be a fraction in [0, 1], got {self.dead_pixels!r}.")
+        if self.background_rate_hz < 0:
+            raise ValueError(f"env.background_rate_hz must be >= 0, got {self.background_rate_hz!r}.")
+        if self.train_lane is not None and self.train_lane < 0:
+            raise ValueError(f"env.train_lane must be a lane index >= 0 or None, got {self.train_lane!r}.")
+
+
+@dataclass
+class EVAEConfig:
+    """What an eVAE is pretrained on and how; its hash names the immutable cached checkpoint."""
+
+    data: str | None = None             # an EventDataset directory; None: collect one
+    collect_steps: int = 30000          # env steps to collect (split over the courses)
+    courses: list[Course] = field(default_factory=lambda: [Course.poles, Course.cones, Course.gates])
+    control_hz: float = 200.0
+    threshold: float = 0.2
+    use_polarity: bool = True           # BRP-full (x, y, p) or BRP-xy (x, y)
+    widths: list[int] = field(default_factory=lambda: [64, 128, 1024])  # event context network (the paper's code)
+    latent_dim: int = 8
+    steps: int = 20000                  # optimiser steps
+    batch_size: int = 50                # windows per batch (paper: 50)
+    window: Window = Window.count       # count: events_per_window events (the paper); step: one control period
+    events_per_window: int = 2000
+    lr: float = 1e-3
+    kl_warmup_steps: int = 1000
+    kl_anneal_steps: int = 4000
+    kl_max_weight: float = 1e-5
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("collect_steps", "latent_dim", "steps", "batch_size", "events_per_window", "lr"):
+            _positive(f"evae.{name}", getattr(self, name))
+        if not self.courses:
+            raise ValueError("evae.courses must name at least one course, got [].")
+
+
+@dataclass
+class RepresentationConfig:
+    """What the policy observes: a name from :data:`evrl.rl.representations.REPRESENTATIONS` and its options."""
+
+    name: str = "full"
+    evae: str | None = None             # a pretrained eVAE checkpoint; None: pretrain one (cached by its config)
+    frame_stack: int = 3                # the latest latents stacked (torchrl's CatFrames)
+    lateral_obs: bool = True            # append the drone's lane offset (the lane walls are invisible geofences)
+    obs_norm_steps: int = 2000          # random-policy steps for ObservationNorm's statistics (0: off)
+    hidden: list[int] = field(default_factory=lambda: [64, 64])  # policy and value MLPs
+
+    def __post_init__(self):
+        from evrl.rl.representations import REPRESENTATIONS
+
+        if self.name not in REPRESENTATIONS:
+            raise ValueError(f"representation.name must be one of {sorted(REPRESENTATIONS)}, got {self.name!r}.")
+        _positive("representation.frame_stack", self.frame_stack)
+        if self.obs_norm_steps < 0:
+            raise ValueError(f"representation.obs_norm_steps must be >= 0, got {self.obs_norm_steps!r}.")
+
+
+@dataclass
+class PPOConfig:
+    """PPO (TorchRL's Collector, GAE, ClipPPOLoss) and its schedules."""
+
+    total_frames: int = 500_000
+    frames_per_batch: int = 2048
+    minibatch_size: int = 64            # paper: 32
+    epochs: int = 8
+    lr: float = 3e-4                    # paper: 1e-4 constant
+    lr_schedule: Schedule = Schedule.linear
+    reward_scale: float = 0.01          # PPO sees reward * reward_scale (logged returns stay unscaled)
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_epsilon: float = 0.2
+    entropy_coeff: float = 0.01
+    entropy_schedule: Schedule = Schedule.linear
+    critic_coeff: float = 0.5
+    critic_loss: CriticLoss = CriticLoss.smooth_l1  # ClipPPOLoss's loss_critic_type
+    max_grad_norm: float = 0.5
+    target_kl: float | None = 0.01      # stop a rollout's epochs past 1.5 x this (SB3's rule); None: off
+    max_minutes: float | None = None    # stop training after this many minutes (then save and test)
+
+    def __post_init__(self):
+        for name in ("total_frames", "frames_per_batch", "minibatch_size", "epochs", "lr", "reward_scale"):
+            _positive(f"ppo.{name}", getattr(self, name))
+        _positive("ppo.target_kl", self.target_kl, allow_none=True)
+        _positive("ppo.max_minutes", self.max_minutes, allow_none=True)
+
+
+# periodic evaluations reset from seeds seed * 1000 + [0, eval_episodes), the final test from seed * 1000 + 500 + ...
+VALIDATION_EPISODES_MAX = 500
+
+
+@dataclass
+class EvalConfig:
+    """Validation during training and the final test on the held-out lane."""
+
+    select: Select = Select.validation  # the delivered policy: best periodic validation success, or the last one
+    eval_every: int = 10                # collector iterations between validations
+    eval_episodes: int = 8
+    final_eval_episodes: int = 40
+
+    def __post_init__(self):
+        _positive("eval.eval_every", self.eval_every)
+        _positive("eval.final_eval_episodes", self.final_eval_episodes)
+        if not 0 < self.eval_episodes <= VALIDATION_EPISODES_MAX:
+            raise ValueError(f"eval.eval_episodes must be in [1, {VALIDATION_EPISODES_MAX}] (its reset seeds must not "
+                             f"reach the final test's), got {self.eval_episodes!r}.")
+
+
+@dataclass
+class LoggerConfig:
+    """Where a run's numbers go and how often (in the run's own steps: PPO rollouts, eVAE optimiser steps)."""
+
+    wandb_mode: WandbMode = WandbMode.offline  # offline: no account, no network (``wandb sync`` uploads later)
+    checkpoint_every: int = 5           # steps between checkpoints: PPO rollouts, eVAE optimiser steps
+    log_every: int = 50                 # eVAE optimiser steps between logged scalars (PPO logs every rollout)
+    progress: bool = True               # tqdm bars
+
+
+@dataclass
+class PPOBRPConfig:
+    """``recipes/ppo_brp.py``: PPO on a representation of the drone's event camera."""
+
+    seed: int = 0
+    out: str = "outputs/ppo_brp"
+    device: str = "cpu"
+    threads: int = 2
+    resume: str | None = None           # a run's checkpoints/last.pt: continue it with its saved config
+    env: EnvConfig = field(default_factory=EnvConfig)
+    representation: RepresentationConfig = field(default_factory=RepresentationConfig)
+    evae: EVAEConfig = field(default_factory=EVAEConfig)  # the pretraining when representation.evae is None
+    evae_cache: str = "outputs/evae_cache"  # pretrained eVAEs, one directory per config hash (evae-{hash}/evae.pt)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    evae_logger: LoggerConfig = field(default_factory=lambda: LoggerConfig(checkpoint_every=500))  # the pretraining's
+
+    def __post_init__(self):
+        _positive("threads", self.threads)
+
+
+@dataclass
+class TrainEVAEConfig:
+    """``recipes/train_evae.py``: pretrain an eVAE."""
+
+    out: str = "outputs/evae"
+    threads: int = 2
+    resume: str | None = None
+    evae: EVAEConfig = field(default_factory=EVAEConfig)
+    logger: LoggerConfig = field(default_factory=lambda: LoggerConfig(checkpoint_every=1000))
+
+
+@dataclass
+class EvaluateConfig:
+    """``recipes/evaluate_brp.py``: fly a trained policy."""
+
+    checkpoint: str | None = None       # a ppo_brp.py checkpoint (checkpoints/best.pt: the delivered policy)
+    lane: Lane = Lane.heldout           # heldout: the held-out lane; train: the training lanes with unseen layouts
+    layouts: Layouts | None = None      # None: fixed on the held-out lane, fresh on the training lanes
+    episodes: int = 40
+    policy: EvalPolicy = EvalPolicy.greedy
+    seed: int = 20_000                  # start positions (and fresh layouts) are drawn from seed + episode
+    num_envs: int = 8
+    threads: int = 2
+    out: str | None = None              # where the result JSON goes; None: the checkpoint's run directory
+
+    def __post_init__(self):
+        _positive("episodes", self.episodes)
+        _positive("num_envs", self.num_envs)
+
+
+@dataclass
+class CompareRunsConfig:
+    """``recipes/compare_runs.py``: curves and a table of several runs."""
+
+    runs: list[str] = field(default_factory=list)
+    labels: list[str] = field(default_factory=list)
+    out: str = "outputs/compare_runs.png"
+    title: str | None = None
+    smooth: int = 10                    # the training-return panel's running mean, in rollouts
+
+    def __post_init__(self):
+        if not self.runs:
+            raise ValueError("runs must list ppo_brp.py run directories, e.g. runs=[outputs/a,outputs/b]; got [].")
+        _positive("smooth", self.smooth)
+        if self.labels and len(self.labels) != len(self.runs):
+            raise ValueError(f"labels must give one label per run ({len(self.runs)}), got {self.labels!r}.")
+
+
+def value(x) -> str:
+    """An enum member's value (a config's choice as the plain string it was given as); other values unchanged."""
+    return x.value if isinstance(x, enum.Enum) else x
+
+
+def register_configs() -> None:
+    """Store the schemas in Hydra's ConfigStore: a recipe's YAML names its schema first in its defaults list."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    # every recipe: the run directory is the recipe's own `out` (Hydra keeps to the working directory and writes
+    # no outputs/ of its own); its log goes to the terminal
+    cs.store(name="evrl_hydra", package="_global_", node={
+        "hydra": {"run": {"dir": "."}, "output_subdir": None, "job": {"chdir": False}}})
+    for name, node in (("ppo_brp_schema", PPOBRPConfig), ("train_evae_schema", TrainEVAEConfig),
+                       ("evaluate_schema", EvaluateConfig), ("compare_runs_schema", CompareRunsConfig)):
+        cs.store(name=name, node=node)
+
+
+def to_config(cfg: DictConfig) -> Any:
+    """The typed dataclass of a composed Hydra config, with every range check run."""
+    return OmegaConf.to_object(cfg)
+
+
+def as_dict(cfg) -> dict:
+    """A config as plain JSON-able data (enums as their names): what checkpoints and summaries store."""
+    return OmegaConf.to_container(OmegaConf.structured(cfg), resolve=True, enum_to_str=True)
+
+
+def from_dict(schema: type[T], data: dict, overrides: dict | None = None) -> T:
+    """Rebuild a saved config; ``overrides`` (dotted key -> value) replace saved values, type-checked.
+
+    A key the schema has and the saved config lacks (the checkpoint predates it) is refused, naming it,
+    unless ``overrides`` give it: a run never silently takes a newer default it was not trained with.
+    """
+    overrides = overrides or {}
+    saved = _leaf_keys(data)
+    missing = sorted(k for k in _leaf_keys(as_dict(schema())) if k not in saved and k not in overrides)
+    if missing:
+        raise ValueError(f"the saved config has no value for {missing} (it predates these keys); pass them "
+                         f"explicitly, e.g. {missing[0]}=...")
+    merged = OmegaConf.merge(OmegaConf.structured(schema), data)
+    for key, value in overrides.items():
+        OmegaConf.update(merged, key, value, merge=False)
+    return to_config(merged)
+
+
+def _leaf_keys(data: dict, prefix: str = "") -> set[str]:
+    keys = set()
+    for k, v in data.items():
+        if isinstance(v, dict) and v:
+            keys |= _leaf_keys(v, f"{prefix}{k}.")
+        else:
+            keys.add(f"{prefix}{k}")
+    return keys
+
+
+def config_hash(cfg) -> str:
+    """A short content hash of a config (sorted JSON): the name of what it produces, e.g. a cached eVAE."""
+    data = as_dict(cfg) if dataclasses.is_dataclass(cfg) else cfg
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]

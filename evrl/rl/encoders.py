@@ -1,0 +1,82 @@
+"""The frozen eVAE a policy sees through: given, or pretrained once per config and cached immutably; checked.
+
+A policy checkpoint embeds the eVAE it was trained with (:func:`evae_payload`: config, weights and the
+SHA-256 of the file they came from), so it loads anywhere without the original file. A pretrained eVAE is
+cached as ``{cache}/evae-{hash}/evae.pt``, the hash being that of its full :class:`~evrl.rl.config.EVAEConfig`:
+a later pretraining with other settings goes elsewhere, and a finished ``evae.pt`` is never rewritten.
+:func:`check_encoder_fits` refuses an env whose camera differs from the one the eVAE learnt from.
+"""
+from __future__ import annotations
+
+import logging
+import pathlib
+import shutil
+
+from evrl.checkpoints import file_sha256, load_checkpoint
+from evrl.rl.config import EnvConfig, EVAEConfig, LoggerConfig, config_hash
+from evrl.rl.representations import Representation
+
+log = logging.getLogger(__name__)
+
+# the env settings an eVAE is trained for, and where its config records them
+CAMERA_KEYS = ("threshold", "control_hz")
+
+
+def evae_payload(path: str | pathlib.Path) -> dict:
+    """An eVAE checkpoint's config and weights, with the file's SHA-256 and path (what policy checkpoints embed)."""
+    ckpt = load_checkpoint(path, "evae")
+    return {"config": ckpt["config"], "state_dict": ckpt["state_dict"], "sha256": file_sha256(path),
+            "source": str(path)}
+
+
+def check_encoder_fits(evae: dict, env: EnvConfig, rep: Representation, allow: tuple[str, ...] = ()) -> None:
+    """Refuse (``ValueError`` naming both values) an env or representation the eVAE was not trained for.
+
+    ``allow`` names the camera keys (``"threshold"``, ``"control_hz"``) an experiment changes on purpose
+    (a robustness sweep evaluates a policy at other rates and thresholds).
+    """
+    config = evae["config"]
+    if config.get("use_polarity") != rep.use_polarity:
+        raise ValueError(f"the eVAE ({evae.get('source', 'embedded')}) has use_polarity={config.get('use_polarity')}, "
+                         f"but representation {rep.name!r} needs use_polarity={rep.use_polarity}.")
+    trained = config.get("extra", {})
+    for key in CAMERA_KEYS:
+        if key in allow or key not in trained:
+            continue
+        if float(trained[key]) != float(getattr(env, key)):
+            raise ValueError(f"env.{key}={getattr(env, key)} differs from the {key}={trained[key]} the eVAE "
+                             f"({evae.get('source', 'embedded')}) was trained with; use an eVAE trained for it, "
+                             f"or allow the mismatch on purpose.")
+
+
+def pretrained_evae(cfg: EVAEConfig, cache: str | pathlib.Path, logger: LoggerConfig) -> pathlib.Path:
+    """The cached eVAE of ``cfg`` (``{cache}/evae-{hash}/evae.pt``), pretrained first when it is not there.
+
+    An interrupted pretraining resumes from its ``checkpoints/last.pt``; once it finishes, ``evae.pt`` is
+    written once (atomically) and used from then on.
+    """
+    from evrl.rl.evae_training import train_evae
+
+    run = pathlib.Path(cache) / f"evae-{config_hash(cfg)}"
+    final = run / "evae.pt"
+    if final.is_file():
+        log.info("using the cached eVAE %s", final)
+        return final
+    last = run / "checkpoints" / "last.pt"
+    resume = None
+    if last.is_file():
+        done = load_checkpoint(last, "evae")
+        resume = last if int(done["step"]) < cfg.steps else None
+        if resume is None:  # finished, but evae.pt was not yet written
+            _publish(last, final)
+            return final
+    log.info("pretraining the eVAE (%d steps) into %s", cfg.steps, run)
+    train_evae(cfg, run, logger, resume=resume)
+    _publish(last, final)
+    return final
+
+
+def _publish(last: pathlib.Path, final: pathlib.Path) -> None:
+    tmp = final.with_suffix(".tmp")
+    shutil.copyfile(last, tmp)
+    tmp.replace(final)

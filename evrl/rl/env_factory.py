@@ -1,0 +1,108 @@
+"""The env a policy trains and is tested in: drone course -> events [-> corruption] -> representation.
+
+Examples:
+    >>> from evrl.modules import EventVAE
+    >>> from evrl.rl.config import EnvConfig, RepresentationConfig, value
+    >>> vae = EventVAE(sensor_size=(64, 64), widths=(8, 16, 32), extra={"threshold": 0.2, "control_hz": 200.0})
+    >>> factory = EnvFactory(EnvConfig(), RepresentationConfig(), vae.payload())
+    >>> env = factory.make(lane="heldout", seed=0)
+    >>> env.reset()["observation"].shape  # 3 latents of 8 and the lateral offset
+    torch.Size([25])
+    >>> env.close()
+"""
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import torch
+from torchrl.envs import (
+    Compose,
+    EnvBase,
+    ObservationNorm,
+    RewardScaling,
+    RewardSum,
+    SerialEnv,
+    StepCounter,
+    TransformedEnv,
+)
+
+from evrl.envs import make_drone_env
+from evrl.rl.config import EnvConfig, RepresentationConfig, value
+from evrl.rl.encoders import check_encoder_fits
+from evrl.rl.representations import REPRESENTATIONS
+from evrl.transforms import BackgroundActivity, EventSimulator, PixelDropout
+
+
+@dataclass
+class EnvFactory:
+    """Builds the policy's envs for one run.
+
+    Args:
+        env: the course and camera.
+        representation: what the policy observes (:data:`~evrl.rl.representations.REPRESENTATIONS`).
+        evae: the frozen eVAE's payload (:func:`~evrl.rl.encoders.evae_payload`) when the representation needs one.
+        obs_norm: ``(loc, scale)`` of the observation (:meth:`observation_stats`); None: not normalised.
+        reward_scale: PPO sees ``reward * reward_scale``; ``"episode_reward"`` stays unscaled.
+        allow_mismatch: camera keys that may differ from the eVAE's training (see
+            :func:`~evrl.rl.encoders.check_encoder_fits`).
+    """
+
+    env: EnvConfig
+    representation: RepresentationConfig
+    evae: dict | None = None
+    obs_norm: tuple[torch.Tensor, torch.Tensor] | None = None
+    reward_scale: float = 0.01
+    allow_mismatch: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        self.rep = REPRESENTATIONS[self.representation.name]
+        if self.rep.needs_evae:
+            if self.evae is None:
+                raise ValueError(f"representation {self.rep.name!r} needs an eVAE; got evae=None.")
+            check_encoder_fits(self.evae, self.env, self.rep, self.allow_mismatch)
+
+    def base(self, lane: str, fresh_layouts: bool) -> EnvBase:
+        """One drone course as a TorchRL env (``"pixels"``, ``"time"``, ``"lateral"``...)."""
+        e = self.env
+        lane_arg = e.train_lane if lane == "train" and e.train_lane is not None else lane
+        return make_drone_env(course=value(e.course), variant=value(e.variant), control_hz=e.control_hz,
+                              speed=e.speed, lane=lane_arg, randomize_layout=fresh_layouts, device="cpu")
+
+    def make(self, lane: str = "train", seed: int = 0, num_envs: int = 1,
+             fresh_layouts: bool | None = None) -> TransformedEnv:
+        """Course(s) -> events [-> dead pixels, noise] -> observation [-> normalised], episode stats, scaled reward.
+
+        ``num_envs > 1`` steps that many courses together (a ``SerialEnv``): the event simulator, the encoder
+        and the policy then run once per step on the whole batch. ``fresh_layouts`` (None: the training lanes
+        follow ``env.randomize_layout``, the held-out lane ``env.heldout_layouts``) gives every episode a
+        layout of its own.
+        """
+        if lane not in ("train", "heldout"):
+            raise ValueError(f"lane must be 'train' or 'heldout', got {lane!r}.")
+        if fresh_layouts is None:
+            fresh_layouts = self.env.randomize_layout if lane == "train" else self.env.heldout_layouts == "fresh"
+        transforms = [EventSimulator(self.env.threshold, seed=seed)]
+        if self.env.dead_pixels:
+            transforms.append(PixelDropout(self.env.dead_pixels, seed=seed))
+        if self.env.background_rate_hz:
+            transforms.append(BackgroundActivity(self.env.background_rate_hz, seed=seed))
+        transforms += self.rep.observation_transforms(self.representation, self.evae)
+        if self.obs_norm is not None:
+            transforms.append(ObservationNorm(loc=self.obs_norm[0], scale=self.obs_norm[1], in_keys=["observation"],
+                                              standard_normal=True))
+        base = functools.partial(self.base, lane, fresh_layouts)
+        env = TransformedEnv(base() if num_envs == 1 else SerialEnv(num_envs, base),
+                             Compose(*transforms, StepCounter(), RewardSum(),  # episode_reward: the unscaled return
+                                     RewardScaling(loc=0.0, scale=self.reward_scale)))
+        env.set_seed(seed)
+        return env
+
+    @torch.no_grad()
+    def observation_stats(self, steps: int, seed: int, num_envs: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and std of the observation over a random-policy flight of ``steps`` steps on the training lanes."""
+        env = self.make("train", seed=seed, num_envs=num_envs)
+        roll = env.rollout(max(1, steps // num_envs), break_when_any_done=False)
+        env.close()
+        obs = roll["next", "observation"].reshape(-1, roll["next", "observation"].shape[-1])
+        return obs.mean(0), obs.std(0).clamp(min=1e-6)

@@ -1,0 +1,170 @@
+"""eVAE pretraining: events collected from drone flights -> windows -> reconstruction + annealed KL -> figures.
+
+:func:`train_evae` is what ``recipes/train_evae.py`` runs and what :func:`evrl.rl.encoders.pretrained_evae`
+runs for a policy recipe that was given no eVAE. A run directory holds ``checkpoints/last.pt`` (weights,
+optimiser, RNG states: ``resume`` continues it exactly), ``csv/``, an offline ``wandb/`` run and the figures
+(reconstructions, latent traces along a flight, sparsity invariance, training curves).
+"""
+from __future__ import annotations
+
+import logging
+import pathlib
+import time
+
+import torch
+from tqdm.auto import tqdm
+
+from evrl import events as ev
+from evrl.checkpoints import load_checkpoint
+from evrl.data import EventDataset, FixedCountWindows, FixedTimeWindows
+from evrl.data.collect import collect_events
+from evrl.loggers import RunLoggers
+from evrl.modules import EventVAE, EventVAEConfig
+from evrl.plots import curves, latent_traces, reconstruction_grid, sparsity_curve
+from evrl.rl.config import EVAEConfig, LoggerConfig, as_dict, value
+
+log = logging.getLogger(__name__)
+
+
+def load_or_collect_data(cfg: EVAEConfig, out: pathlib.Path, progress: bool = True) -> EventDataset:
+    """``cfg.data``, or the dataset collected into ``{out}/data`` (collected first when it is not there)."""
+    path = pathlib.Path(cfg.data or out / "data")
+    if (path / "meta.json").exists():
+        ds = EventDataset(path)
+        if len(ds) >= (cfg.collect_steps if cfg.data is None else 1):
+            return ds
+    collect_events(path, cfg.collect_steps, courses=[value(c) for c in cfg.courses],
+                   control_hz=cfg.control_hz, threshold=cfg.threshold, seed=cfg.seed, progress=progress,
+                   overwrite=True)  # logs what it collected
+    return EventDataset(path)
+
+
+def make_sampler(cfg: EVAEConfig, ds: EventDataset, batch_size: int, target_mode: str, seed: int):
+    """The training windows: fixed event count (the paper) or one control period (what a policy's encoder sees)."""
+    if cfg.window == "count":
+        return FixedCountWindows(ds, cfg.events_per_window, batch_size, target_mode, seed=seed)
+    return FixedTimeWindows(ds, 1.0 / cfg.control_hz, batch_size, target_mode, seed=seed)
+
+
+def build_model(cfg: EVAEConfig, sensor_size) -> EventVAE:
+    """The eVAE of ``cfg``; the camera it learnt from (threshold, control rate) travels in its config's extra."""
+    return EventVAE(EventVAEConfig(
+        sensor_size=sensor_size, use_polarity=cfg.use_polarity, widths=tuple(cfg.widths), latent_dim=cfg.latent_dim,
+        kl_warmup_steps=cfg.kl_warmup_steps, kl_anneal_steps=cfg.kl_anneal_steps, kl_max_weight=cfg.kl_max_weight,
+        extra={"threshold": cfg.threshold, "control_hz": cfg.control_hz}))
+
+
+def write_figures(model: EventVAE, ds: EventDataset, cfg: EVAEConfig, out: pathlib.Path) -> dict:
+    """Reconstructions, latent traces along the longest flight, and the latent's sparsity invariance."""
+    model.eval()
+    figs = {}
+    with torch.no_grad():
+        # (a) reconstructions of a fixed set of windows
+        batch = make_sampler(cfg, ds, 8, model.config.target_mode, seed=123).sample()
+        values, offsets = ev.to_csr(batch["events"])
+        recon, _, _ = model(values, offsets, batch["event_window"], sample=False)
+        figs["reconstructions"] = out / "reconstructions.png"
+        reconstruction_grid(batch["target"], recon, figs["reconstructions"], model.signed)
+
+        # (b) latents along one flight: one latent per control step of the longest episode
+        _, steps = ds.tensordict()
+        episodes = steps["episode"]
+        longest = int(torch.bincount(episodes).argmax())
+        idx = torch.nonzero(episodes == longest).squeeze(1)[:400]
+        values, offsets, window = ds.steps(idx)
+        mu, _ = model.encode(values, offsets, window)
+        figs["latent_traces"] = out / "latent_traces.png"
+        latent_traces(mu, window[:, 1].numpy(), figs["latent_traces"],
+                      f"eVAE latents, episode {longest}, one window per control step")
+
+        # (c) sparsity invariance: distance to the full-window latent when keeping k events
+        gen = torch.Generator().manual_seed(7)
+        n = cfg.events_per_window
+        batch = FixedCountWindows(ds, n, 32, model.config.target_mode, seed=321).sample()
+        values, offsets = ev.to_csr(batch["events"])
+        full, _ = model.encode(values, offsets, batch["event_window"])
+        kept = sorted({k for k in (5, 10, 20, 50, 100, 200, 500, 1000, 2000, n) if k <= n})
+        mean, std = [], []
+        for k in kept:
+            rank = torch.rand(32, n, generator=gen).argsort(-1).argsort(-1)
+            keep = (rank < k).reshape(-1)
+            sub_v, sub_o = ev.filter_events(values, offsets, keep)
+            mu_k, _ = model.encode(sub_v, sub_o, batch["event_window"])
+            d = (mu_k - full).norm(dim=-1)
+            mean.append(float(d.mean()))
+            std.append(float(d.std()))
+        scale = float(torch.cdist(full, full).sum() / (32 * 31))
+        figs["sparsity"] = out / "sparsity_invariance.png"
+        sparsity_curve(kept, mean, std, scale, figs["sparsity"])
+    model.train()
+    return {"figures": figs, "sparsity": dict(zip(kept, mean)), "between_windows": scale}
+
+
+def train_evae(cfg: EVAEConfig, out: str | pathlib.Path, logger: LoggerConfig | None = None,
+               resume: str | pathlib.Path | None = None) -> dict:
+    """Pretrain an eVAE into the run directory ``out``; returns its checkpoint path, history and figures.
+
+    Seeds torch from ``cfg.seed`` first (threads are the caller's). ``resume`` (a ``checkpoints/last.pt``)
+    continues a stopped run: the same weights, optimiser and RNG states, so the result equals an unbroken run's.
+    """
+    logger = logger or LoggerConfig(checkpoint_every=1000)
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    ckpt_path = out / "checkpoints" / "last.pt"
+
+    # 1. data: event windows and their target images
+    ds = load_or_collect_data(cfg, out, logger.progress)
+
+    # 2. model and optimiser (or the stopped run's, with its RNG states)
+    ckpt = load_checkpoint(resume, "evae") if resume else None
+    model = EventVAE.from_payload(ckpt) if ckpt else build_model(cfg, ds.sensor_size)
+    sampler = make_sampler(cfg, ds, cfg.batch_size, model.config.target_mode, seed=cfg.seed)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    start = 0
+    if ckpt:
+        optimizer.load_state_dict(ckpt["optimizer"])
+        sampler.generator.set_state(ckpt["sampler_rng"])
+        torch.set_rng_state(ckpt["torch_rng"])
+        start = int(ckpt["step"])
+    logs = RunLoggers(out, "train_evae", value(logger.wandb_mode), config=as_dict(cfg),
+                      run_id=ckpt.get("wandb_run_id") if ckpt else None)
+
+    def save(step: int) -> None:
+        model.save(ckpt_path, step=step, optimizer=optimizer.state_dict(), sampler_rng=sampler.generator.get_state(),
+                   torch_rng=torch.get_rng_state(), train_config=as_dict(cfg), wandb_run_id=logs.run_id)
+
+    # 3. training: reconstruction + annealed KL
+    history = {"step": [], "recon": [], "kl": [], "events_s": []}
+    bar = tqdm(range(start, cfg.steps), desc="eVAE", unit="step", disable=not logger.progress, initial=start,
+               total=cfg.steps)
+    t_last, n_events = time.perf_counter(), 0
+    for step in bar:
+        batch = sampler.sample()
+        values, offsets = ev.to_csr(batch["events"])
+        recon, mu, logvar = model(values, offsets, batch["event_window"])
+        losses = model.loss(recon, batch["target"], mu, logvar, model.config.kl_weight(step))
+        optimizer.zero_grad()
+        losses["loss"].backward()
+        optimizer.step()
+        n_events += values.shape[0]
+        if (step + 1) % logger.log_every == 0 or step + 1 == cfg.steps:
+            rate = n_events / (time.perf_counter() - t_last)
+            t_last, n_events = time.perf_counter(), 0
+            scalars = {"recon": float(losses["recon"].detach()), "kl": float(losses["kl"].detach()),
+                       "kl_weight": model.config.kl_weight(step), "events_per_s": rate}
+            logs.log(scalars, step + 1)
+            for k, v in (("step", step + 1), ("recon", scalars["recon"]), ("kl", scalars["kl"]), ("events_s", rate)):
+                history[k].append(v)
+            bar.set_postfix(recon=f"{scalars['recon']:.4f}", kl=f"{scalars['kl']:.2f}")
+        if (step + 1) % logger.checkpoint_every == 0 or step + 1 == cfg.steps:
+            save(step + 1)
+    bar.close()
+
+    # 4. figures a researcher looks at first
+    result = write_figures(model, ds, cfg, out)
+    if history["step"]:
+        curves({"reconstruction loss": (history["step"], history["recon"]), "KL": (history["step"], history["kl"])},
+               out / "training_curves.png", "optimiser step", "eVAE training", logy=("reconstruction loss",))
+    logs.close()
+    return {"checkpoint": ckpt_path, "history": history, "model": model, **result}

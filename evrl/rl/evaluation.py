@@ -1,0 +1,99 @@
+"""Evaluation: fly episodes with a policy -> success rate (with its Wilson 95% interval) and distance (mean +- SE).
+
+Examples:
+    >>> [round(x, 4) for x in wilson_interval(8, 10)]
+    [0.4902, 0.9433]
+    >>> summarize([True, False, True, True], [100.0, 40.0, 100.0, 100.0])["mean_distance_se"]
+    15.0
+"""
+from __future__ import annotations
+
+import itertools
+import math
+import pathlib
+from collections.abc import Sequence
+
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+# a lane's layouts when none are asked for: the held-out lane's own layout; the training lanes' moved afresh
+DEFAULT_LAYOUTS = {"heldout": "fixed", "train": "fresh"}
+# how evaluation episodes choose actions: the most likely one, or drawn from the policy as in training
+EVAL_POLICIES = {"greedy": ExplorationType.DETERMINISTIC, "sampled": ExplorationType.RANDOM}
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """The Wilson score interval of a binomial rate (95% by default): sound at 0 and n successes, unlike the
+    normal approximation's +-z*sqrt(p(1-p)/n), which collapses to a point there."""
+    if n <= 0:
+        raise ValueError(f"n must be a positive number of trials, got {n}.")
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes must be in [0, n={n}], got {successes}.")
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def summarize(success: Sequence[bool], distance: Sequence[float]) -> dict:
+    """Episodes -> success rate with its 95% Wilson interval, mean distance with its standard error."""
+    n = len(success)
+    if n == 0 or len(distance) != n:
+        raise ValueError(f"success and distance must list the same episodes (> 0), got {n} and {len(distance)}.")
+    k = int(sum(bool(s) for s in success))
+    mean = sum(distance) / n
+    se = math.sqrt(sum((d - mean) ** 2 for d in distance) / (n - 1) / n) if n > 1 else float("nan")
+    low, high = wilson_interval(k, n)
+    return {"success_rate": k / n, "success_ci95": [low, high], "mean_distance": mean, "mean_distance_se": se,
+            "episodes": n}
+
+
+@torch.no_grad()
+def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None, policy: str = "greedy") -> dict:
+    """Fly ``episodes`` episodes: :func:`summarize` of their success and distance.
+
+    ``env`` may hold several envs (a ``SerialEnv``): each round seeds them, flies every one until its first
+    episode ends and keeps that episode; rounds repeat until ``episodes`` episodes are done. ``max_steps``
+    bounds a round (None: the env's own truncation ends every episode). ``policy="greedy"`` flies the most
+    likely action (TorchRL's ``ExplorationType.DETERMINISTIC``); ``"sampled"`` draws actions from the policy's
+    distribution as in training, from torch's RNG seeded with ``seed`` (the caller's RNG state is restored after).
+    """
+    if policy not in EVAL_POLICIES:
+        raise ValueError(f"policy must be one of {sorted(EVAL_POLICIES)}, got {policy!r}.")
+    n = env.batch_size.numel() if env.batch_size else 1
+    success, distance = [], []
+    sampled = policy == "sampled"  # greedy episodes draw nothing from torch's RNG: a training run's stays as it was
+    with torch.random.fork_rng(enabled=sampled), set_exploration_type(EVAL_POLICIES[policy]):
+        if sampled:
+            torch.manual_seed(seed)
+        for r in range(-(-episodes // n)):
+            env.set_seed(seed + r * n)
+            td = env.reset()
+            finished = torch.zeros(n, dtype=torch.bool)
+            ok, dist = torch.zeros(n, dtype=torch.bool), torch.zeros(n)
+            for _ in range(max_steps) if max_steps else itertools.count():
+                td, td_next = env.step_and_maybe_reset(actor(td))
+                done = td["next", "done"].reshape(n)
+                new = done & ~finished
+                ok[new] = td["next", "success"].reshape(n)[new]
+                dist[new] = td["next", "distance"].reshape(n)[new].float()
+                finished |= done
+                if finished.all():
+                    break
+                td = td_next
+            success += ok.tolist()
+            distance += dist.tolist()
+    return summarize(success[:episodes], distance[:episodes])
+
+
+def result_name(lane: str, layouts: str, checkpoint: str | pathlib.Path, policy: str = "greedy") -> str:
+    """``eval_{lane}[_{layouts}][_{checkpoint}][_sampled].json``, the file an evaluation of a run writes beside it:
+    the lane's default layouts, ``last.pt`` and the greedy policy add nothing.
+
+    Examples:
+        >>> result_name("heldout", "fresh", "run/checkpoints/best.pt")
+        'eval_heldout_fresh_best.json'
+    """
+    stem = pathlib.Path(checkpoint).stem
+    return (f"eval_{lane}" + ("" if layouts == DEFAULT_LAYOUTS[lane] else f"_{layouts}")
+            + ("" if stem == "last" else f"_{stem}") + ("" if policy == "greedy" else f"_{policy}") + ".json")

@@ -1,0 +1,201 @@
+"""The PPO loop that every policy recipe shares: TorchRL's Collector, GAE and ClipPPOLoss, with lr and entropy
+schedules, a KL stop, validation-based policy selection, atomic checkpoints that resume exactly, and loggers.
+
+:class:`PPOTrainer` is built from the actor, the critic, a factory of training envs and a validation env;
+``train()`` runs it to ``ppo.total_frames`` (or ``ppo.max_minutes``), writing ``checkpoints/last.pt`` every
+``logger.checkpoint_every`` rollouts and ``checkpoints/best.pt`` at every new best validation (``eval.select``).
+"""
+from __future__ import annotations
+
+import logging
+import pathlib
+import time
+from collections.abc import Callable
+
+import torch
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+from tqdm.auto import tqdm
+
+from evrl.checkpoints import atomic_save
+from evrl.loggers import RunLoggers
+from evrl.rl.config import PPOBRPConfig, PPOConfig, value
+from evrl.rl.evaluation import evaluate
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = 2  # 1: before the typed config and the embedded eVAE (refused with a message)
+
+
+def make_loss(cfg: PPOConfig, actor, critic) -> ClipPPOLoss:
+    """PPO's clipped surrogate + value + entropy loss; it holds the actor's and critic's weights."""
+    return ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff,
+                       critic_coeff=cfg.critic_coeff, loss_critic_type=value(cfg.critic_loss),
+                       normalize_advantage=True)
+
+
+def policy_kl(actor, batch, keys) -> float:
+    """KL(collecting policy || current policy) on a minibatch, by the k3 estimator mean((r - 1) - log r) with
+    r = pi_new(a) / pi_old(a): unbiased and never negative (the k1 estimator, -mean(log r), can be). ``keys``: the
+    loss module's ``tensor_keys``, so the action and its log-prob are read where the loss reads them."""
+    with torch.no_grad():
+        log_r = actor.get_dist(batch).log_prob(batch[keys.action]) - batch[keys.sample_log_prob]
+        return float((log_r.exp() - 1 - log_r).mean())
+
+
+def schedule_decay(frames: int, total_frames: int) -> float:
+    """The linear schedules' factor before a rollout, from the frames seen before it (so a resume continues it)."""
+    return 1.0 - frames / total_frames
+
+
+class PPOTrainer:
+    """PPO on ``env_fn``'s envs, validated on ``validation_env``; state and checkpoints in ``out``.
+
+    Args:
+        cfg: the run's config (``ppo``, ``eval`` and ``logger`` are read; all of it is saved in checkpoints).
+        actor, critic: the policy and value modules (parameters materialised).
+        env_fn: a picklable factory of the training env (a ``functools.partial``) for TorchRL's ``Collector``.
+        validation_env: the env periodic validations fly (greedy).
+        out: the run directory.
+        meta: what every checkpoint carries besides the trainer's state (config, eVAE, observation norm...).
+        max_steps: bound of an evaluation round (the env's truncation).
+        resume: a loaded checkpoint to continue (weights, optimiser, history, RNG, selection).
+    """
+
+    def __init__(self, cfg: PPOBRPConfig, actor, critic, env_fn: Callable, validation_env, out: pathlib.Path,
+                 meta: dict, max_steps: int, resume: dict | None = None):
+        self.cfg, self.p, self.actor, self.out, self.meta = cfg, cfg.ppo, actor, pathlib.Path(out), meta
+        self.validation_env, self.max_steps = validation_env, max_steps
+        self.select_on_validation = cfg.eval.select == "validation"
+        self.advantage = GAE(gamma=self.p.gamma, lmbda=self.p.gae_lambda, value_network=critic, average_gae=False)
+        self.loss_module = make_loss(self.p, actor, critic)
+        self.optimizer = torch.optim.Adam(self.loss_module.parameters(), lr=self.p.lr)
+        self.buffer = ReplayBuffer(storage=LazyTensorStorage(self.p.frames_per_batch),
+                                   sampler=SamplerWithoutReplacement(), batch_size=self.p.minibatch_size)
+        self.start_frames = 0
+        self.history = {"frames": [], "train_return": [], "eval_frames": [], "success": [], "distance": []}
+        self.best = None  # the best periodic validation so far: {"frames", "success", "distance"}
+        if resume:
+            self.loss_module.load_state_dict(resume["loss_module"])
+            self.optimizer.load_state_dict(resume["optimizer"])
+            self.start_frames, self.history = int(resume["frames"]), resume["history"]
+            self.best = resume["best"]
+            torch.set_rng_state(resume["torch_rng"])
+        # training wall time of the earlier runs this one resumes
+        self.wall_before, self.runs = (resume["wall_s"], resume["runs"] + 1) if resume else (0.0, 1)
+        self.collector = Collector(env_fn, actor, frames_per_batch=self.p.frames_per_batch,
+                                   total_frames=self.p.total_frames - self.start_frames, device=cfg.device)
+        self.logs = RunLoggers(self.out, "ppo_brp", value(cfg.logger.wandb_mode), config=meta["config"],
+                               run_id=resume["wandb_run_id"] if resume else None)
+        self.checkpoints = self.out / "checkpoints"
+        self.frames, self.last_loss = self.start_frames, float("nan")
+        self.t_start = time.perf_counter()
+        self.fresh = resume is None
+
+    def wall_s(self) -> float:
+        """Training wall time over this run and the runs it resumes."""
+        return self.wall_before + time.perf_counter() - self.t_start
+
+    def save(self, frames: int, name: str = "last.pt") -> pathlib.Path:
+        """Write a checkpoint (atomically): what it takes to resume, and to fly the policy anywhere."""
+        path = self.checkpoints / name
+        atomic_save({"kind": "ppo", "format": CHECKPOINT_FORMAT, **self.meta, "frames": frames,
+                     "loss_module": self.loss_module.state_dict(), "optimizer": self.optimizer.state_dict(),
+                     "history": self.history, "torch_rng": torch.get_rng_state(), "wandb_run_id": self.logs.run_id,
+                     "runs": self.runs, "best": self.best, "wall_s": self.wall_s()}, path)
+        return path
+
+    def validate(self, at: int) -> dict:
+        """Greedy episodes on the validation env; a new best (ties: the later policy) is saved as best.pt."""
+        e = self.cfg.eval
+        ev = evaluate(self.validation_env, self.actor, e.eval_episodes, self.cfg.seed * 1000, self.max_steps)
+        self.history["eval_frames"].append(at)
+        self.history["success"].append(ev["success_rate"])
+        self.history["distance"].append(ev["mean_distance"])
+        score = (ev["success_rate"], ev["mean_distance"])
+        if self.select_on_validation and (self.best is None or score >= (self.best["success"], self.best["distance"])):
+            self.best = {"frames": at, "success": score[0], "distance": score[1]}
+            self.save(at, "best.pt")
+        return {f"eval_{k}": ev[k] for k in ("success_rate", "mean_distance")}
+
+    def update(self, data) -> dict:
+        """PPO's epochs over one rollout (stopped early by the KL rule); returns the rollout's scalars."""
+        p = self.p
+        steps_done, kls, entropies = 0, [], []
+        for _ in range(p.epochs):
+            with torch.no_grad():
+                self.advantage(data)
+            self.buffer.extend(data.reshape(-1))
+            stopped = False
+            for batch in self.buffer:
+                kls.append(policy_kl(self.actor, batch, self.loss_module.tensor_keys))
+                if p.target_kl is not None and kls[-1] > 1.5 * p.target_kl:
+                    stopped = True
+                    break
+                losses = self.loss_module(batch)
+                loss = losses["loss_objective"] + losses["loss_critic"] + losses.get("loss_entropy", 0.0)
+                self.optimizer.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(self.loss_module.parameters(), p.max_grad_norm)
+                self.optimizer.step()
+                self.last_loss = float(loss.detach())
+                entropies.append(float(losses["entropy"]))
+                steps_done += 1
+            if stopped:
+                break
+        steps_per_epoch = -(-data.numel() // p.minibatch_size)
+        return {"loss": self.last_loss, "lr": self.optimizer.param_groups[0]["lr"], "approx_kl": max(kls),
+                "entropy_coeff": float(self.loss_module.entropy_coeff),
+                # the policy's mean entropy over the minibatches it trained on (nats; ln 3 = 1.10 is uniform)
+                **({"entropy": sum(entropies) / len(entropies)} if entropies else {}),
+                "epochs_run": steps_done / steps_per_epoch}
+
+    def train(self) -> None:
+        """Collect, update, validate, checkpoint (a fresh run first validates the untrained policy: the baseline)."""
+        p, cfg = self.p, self.cfg
+        if self.fresh:
+            self.logs.log(self.validate(0), 0)
+        bar = tqdm(total=p.total_frames, initial=self.start_frames, desc="PPO", unit="step",
+                   disable=not cfg.logger.progress)
+        for it, data in enumerate(self.collector, start=self.start_frames // p.frames_per_batch):
+            decay = schedule_decay(self.frames, p.total_frames)
+            if p.lr_schedule == "linear":
+                for group in self.optimizer.param_groups:
+                    group["lr"] = p.lr * decay
+            # ClipPPOLoss keeps the coefficient as a buffer, which a resumed checkpoint restores: set it either way
+            self.loss_module.entropy_coeff.fill_(p.entropy_coeff * (decay if p.entropy_schedule == "linear" else 1.0))
+            self.frames += data.numel()
+            scalars = self.update(data)
+            self.collector.update_policy_weights_()
+            scalars["env_steps_per_s"] = (self.frames - self.start_frames) / (time.perf_counter() - self.t_start)
+            done = data["next", "done"].squeeze(-1)
+            ep_returns = data["next", "episode_reward"][done]
+            if ep_returns.numel():
+                scalars["train_return"] = float(ep_returns.mean())
+                scalars["train_success"] = float(data["next", "success"][done].float().mean())
+                self.history["frames"].append(self.frames)
+                self.history["train_return"].append(scalars["train_return"])
+            if (it + 1) % cfg.eval.eval_every == 0 or self.frames >= p.total_frames:
+                scalars.update(self.validate(self.frames))
+            self.logs.log(scalars, self.frames)
+            bar.update(data.numel())
+            # ret: the mean return of the episodes that ended in the latest rollout that ended any (none: "-")
+            ret = f"{self.history['train_return'][-1]:.1f}" if self.history["train_return"] else "-"
+            bar.set_postfix(loss=f"{self.last_loss:.3f}", ret=ret, sps=f"{scalars['env_steps_per_s']:.0f}")
+            if (it + 1) % cfg.logger.checkpoint_every == 0:
+                self.save(self.frames)
+            if p.max_minutes and time.perf_counter() - self.t_start > 60 * p.max_minutes:
+                log.warning("stopping after %s min (ppo.max_minutes) at %d env steps; resume=%s continues the run",
+                            p.max_minutes, self.frames, self.checkpoints / "last.pt")
+                break
+        bar.close()
+        self.collector.shutdown()
+        self.save(self.frames)
+
+    def selected_checkpoint(self) -> pathlib.Path:
+        """The policy the run delivers: best.pt (validation selection, once there was a validation) or last.pt."""
+        use_best = self.select_on_validation and self.best is not None
+        return self.checkpoints / ("best.pt" if use_best else "last.pt")

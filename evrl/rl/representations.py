@@ -1,0 +1,94 @@
+"""Representations: the name a recipe is given -> what turns an env's events into the policy's observation.
+
+A :class:`Representation` says which frozen encoder it needs (an eVAE with or without polarity, or none),
+builds the transforms from the env's ``"events"`` to ``"observation"``, and the policy and value networks
+that fit that observation. :data:`REPRESENTATIONS` is the registry that ``representation.name`` picks from;
+:func:`register` adds one.
+
+Examples:
+    >>> from evrl.modules import EventVAE
+    >>> from evrl.rl.config import RepresentationConfig
+    >>> rep = REPRESENTATIONS["full"]
+    >>> rep.use_polarity, rep.needs_evae
+    (True, True)
+    >>> vae = EventVAE(sensor_size=(16, 16), widths=(8, 16, 32))
+    >>> [type(t).__name__ for t in rep.observation_transforms(RepresentationConfig(), vae.payload())]
+    ['EventEncoder', 'CatFrames', 'ExcludeTransform', 'CatTensors']
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.envs import CatFrames, CatTensors, ExcludeTransform, Transform
+from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
+
+from evrl.rl.config import RepresentationConfig
+
+
+@dataclass(frozen=True)
+class Representation:
+    """A policy input built from the event stream.
+
+    Args:
+        name: the registry key (``representation.name``).
+        description: one line for docs and ``--help``.
+        use_polarity: the eVAE's inputs: ``True`` (x, y, p), ``False`` (x, y), ``None`` (no eVAE).
+    """
+
+    name: str
+    description: str
+    use_polarity: bool | None = None
+
+    @property
+    def needs_evae(self) -> bool:
+        return self.use_polarity is not None
+
+    def observation_transforms(self, cfg: RepresentationConfig, evae: dict | None) -> list[Transform]:
+        """events -> frozen eVAE latent -> the ``frame_stack`` latest latents [+ lateral] as ``"observation"``.
+
+        ``evae`` is an eVAE payload (:meth:`evrl.modules.EventVAE.payload`): every env gets its own frozen copy.
+        """
+        from evrl.modules import EventVAE
+        from evrl.transforms import EventEncoder
+
+        vae = EventVAE.from_payload(evae)
+        stack_key = "latent_stack" if cfg.lateral_obs else "observation"
+        transforms = [EventEncoder(vae.encoder_module(), vae.config.latent_dim),
+                      CatFrames(N=cfg.frame_stack, dim=-1, in_keys=["latent"], out_keys=[stack_key]),
+                      ExcludeTransform("events", "pixels", "latent")]
+        if cfg.lateral_obs:
+            transforms.append(CatTensors(in_keys=["latent_stack", "lateral"], out_key="observation"))
+        return transforms
+
+    def make_models(self, cfg: RepresentationConfig, obs_dim: int, action_spec) -> tuple[ProbabilisticActor,
+                                                                                          ValueOperator]:
+        """Policy (categorical over the actions) and value MLPs, ``cfg.hidden`` tanh layers each."""
+        policy_net = MLP(in_features=obs_dim, out_features=action_spec.space.n, num_cells=list(cfg.hidden),
+                         activation_class=nn.Tanh)
+        actor = ProbabilisticActor(
+            TensorDictModule(policy_net, in_keys=["observation"], out_keys=["logits"]),
+            in_keys=["logits"], spec=action_spec, distribution_class=torch.distributions.Categorical,
+            return_log_prob=True,
+        )
+        value_net = MLP(in_features=obs_dim, out_features=1, num_cells=list(cfg.hidden), activation_class=nn.Tanh)
+        return actor, ValueOperator(value_net, in_keys=["observation"])
+
+
+REPRESENTATIONS: dict[str, Representation] = {}
+
+
+def register(rep: Representation) -> Representation:
+    """Add ``rep`` to :data:`REPRESENTATIONS` (a name may be registered once)."""
+    if rep.name in REPRESENTATIONS:
+        raise ValueError(f"representation {rep.name!r} is already registered.")
+    REPRESENTATIONS[rep.name] = rep
+    return rep
+
+
+register(Representation("full", "BRP-full: eVAE latents of (x, y, p, t) events, the latest three stacked", True))
+register(Representation("xy", "BRP-xy: eVAE latents of (x, y, t) events (no polarity), the latest three stacked",
+                        False))
+

@@ -1,0 +1,74 @@
+"""A run's bookkeeping: its config (fresh, or a resumed checkpoint's), its directory, threads and seed.
+
+With ``resume=PATH`` the checkpoint's saved config is the base and only the keys given on the command line
+override it, key by key: a run goes on as it started (same ``out``, seed, schedules), whatever today's
+defaults are.
+"""
+from __future__ import annotations
+
+import pathlib
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from evrl.checkpoints import load_checkpoint
+from evrl.rl.config import PPOBRPConfig, from_dict, to_config
+
+# config groups a resume cannot change (they set many keys at once; the run's saved values stand)
+_GROUPS = ("representation", "preset")
+
+
+def override_keys(task_overrides: list[str]) -> list[str]:
+    """The dotted keys a command line's ``key=value`` overrides set (Hydra's ``overrides.task``)."""
+    return [o.split("=", 1)[0].lstrip("+~") for o in task_overrides]
+
+
+def resolve_ppo_config(composed: DictConfig, task_overrides: list[str]) -> tuple[PPOBRPConfig, dict | None]:
+    """The run's typed config and, with ``resume``, the checkpoint it continues.
+
+    ``composed``: Hydra's config (defaults, groups and overrides); ``task_overrides``: the command line's
+    ``key=value`` strings. A resume takes the checkpoint's config, then the command line's keys from ``composed``.
+    """
+    resume = composed.get("resume")
+    if not resume:
+        return to_config(composed), None
+    path = pathlib.Path(resume)
+    if not path.is_file():
+        raise ValueError(f"resume must be a checkpoint file (checkpoints/last.pt of a run), got {str(path)!r}.")
+    keys = [k for k in override_keys(task_overrides) if k != "resume"]
+    groups = [k for k in keys if k in _GROUPS]
+    if groups:
+        raise ValueError(f"resume continues a run with its saved config; the config group(s) {groups} cannot change "
+                         f"it (override single keys, e.g. ppo.total_frames=...).")
+    ckpt = load_ppo_checkpoint(path)
+    overrides = {k: OmegaConf.select(composed, k) for k in keys}
+    overrides["resume"] = str(path)
+    return from_dict(PPOBRPConfig, ckpt["config"], overrides), ckpt
+
+
+def load_ppo_checkpoint(path: str | pathlib.Path) -> dict:
+    """A policy checkpoint of this evrl's format, or an error naming the file and what it should be."""
+    from evrl.envs import ENV_ID
+    from evrl.rl.ppo import CHECKPOINT_FORMAT
+
+    ckpt = load_checkpoint(path, "ppo", formats=(CHECKPOINT_FORMAT,))
+    if ckpt.get("env_id") != ENV_ID:
+        raise ValueError(f"{path} was trained on {ckpt.get('env_id')!r}; this evrl builds {ENV_ID!r} (see the "
+                         f"version history of evrl.envs.DroneObstacleEnv): retrain the policy on it.")
+    return ckpt
+
+
+def start_run(out: str | pathlib.Path, threads: int, seed: int) -> pathlib.Path:
+    """Create the run directory, set torch's thread count and seed; return the directory."""
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(int(threads))
+    torch.manual_seed(int(seed))
+    return out
+
+
+def untrained_baseline(history: dict) -> dict | None:
+    """The step-0 evaluation of a run's history (fresh runs make one)."""
+    if history["eval_frames"][:1] != [0]:
+        return None
+    return {"success_rate": history["success"][0], "mean_distance": history["distance"][0]}

@@ -1,0 +1,2 @@
+# @package _global_
+# today's defaults (the schema's and config.yaml's values)

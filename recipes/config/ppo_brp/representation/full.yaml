@@ -1,0 +1,6 @@
+# @package _global_
+# BRP-full: the eVAE reads (x, y, p) and the time code of every event
+representation:
+  name: full
+evae:
+  use_polarity: true

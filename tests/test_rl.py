@@ -1,0 +1,69 @@
+"""The library core the recipes share: evaluation intervals, the env factory's checks, the representation registry."""
+from __future__ import annotations
+
+import math
+
+import pytest
+from torchrl.envs.utils import check_env_specs
+
+from evrl.modules import EventVAE
+from evrl.rl import REPRESENTATIONS, EnvFactory, Representation, register, summarize, wilson_interval
+from evrl.rl.config import EnvConfig, RepresentationConfig
+
+
+def test_wilson_interval_matches_its_closed_form():
+    # 0 of n: the upper end is z^2 / (n + z^2); n of n: the mirror image
+    z2 = 1.959963984540054 ** 2
+    assert wilson_interval(0, 40) == pytest.approx((0.0, z2 / (40 + z2)))
+    assert wilson_interval(40, 40) == pytest.approx((40 / (40 + z2), 1.0))
+    assert wilson_interval(8, 10) == pytest.approx((0.4902, 0.9433), abs=1e-4)  # the textbook 8/10 example
+    with pytest.raises(ValueError, match="successes"):
+        wilson_interval(11, 10)
+
+
+def test_summarize_gives_the_standard_error_of_the_mean_distance():
+    s = summarize([True, False, False, True], [100.0, 20.0, 60.0, 100.0])
+    assert s["success_rate"] == 0.5 and s["mean_distance"] == 70.0 and s["episodes"] == 4
+    sd = math.sqrt(((30 ** 2) * 2 + 50 ** 2 + 10 ** 2) / 3)
+    assert s["mean_distance_se"] == pytest.approx(sd / 2)
+    with pytest.raises(ValueError, match="same episodes"):
+        summarize([True], [1.0, 2.0])
+
+
+def _payload(use_polarity=True, threshold=0.2, control_hz=200.0):
+    vae = EventVAE(sensor_size=(64, 64), widths=(8, 16, 32), use_polarity=use_polarity,
+                   extra={"threshold": threshold, "control_hz": control_hz})
+    return {**vae.payload(), "sha256": "0" * 64, "source": "test.pt"}
+
+
+def test_env_factory_builds_the_observation_and_passes_torchrl_spec_checks():
+    env = EnvFactory(EnvConfig(dead_pixels=0.1, background_rate_hz=5.0), RepresentationConfig(),
+                     _payload()).make("heldout", seed=0)
+    check_env_specs(env)
+    assert env.reset()["observation"].shape == (25,)
+    names = [type(t).__name__ for t in env.transform]
+    assert names[:3] == ["EventSimulator", "PixelDropout", "BackgroundActivity"]
+    env.close()
+    env = EnvFactory(EnvConfig(), RepresentationConfig(lateral_obs=False, frame_stack=2), _payload()).make()
+    assert env.reset()["observation"].shape == (16,)
+    env.close()
+
+
+def test_env_factory_refuses_an_env_the_evae_was_not_trained_for():
+    with pytest.raises(ValueError, match=r"env\.threshold=0\.3 differs from the threshold=0\.2"):
+        EnvFactory(EnvConfig(threshold=0.3), RepresentationConfig(), _payload())
+    with pytest.raises(ValueError, match=r"env\.control_hz=100\.0 differs from the control_hz=200\.0"):
+        EnvFactory(EnvConfig(control_hz=100.0), RepresentationConfig(), _payload())
+    with pytest.raises(ValueError, match="use_polarity=True, but representation 'xy' needs use_polarity=False"):
+        EnvFactory(EnvConfig(), RepresentationConfig(name="xy"), _payload())
+    with pytest.raises(ValueError, match="needs an eVAE"):
+        EnvFactory(EnvConfig(), RepresentationConfig(), None)
+    # a sweep changes the rate on purpose
+    EnvFactory(EnvConfig(control_hz=100.0), RepresentationConfig(), _payload(), allow_mismatch=("control_hz",))
+
+
+def test_the_registry_names_each_representation_once():
+    assert {"full", "xy"} <= set(REPRESENTATIONS)
+    assert REPRESENTATIONS["xy"].use_polarity is False
+    with pytest.raises(ValueError, match="already registered"):
+        register(Representation("full", "again", True))
