@@ -88,3 +88,12 @@ def test_config_hash_names_the_config():
     a, b = to_config(composed()), to_config(composed("env.threshold=0.3"))
     assert config_hash(a.evae) == config_hash(to_config(composed()).evae) != config_hash(b.evae)
     assert len(config_hash(a.evae)) == 12
+
+
+def test_resume_refuses_an_evae_checkpoint(tmp_path):
+    from evrl.modules import EventVAE
+
+    EventVAE(sensor_size=(16, 16), widths=(8, 16, 32)).save(tmp_path / "evae.pt")
+    args = [f"resume={tmp_path / 'evae.pt'}"]
+    with pytest.raises(ValueError, match="is an 'evae' checkpoint; expected a 'ppo' checkpoint"):
+        resolve_ppo_config(composed(*args), args)

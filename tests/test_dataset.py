@@ -119,3 +119,87 @@ def test_interleaved_episodes_are_ordered(tmp_path):
         assert (seg[:, 2].diff() >= 0).all()
         assert any(torch.allclose(seg, src[0], atol=1e-6) for src in (a, b))
     assert np.isfinite(v.numpy()).all()
+
+
+# a child that appends steps forever: step k holds k % 7 + 1 events at x = k % 64 (what a reader checks), episode k // 3
+APPENDER = """
+import sys, torch
+from evrl.data import EventDataset
+ds = EventDataset(sys.argv[1])
+k = len(ds)
+while True:
+    n = k % 7 + 1
+    table = torch.tensor([[k % 64, 1.0, 0.001 * i, 1.0] for i in range(n)])
+    ds.append(table, torch.tensor([0, n]), torch.tensor([[0.0, 0.01]]), episode=k // 3)
+    k += 1
+    if k == 3:
+        open(sys.argv[2], "w").close()  # ready: the dataset has its first appends
+"""
+
+
+def _check_steps(ds):
+    assert ds.num_events == sum(k % 7 + 1 for k in range(len(ds)))
+    _, steps = ds.tensordict()
+    for k in range(len(ds)):
+        events = ds.step_events(k)
+        assert events.shape[0] == k % 7 + 1 and bool((events[:, 0] == k % 64).all())
+    assert steps["episode"].tolist() == [k // 3 for k in range(len(ds))]
+
+
+def test_a_writer_killed_at_random_moments_loses_at_most_its_last_append(tmp_path):
+    import random
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    path = tmp_path / "ds"
+    EventDataset.create(path, sensor_size=(64, 64))
+    rng = random.Random(0)
+    for i in range(5):
+        ready = tmp_path / f"ready{i}"
+        child = subprocess.Popen([sys.executable, "-c", APPENDER, str(path), str(ready)])
+        deadline = time.time() + 60
+        while not ready.exists() and len(EventDataset(path)) < 3 and time.time() < deadline:
+            time.sleep(0.02)
+        time.sleep(rng.uniform(0.0, 0.4))
+        child.send_signal(signal.SIGKILL)
+        child.wait()
+        ds = EventDataset(path)  # meta.json is whole: it was replaced atomically
+        _check_steps(ds)
+    # the next append goes where the committed steps end, over the bytes a killed append may have left
+    n, k = len(ds), len(ds)
+    ds.append(torch.tensor([[k % 64, 1.0, 0.0, 1.0]] * (k % 7 + 1)), torch.tensor([0, k % 7 + 1]),
+              torch.tensor([[0.0, 0.01]]), episode=k // 3)
+    _check_steps(EventDataset(path))
+    assert len(EventDataset(path)) == n + 1
+
+
+def test_a_truncated_column_or_broken_meta_is_an_error_naming_the_file(tmp_path):
+    path = tmp_path / "ds"
+    ds = EventDataset.create(path, sensor_size=(64, 64))
+    ds.append(torch.tensor([[1.0, 2.0, 0.001, 1.0]] * 4), torch.tensor([0, 4]), torch.tensor([[0.0, 0.01]]), 0)
+    data = (path / "t.bin").read_bytes()
+    (path / "t.bin").write_bytes(data[:-8])
+    with pytest.raises(ValueError, match=r"t\.bin holds 24 bytes but meta\.json commits 32"):
+        EventDataset(path)
+    (path / "meta.json").write_text("")
+    with pytest.raises(ValueError, match="meta.json is not valid JSON"):
+        EventDataset(path)
+
+
+def test_the_bytes_of_an_uncommitted_append_are_written_over(tmp_path):
+    path = tmp_path / "ds"
+    ds = EventDataset.create(path, sensor_size=(64, 64))
+    for k in range(2):
+        ds.append(torch.tensor([[k % 64, 1.0, 0.0, 1.0]] * (k % 7 + 1)), torch.tensor([0, k % 7 + 1]),
+                  torch.tensor([[0.0, 0.01]]), episode=k // 3)
+    for name in ("x", "y", "t", "p", "episode", "window", "offsets"):  # what a writer killed before its commit leaves
+        with open(path / f"{name}.bin", "ab") as f:
+            f.write(b"\x07" * 24)
+    ds = EventDataset(path)
+    _check_steps(ds)
+    k = 2
+    ds.append(torch.tensor([[k % 64, 1.0, 0.0, 1.0]] * (k % 7 + 1)), torch.tensor([0, k % 7 + 1]),
+              torch.tensor([[0.0, 0.01]]), episode=k // 3)
+    _check_steps(EventDataset(path))

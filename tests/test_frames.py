@@ -107,3 +107,33 @@ def test_bad_arguments_and_events_outside_sensor():
     td, *_ = _batch()
     with pytest.raises(ValueError, match="outside the 3x3 sensor"):
         EventsToFrame("count", sensor_size=(3, 3))(td)
+
+
+def _one(values, window=(0.0, 1.0)):
+    return torch.tensor(values), torch.tensor([0, len(values)]), torch.tensor([window], dtype=torch.float64)
+
+
+@pytest.mark.parametrize("values, window, match", [
+    ([[1.0, 0.0, float("nan"), 1.0]], (0.0, 1.0), "must be finite"),
+    ([[1.0, 0.0, 0.5, 1.0]], (0.0, float("nan")), "event_window must be finite"),
+    ([[1.0, 0.0, 0.5, 1.0]], (1.0, 0.0), "reversed"),
+    ([[1.7, 0.0, 0.5, 1.0]], (0.0, 1.0), "integer pixel coordinates"),
+    ([[1.0, 0.0, 0.5, 0.0]], (0.0, 1.0), "polarity must be"),
+    ([[1.0, 0.0, 0.5, 5.0]], (0.0, 1.0), "polarity must be"),
+    ([[1.0, 0.0, 1.5, 1.0]], (0.0, 1.0), "lie in their step's event_window"),
+])
+def test_event_contents_no_image_can_represent_are_refused(values, window, match):
+    from evrl.transforms.frames import event_frame
+
+    v, o, w = _one(values, window)
+    for mode in ("count", "time_weighted", "voxel_grid"):
+        with pytest.raises(ValueError, match=match):
+            event_frame(v, o, w, 2, 1, mode)
+
+
+def test_the_latest_event_is_the_latest_in_time_not_in_table_order():
+    from evrl.transforms.frames import event_frame
+
+    v, o, w = _one([[1.0, 0.0, 0.9, 1.0], [1.0, 0.0, 0.1, -1.0]])  # ON at 0.9 stored before OFF at 0.1
+    assert event_frame(v, o, w, 2, 1, "time_weighted")[0, 0, 0].tolist() == pytest.approx([0.0, 0.9])
+    assert event_frame(v, o, w, 2, 1, "recency")[0, 0, 0].tolist() == pytest.approx([0.0, 0.9])

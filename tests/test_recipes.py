@@ -129,6 +129,14 @@ def test_ppo_brp_quick_iterations(ppo_run, tmp_path):
     env.close()
     assert (val["success_rate"], val["mean_distance"]) == pytest.approx((best["success"], best["distance"]), rel=1e-6)
 
+    # an env the embedded eVAE was not trained for is refused, naming both values, unless allowed by name
+    with pytest.raises(ValueError, match=r"env\.threshold=0\.3 differs from the threshold=0\.2"):
+        load_policy(summary["checkpoint"], env_overrides={"threshold": 0.3})
+    _, env, cfg = load_policy(summary["checkpoint"], num_envs=1, env_overrides={"threshold": 0.3},
+                              allow_mismatch=("threshold",))
+    assert cfg.env.threshold == 0.3 and env.transform[0].threshold_on == pytest.approx(0.3)
+    env.close()
+
     # evaluate_brp.py rebuilds the policy from the checkpoint alone: the final test's seed gives its numbers
     run_recipe("evaluate_brp", f"checkpoint={summary['checkpoint']}", "episodes=3", "num_envs=2", "seed=500",
                f"out={tmp_path / 'eval'}", "threads=1")

@@ -67,3 +67,19 @@ def test_the_registry_names_each_representation_once():
     assert REPRESENTATIONS["xy"].use_polarity is False
     with pytest.raises(ValueError, match="already registered"):
         register(Representation("full", "again", True))
+
+
+def test_policy_checkpoints_of_another_format_or_env_version_are_refused(tmp_path):
+    import torch
+
+    from evrl.envs import ENV_ID
+    from evrl.rl import load_ppo_checkpoint
+    from evrl.rl.ppo import CHECKPOINT_FORMAT
+
+    # what ppo_brp.py wrote before this format: a flat config, the eVAE by path, no kind
+    torch.save({"config": {"seed": 0, "lr": 3e-4}, "evae": "outputs/evae_full/checkpoints/last.pt"}, tmp_path / "v1.pt")
+    with pytest.raises(ValueError, match="no 'kind' entry.*predates evrl's checkpoint format"):
+        load_ppo_checkpoint(tmp_path / "v1.pt")
+    torch.save({"kind": "ppo", "format": CHECKPOINT_FORMAT, "env_id": "evrl/DroneObstacles-v99"}, tmp_path / "new.pt")
+    with pytest.raises(ValueError, match=f"trained on 'evrl/DroneObstacles-v99'; this evrl builds '{ENV_ID}'"):
+        load_ppo_checkpoint(tmp_path / "new.pt")

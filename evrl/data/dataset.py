@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import pathlib
 
 import numpy as np
@@ -9,6 +10,7 @@ import torch
 from tensordict import MemoryMappedTensor, TensorDict
 
 from evrl import events as ev
+from evrl.checkpoints import atomic_write_bytes
 
 # column name -> dtype on disk (events: flat, E rows; steps: one row per frame / env step)
 EVENT_COLUMNS = {"x": np.int16, "y": np.int16, "t": np.int64, "p": np.int8}
@@ -20,7 +22,11 @@ class EventDataset:
     plus per-step ``offsets`` (int64 ``[S + 1]``), ``episode`` id and ``window`` (us).
 
     Each column is a raw little-endian file appended to as steps arrive; ``meta.json`` records the sizes
-    after every append, so a reader (or a crashed writer) reopens exactly the steps written so far.
+    after every append, so a reader (or a crashed writer) reopens exactly the steps written so far. An append
+    is committed by replacing ``meta.json`` atomically after its column bytes are on disk: a writer killed at
+    any moment leaves the dataset as it was before that append (the next append writes over the bytes the
+    killed one left behind; readers never index them), and a column shorter than ``meta.json`` says is an
+    error naming the file.
     :meth:`tensordict` gives memory-mapped ``TensorDict`` views (no copy).
 
     Examples:
@@ -42,9 +48,25 @@ class EventDataset:
         if not meta_file.exists():
             raise FileNotFoundError(f"{self.path} is not an event dataset (no meta.json); create one with "
                                     "EventDataset.create(path, sensor_size).")
-        self.meta = json.loads(meta_file.read_text())
+        try:
+            self.meta = json.loads(meta_file.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{meta_file} is not valid JSON ({exc}); it was not written by this evrl's "
+                             f"EventDataset (which replaces it atomically).") from exc
         self.sensor_size = tuple(self.meta["sensor_size"])
         self._cache: dict | None = None
+        for name, size in self._committed_bytes().items():
+            actual = (self.path / f"{name}.bin").stat().st_size
+            if actual < size:
+                raise ValueError(f"{self.path / f'{name}.bin'} holds {actual} bytes but meta.json commits {size}: "
+                                 f"the dataset is truncated (a copy cut short?).")
+
+    def _committed_bytes(self) -> dict[str, int]:
+        """Each column file's size as of the last committed append."""
+        e, s = int(self.meta["num_events"]), int(self.meta["num_steps"])
+        sizes = {n: e * np.dtype(d).itemsize for n, d in EVENT_COLUMNS.items()}
+        sizes.update(episode=s * 8, window=s * 16, offsets=(s + 1) * 8)
+        return sizes
 
     @classmethod
     def create(cls, path: str | pathlib.Path, sensor_size: tuple[int, int], overwrite: bool = False,
@@ -60,7 +82,7 @@ class EventDataset:
             f.write(np.zeros(1, dtype=np.int64).tobytes())
         meta = {"sensor_size": [int(s) for s in sensor_size], "num_events": 0, "num_steps": 0, "num_episodes": 0,
                 "metadata": metadata}
-        (path / "meta.json").write_text(json.dumps(meta, indent=1))
+        atomic_write_bytes(json.dumps(meta, indent=1).encode(), path / "meta.json")
         return cls(path)
 
     def __len__(self) -> int:
@@ -91,20 +113,24 @@ class EventDataset:
             raise ValueError(f"events fall outside the {w}x{h} sensor of this dataset.")
         episode = torch.as_tensor(episode, dtype=torch.int64).expand(s).numpy()
         cols = {"x": v[:, 0], "y": v[:, 1], "t": np.rint(v[:, 2] * 1e6), "p": v[:, 3]}
-        for name, dtype in EVENT_COLUMNS.items():
-            with open(self.path / f"{name}.bin", "ab") as f:
-                f.write(cols[name].astype(dtype).tobytes())
         steps = {"episode": episode, "window": np.rint(window.detach().cpu().double().numpy() * 1e6)}
-        for name, dtype in STEP_COLUMNS.items():
-            with open(self.path / f"{name}.bin", "ab") as f:
-                f.write(steps[name].astype(dtype).tobytes())
-        with open(self.path / "offsets.bin", "ab") as f:
-            f.write((offsets[1:].cpu().numpy().astype(np.int64) + self.num_events).tobytes())
-        self.meta["num_events"] += int(values.shape[0])
-        self.meta["num_steps"] += s
+        data = {**{n: cols[n].astype(d).tobytes() for n, d in EVENT_COLUMNS.items()},
+                **{n: steps[n].astype(d).tobytes() for n, d in STEP_COLUMNS.items()},
+                "offsets": (offsets[1:].cpu().numpy().astype(np.int64) + self.num_events).tobytes()}
+        # write each column at its committed end (over whatever a killed append left there), make it durable,
+        # then commit the append by replacing meta.json
+        for name, size in self._committed_bytes().items():
+            with open(self.path / f"{name}.bin", "r+b") as f:
+                f.truncate(size)
+                f.seek(size)
+                f.write(data[name])
+                f.flush()
+                os.fsync(f.fileno())
+        meta = dict(self.meta, num_events=self.num_events + int(values.shape[0]), num_steps=len(self) + s)
         if s:
-            self.meta["num_episodes"] = max(self.meta["num_episodes"], int(episode.max()) + 1)
-        (self.path / "meta.json").write_text(json.dumps(self.meta, indent=1))
+            meta["num_episodes"] = max(self.meta["num_episodes"], int(episode.max()) + 1)
+        atomic_write_bytes(json.dumps(meta, indent=1).encode(), self.path / "meta.json")
+        self.meta = meta
         self._cache = None
 
     def tensordict(self) -> tuple[TensorDict, TensorDict]:

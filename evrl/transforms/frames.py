@@ -21,6 +21,40 @@ def normalised_time(values: torch.Tensor, offsets: torch.Tensor, window: torch.T
     return ((values[:, ev.T].double() - t0) / span).clamp(0.0, 1.0).float()
 
 
+def check_event_contents(values: torch.Tensor, seg: torch.Tensor, window: torch.Tensor) -> None:
+    """Refuse (``ValueError``, counting the bad events) what no image can represent honestly: non-finite values
+    or windows, non-integer pixel coordinates, polarities other than +-1, reversed windows, and times outside
+    their step's window (beyond float32 rounding of the times)."""
+    if not bool(torch.isfinite(window).all()):
+        raise ValueError(f"event_window must be finite; {int((~torch.isfinite(window)).any(-1).sum())} windows "
+                         f"are NaN or infinite.")
+    if window.numel() and bool((window[:, 1] < window[:, 0]).any()):
+        raise ValueError(f"event_window must have t_end >= t_start; {int((window[:, 1] < window[:, 0]).sum())} "
+                         f"windows are reversed.")
+    if not values.shape[0]:
+        return
+    bad = ~torch.isfinite(values).all(-1)
+    if bool(bad.any()):
+        raise ValueError(f"events must be finite; {int(bad.sum())} events have a NaN or infinite x, y, t or p.")
+    xy = values[:, [ev.X, ev.Y]]
+    frac = (xy != xy.floor()).any(-1)
+    if bool(frac.any()):
+        raise ValueError(f"event x and y must be integer pixel coordinates; {int(frac.sum())} events are not "
+                         f"(e.g. {values[frac][0, :2].tolist()}).")
+    pol = values[:, ev.P]
+    odd = (pol != 1) & (pol != -1)
+    if bool(odd.any()):
+        raise ValueError(f"event polarity must be +1 or -1; {int(odd.sum())} events have other values "
+                         f"(e.g. {float(pol[odd][0])}).")
+    t = values[:, ev.T].double()
+    w = window.double()[seg]
+    tol = 1e-6 * w.abs().amax(-1).clamp(min=1.0)  # event times are float32, windows float64
+    out = (t < w[:, 0] - tol) | (t > w[:, 1] + tol)
+    if bool(out.any()):
+        raise ValueError(f"event times must lie in their step's event_window; {int(out.sum())} events do not "
+                         f"(e.g. t={float(t[out][0])} outside {w[out][0].tolist()}).")
+
+
 def event_frame(
     values: torch.Tensor,
     offsets: torch.Tensor,
@@ -37,6 +71,7 @@ def event_frame(
     n = offsets.numel() - 1
     p_count = width * height
     seg = ev.segment_ids(offsets)
+    check_event_contents(values, seg, window)
     x, y = values[:, ev.X].long(), values[:, ev.Y].long()
     if values.shape[0] and (x.min() < 0 or y.min() < 0 or x.max() >= width or y.max() >= height):
         raise ValueError(
@@ -56,8 +91,12 @@ def event_frame(
         return out.reshape(n, 1, height, width)
     tn = normalised_time(values, offsets, window)
     if mode in ("time_weighted", "recency"):
+        # the latest event of each pixel: the largest t (the table need not be sorted), ties: the last in the table
+        t = values[:, ev.T]
+        t_max = torch.full((n * p_count,), -torch.inf).scatter_reduce_(0, pix, t, "amax", include_self=True)
+        newest = t == t_max[pix]
         latest = torch.full((n * p_count,), -1, dtype=torch.int64)
-        latest.scatter_reduce_(0, pix, torch.arange(values.shape[0]), "amax", include_self=True)
+        latest.scatter_reduce_(0, pix[newest], torch.nonzero(newest).squeeze(1), "amax", include_self=True)
         hit = latest >= 0
         out = torch.zeros(n * p_count)
         sign = pol[latest[hit]] if mode == "time_weighted" else 1.0
@@ -86,7 +125,8 @@ def event_frame(
 class EventsToFrame(EventTransform):
     """Renders each step's events into a fixed-size image ``[*B, C, H, W]`` (float32).
 
-    Modes (``tn`` is the time normalised over the step's window, window end = 1):
+    Modes (``tn`` is the time normalised over the step's window, window end = 1; "the latest event" of a pixel
+    is the one with the largest ``t``, ties broken by table order, so the table need not be sorted):
 
     * ``"count"``: ``C = 2``, events per pixel, channel 0 ON and channel 1 OFF;
     * ``"polarity"``: ``C = 1``, signed sum of polarities clipped to [-1, 1];
@@ -102,6 +142,10 @@ class EventsToFrame(EventTransform):
         num_bins: time bins of ``"voxel_grid"``.
         tau_s: decay constant of ``"time_surface"`` in seconds (default: the window length).
         in_keys: ``(events_key, window_key)``; out_keys: the image key (default ``"event_frame"``).
+
+    Events are checked first (:func:`check_event_contents`): a NaN or infinite value, a non-integer ``x``/``y``, a
+    polarity other than +-1, a reversed or non-finite window, or a time outside its step's window is a
+    ``ValueError`` that counts the events concerned, never a NaN or silently clamped image.
 
     Examples:
         >>> import torch
