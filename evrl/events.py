@@ -37,6 +37,9 @@ def _check_csr(values: torch.Tensor, offsets: torch.Tensor) -> None:
         raise ValueError(
             f"offsets must be a 1-d int64 tensor [N + 1], got shape {tuple(offsets.shape)} and dtype {offsets.dtype}."
         )
+    if offsets.numel() > 1 and bool((offsets.diff() < 0).any()):
+        raise ValueError(f"offsets must be non-decreasing (segment i holds events offsets[i]:offsets[i + 1]); "
+                         f"{int((offsets.diff() < 0).sum())} decrease.")
     if int(offsets[0]) != 0 or int(offsets[-1]) != values.shape[0]:
         raise ValueError(
             f"offsets must start at 0 and end at the number of events ({values.shape[0]}), "

@@ -103,6 +103,9 @@ class DroneObstacleEnv(gym.Env):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}.")
         w, h = (camera_size, camera_size) if isinstance(camera_size, int) else tuple(camera_size)
+        if int(w) != w or int(h) != h or w < 1 or h < 1:
+            raise ValueError(f"camera_size must be a positive int or (width, height) of positive ints, got "
+                             f"{camera_size!r}.")
         self.course_spec = CourseSpec(course=course, variant=variant, seed=course_seed, **(course_kwargs or {}))
         n_lanes = self.course_spec.num_lanes
         if not (lane in ("train", "heldout") or (isinstance(lane, (int, np.integer)) and 0 <= lane < n_lanes)):
@@ -238,8 +241,9 @@ class DroneObstacleEnv(gym.Env):
     def heading(self, action) -> float:
         """The heading angle (rad, positive = left) of an action."""
         if self.action_type == "discrete":
-            a = int(np.asarray(action).reshape(()))
-            if a not in (0, 1, 2):
+            raw = np.asarray(action).reshape(())
+            a = int(raw)
+            if a != raw or a not in (0, 1, 2):
                 raise ValueError(f"a discrete action must be 0 (forward), 1 (left) or 2 (right), got {action!r}.")
             return _HEADINGS[a]
         a = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])

@@ -1,6 +1,8 @@
 """Helpers shared by the event transforms: input checks, reset masks, sensor sizes, generators."""
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDictBase
 
@@ -18,6 +20,8 @@ def luminance(pixels: torch.Tensor, batch_dims: int, key: str = "pixels") -> tor
             f"{key!r} must be [*B, H, W, 3] (RGB) or [*B, H, W] (grayscale) with batch dims {batch_dims}, "
             f"got shape {tuple(pixels.shape)}."
         )
+    if pixels.shape[batch_dims] == 0 or pixels.shape[batch_dims + 1] == 0:
+        raise ValueError(f"{key!r} frames must have at least one pixel, got shape {tuple(pixels.shape)}.")
     if pixels.dtype == torch.uint8:
         img = pixels.to(torch.float32) / 255.0
     elif pixels.dtype.is_floating_point:
@@ -76,10 +80,11 @@ def make_generator(seed: int | None) -> torch.Generator:
 
 
 def check_positive(name: str, value: float, allow_zero: bool = True) -> float:
+    """``value`` as a float, or a ``ValueError`` naming ``name``: it must be finite and positive (or zero)."""
     value = float(value)
     ok = value >= 0 if allow_zero else value > 0
-    if not ok or value != value:
-        expected = "a non-negative number" if allow_zero else "a positive number"
+    if not ok or not math.isfinite(value):
+        expected = "a finite non-negative number" if allow_zero else "a finite positive number"
         raise ValueError(f"{name} must be {expected}, got {value}.")
     return value
 

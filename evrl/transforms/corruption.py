@@ -123,6 +123,9 @@ class BackgroundActivity(EventTransform):
             return td
         w, h = sensor_size_from_parent(self, self.sensor_size)
         t0, dt = window[:, 0], window[:, 1] - window[:, 0]
+        if not bool(torch.isfinite(dt).all()) or bool((dt < 0).any()):
+            raise ValueError(f"BackgroundActivity needs finite windows with t_end >= t_start; "
+                             f"{int((~torch.isfinite(dt) | (dt < 0)).sum())} windows are not.")
         counts = torch.poisson((self.rate_hz * w * h * dt).float(), generator=self._generator)
         noise_values, noise_offsets = assemble(*random_events(counts, w * h, self._generator), t0, dt, w)
         return self.write_events(td, *ev.merge(values, offsets, noise_values, noise_offsets))

@@ -38,7 +38,7 @@ class PadEvents(EventTransform):
 
     def __init__(self, capacity: int, in_keys=("events",), out_keys=None):
         super().__init__(in_keys, out_keys or in_keys)
-        if int(capacity) < 1:
+        if isinstance(capacity, bool) or int(capacity) != capacity or int(capacity) < 1:
             raise ValueError(f"capacity must be a positive number of events, got {capacity}.")
         self.capacity = int(capacity)
         self.total_overflow = 0

@@ -26,6 +26,9 @@ from evrl.transforms._common import (
 _LEVEL_TOL = 1e-4
 
 
+# the smallest contrast threshold accepted (log units): real sensors reach ~0.1, ESIM users go to ~0.05
+MIN_THRESHOLD = 1e-3
+
 class _SensorState:
     """Per-env state of the pixel model: reference level, last log intensity, last time."""
 
@@ -116,6 +119,10 @@ class EventSimulator(Transform):
         self.threshold_off = check_positive(
             "threshold_off", threshold if threshold_off is None else threshold_off, allow_zero=False
         )
+        for name, c in (("threshold", self.threshold_on), ("threshold_off", self.threshold_off)):
+            if c < MIN_THRESHOLD:
+                raise ValueError(f"{name} must be at least {MIN_THRESHOLD} (log intensity), got {c}: below it one "
+                                 f"grey level's step crosses thousands of thresholds per pixel.")
         self.log_eps = check_positive("log_eps", log_eps, allow_zero=False)
         if intensity_response not in ("log", "linlog"):
             raise ValueError(f"intensity_response must be 'log' or 'linlog', got {intensity_response!r}.")
