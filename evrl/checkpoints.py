@@ -90,7 +90,8 @@ def load_checkpoint(path: str | os.PathLike, kind: str, formats: Sequence[int] |
         raise ValueError(f"{path} has no 'kind' entry (keys: {sorted(map(str, ckpt))[:8]}): it predates evrl's "
                          f"checkpoint format or was not written by evrl; expected {expected}{written}.")
     if found != kind:
-        raise ValueError(f"{path} is a {found!r} checkpoint; expected {expected}{written}.")
+        article = "an" if str(found)[:1] in "aeiou" else "a"
+        raise ValueError(f"{path} is {article} {found!r} checkpoint; expected {expected}{written}.")
     if formats is not None and ckpt.get("format") not in formats:
         raise ValueError(f"{path} has checkpoint format {ckpt.get('format')!r}; this evrl reads format(s) "
                          f"{list(formats)} of {kind!r} checkpoints.")

@@ -128,7 +128,7 @@ def test_background_activity_in_serial_env_with_partial_resets():
 
 
 def test_background_activity_bad_arguments():
-    with pytest.raises(ValueError, match="rate_hz must be a non-negative number, got -1.0"):
+    with pytest.raises(ValueError, match="rate_hz must be a finite non-negative number, got -1.0"):
         BackgroundActivity(rate_hz=-1.0)
     td = TensorDict(events=ev.from_csr(*ev.empty(1)), batch_size=[1])
     with pytest.raises(ValueError, match="event_window"):

@@ -323,7 +323,7 @@ def test_bad_input_is_a_clear_error(pixels, time, match):
 
 
 def test_bad_arguments_are_clear_errors():
-    with pytest.raises(ValueError, match="threshold must be a positive number, got 0.0"):
+    with pytest.raises(ValueError, match="threshold must be a finite positive number, got 0.0"):
         EventSimulator(0.0)
     with pytest.raises(ValueError, match="intensity_response"):
         EventSimulator(0.2, intensity_response="exp")
