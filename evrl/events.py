@@ -26,6 +26,8 @@ NUM_COLUMNS = 4
 
 #: tonic's structured dtype for events (time in microseconds, polarity as bool: True = ON).
 NUMPY_DTYPE = np.dtype([("x", np.int16), ("y", np.int16), ("t", np.int64), ("p", bool)])
+# the same with signed integer polarity (-1 / +1), for tools that read p as a sign
+NUMPY_DTYPE_INT_POLARITY = np.dtype([("x", np.int16), ("y", np.int16), ("t", np.int64), ("p", np.int8)])
 
 
 def _check_csr(values: torch.Tensor, offsets: torch.Tensor) -> None:
@@ -232,21 +234,54 @@ def from_padded(xytp: torch.Tensor, count: torch.Tensor) -> tuple[torch.Tensor, 
     return flat[mask], counts_to_offsets(cnt)
 
 
-def to_numpy(values: torch.Tensor) -> np.ndarray:
-    """One table ``[E, 4]`` as a tonic structured array (``x, y`` int16, ``t`` int64 us, ``p`` bool)."""
+def to_numpy(values: torch.Tensor, polarity: str = "bool") -> np.ndarray:
+    """One table ``[E, 4]`` as a tonic structured array (``x, y`` int16, ``t`` int64 us, ``p``).
+
+    ``polarity="bool"`` gives tonic's default dtype (``p`` bool, True = ON); ``"int"`` gives ``p`` int8 in
+    {-1, +1} (tonic's ``ToVoxelGrid`` and other signed transforms lose polarity on bools). Values that the dtype
+    cannot hold are refused, counted: non-finite values, ``x``/``y`` outside [0, 32767] or not integers, ``t``
+    beyond int64 microseconds, polarities other than +-1.
+    """
     if values.ndim != 2 or values.shape[-1] != NUM_COLUMNS:
         raise ValueError(f"values must be [E, 4], got shape {tuple(values.shape)}.")
+    if polarity not in ("bool", "int"):
+        raise ValueError(f"polarity must be 'bool' or 'int', got {polarity!r}.")
     v = values.detach().cpu().double().numpy()
-    out = np.empty(v.shape[0], dtype=NUMPY_DTYPE)
+    _check_table(v, "values")
+    dtype = NUMPY_DTYPE if polarity == "bool" else NUMPY_DTYPE_INT_POLARITY
+    out = np.empty(v.shape[0], dtype=dtype)
     out["x"] = v[:, X]
     out["y"] = v[:, Y]
     out["t"] = np.rint(v[:, T] * 1e6).astype(np.int64)
-    out["p"] = v[:, P] > 0
+    out["p"] = v[:, P] > 0 if polarity == "bool" else v[:, P]
     return out
 
 
+def _check_table(v: np.ndarray, name: str) -> None:
+    """Refuse event rows no tonic array (int16 x, y; int64 us t; p = +-1) can hold, counting them."""
+    if not v.shape[0]:
+        return
+    bad = ~np.isfinite(v).all(1)
+    if bad.any():
+        raise ValueError(f"{name}: {int(bad.sum())} events have a NaN or infinite x, y, t or p.")
+    xy = v[:, [X, Y]]
+    bad = ((xy < 0) | (xy > np.iinfo(np.int16).max) | (xy != np.floor(xy))).any(1)
+    if bad.any():
+        raise ValueError(f"{name}: {int(bad.sum())} events have x or y outside the int16 pixel range [0, 32767] or "
+                         f"not integers (e.g. {v[bad][0, :2].tolist()}).")
+    bad = np.abs(v[:, T]) * 1e6 >= 2.0 ** 63
+    if bad.any():
+        raise ValueError(f"{name}: {int(bad.sum())} events have |t| beyond int64 microseconds.")
+    bad = (v[:, P] != 1) & (v[:, P] != -1)
+    if bad.any():
+        raise ValueError(f"{name}: {int(bad.sum())} events have a polarity other than +-1 (e.g. {v[bad][0, P]}).")
+
+
 def from_numpy(events: np.ndarray) -> torch.Tensor:
-    """A structured array with fields ``x, y, t`` (us) and ``p`` (bool or {0, 1} or {-1, 1}) as ``[E, 4]``."""
+    """A structured array with fields ``x, y, t`` (us) and ``p`` (bool or {0, 1} or {-1, 1}) as ``[E, 4]``.
+
+    Negative or non-integer coordinates and non-finite times are refused, counted.
+    """
     names = events.dtype.names or ()
     missing = {"x", "y", "t", "p"} - set(names)
     if missing:
@@ -259,6 +294,7 @@ def from_numpy(events: np.ndarray) -> torch.Tensor:
     out[:, Y] = events["y"]
     out[:, T] = events["t"].astype(np.float64) * 1e-6
     out[:, P] = np.where(p > 0, 1.0, -1.0)
+    _check_table(out, "events")
     return torch.from_numpy(out).float()
 
 

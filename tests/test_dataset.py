@@ -53,6 +53,7 @@ def test_large_append_is_fast_and_memmapped(tmp_path):
 
     values = torch.zeros(2_000_000, 4)
     values[:, 2] = torch.linspace(0, 10, 2_000_000)
+    values[:, 3] = 1.0  # ON events (polarity must be +-1)
     offsets = torch.linspace(0, 2_000_000, 2001).long()
     ds = EventDataset.create(tmp_path / "big", sensor_size=(64, 64))
     t0 = time.perf_counter()

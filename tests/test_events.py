@@ -110,3 +110,20 @@ def test_bad_layout_is_a_clear_error():
         ev.from_csr(torch.zeros(3, 4), torch.tensor([0, 2]))
     with pytest.raises(ValueError, match=r"\[E, 4\]"):
         ev.from_csr(torch.zeros(3, 3), torch.tensor([0, 3]))
+
+
+def test_numpy_interop_refuses_what_the_dtypes_cannot_hold_and_offers_signed_polarity():
+    import numpy as np
+
+    ok = torch.tensor([[3.0, 4.0, 0.001, -1.0], [5.0, 6.0, 0.002, 1.0]])
+    signed = ev.to_numpy(ok, polarity="int")
+    assert signed["p"].tolist() == [-1, 1] and signed.dtype["p"] == np.int8
+    assert ev.to_numpy(ok)["p"].tolist() == [False, True]
+    for row, match in (([40000.0, 0.0, 0.0, 1.0], "int16 pixel range"), ([1.0, 0.0, float("nan"), 1.0], "NaN"),
+                       ([-1.0, 0.0, 0.0, 1.0], "int16 pixel range"), ([1.0, 0.0, 0.0, 0.0], "polarity")):
+        with pytest.raises(ValueError, match=match):
+            ev.to_numpy(torch.tensor([row]))
+    bad = np.zeros(1, dtype=ev.NUMPY_DTYPE)
+    bad["x"] = -3
+    with pytest.raises(ValueError, match="int16 pixel range"):
+        ev.from_numpy(bad)

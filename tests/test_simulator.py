@@ -92,12 +92,20 @@ def test_x_is_the_column_and_y_the_row():
     assert set(values[:, ev.X].tolist()) == {7.0} and set(values[:, ev.Y].tolist()) == {4.0}
 
 
-def test_linlog_response_is_linear_in_the_dark():
+def test_linlog_response_is_linear_in_the_dark_and_increasing():
     sim = EventSimulator(0.2, intensity_response="linlog", linlog_threshold=0.1)
     i = torch.tensor([0.0, 0.05, 0.1, 0.5])
     out = sim.log_intensity(i)
-    assert torch.allclose(out[:3], i[:3] * math.log(0.1) / 0.1)
+    # below the threshold: the tangent of log at 0.1 (value log 0.1, slope 1 / 0.1)
+    assert torch.allclose(out[:3], math.log(0.1) + (i[:3] - 0.1) / 0.1)
     assert torch.allclose(out[3], torch.log(i[3]))
+    dense = sim.log_intensity(torch.linspace(0, 1, 10001))
+    assert bool((dense.diff() > 0).all())  # monotonic: brighter is always a higher response
+    # a dark pixel brightening from 2 to 18 DN emits ON events only
+    frames = torch.tensor([[[2]], [[18]]], dtype=torch.uint8).expand(2, 1, 1).reshape(2, 1, 1)
+    td = TensorDict(pixels=frames, time=torch.tensor([[0.0], [0.01]], dtype=torch.float64), batch_size=[2])
+    values, _ = _events(sim(td))
+    assert values.shape[0] > 0 and bool((values[:, ev.P] == 1).all())
 
 
 def _random_walk(t_len, h, w, seed):
@@ -329,3 +337,16 @@ def test_bad_arguments_are_clear_errors():
         EventSimulator(0.2, intensity_response="exp")
     with pytest.raises(RuntimeError, match="before any reset"):
         EventSimulator(0.2)._call(_td(torch.rand(2, 4, 4), T2))
+
+
+def test_a_step_over_the_event_budget_is_refused_counting_its_events():
+    # one 8x8 flash from black to white: log(1 + eps) - log(eps) over a 0.2 threshold crosses ~69 levels per pixel
+    frames = torch.stack([torch.zeros(8, 8), torch.ones(8, 8)])
+    td = TensorDict(pixels=frames, time=torch.tensor([[0.0], [0.01]], dtype=torch.float64), batch_size=[2])
+    expected = 64 * int((math.log(1 + 1e-3) - math.log(1e-3)) / 0.2 + 1e-9)
+    values, _ = _events(EventSimulator(0.2, log_eps=1e-3, max_events_per_step=expected)(td))
+    assert values.shape[0] == expected  # at the budget: every event
+    with pytest.raises(RuntimeError, match=f"would emit {expected} threshold crossings in 1 env"):
+        EventSimulator(0.2, log_eps=1e-3, max_events_per_step=expected - 1)(td)
+    with pytest.raises(ValueError, match="max_events_per_step"):
+        EventSimulator(0.2, max_events_per_step=0)

@@ -109,6 +109,7 @@ class EventDataset:
             raise ValueError(f"window must be [{s}, 2] (t_start, t_end in seconds), got {tuple(window.shape)}.")
         w, h = self.sensor_size
         v = values.detach().cpu().double().numpy()
+        ev._check_table(v, "values")  # finite, integer pixels, polarity +-1, t within int64 microseconds
         if v.shape[0] and (v[:, 0].min() < 0 or v[:, 0].max() >= w or v[:, 1].min() < 0 or v[:, 1].max() >= h):
             raise ValueError(f"events fall outside the {w}x{h} sensor of this dataset.")
         episode = torch.as_tensor(episode, dtype=torch.int64).expand(s).numpy()

@@ -28,6 +28,9 @@ _LEVEL_TOL = 1e-4
 
 # the smallest contrast threshold accepted (log units): real sensors reach ~0.1, ESIM users go to ~0.05
 MIN_THRESHOLD = 1e-3
+# peak working memory of the simulator per event (measured 2026-12-16 on 64x64 flashes: 52-53 bytes of peak RSS
+# per event for 0.4 M and 17 M events; the transforms and encoders downstream add their own)
+BYTES_PER_EVENT = 52
 
 class _SensorState:
     """Per-env state of the pixel model: reference level, last log intensity, last time."""
@@ -76,6 +79,11 @@ class EventSimulator(Transform):
         hot_pixel_fraction: fraction of pixels that are hot (drawn once per sensor size).
         hot_pixel_rate_hz: firing rate of each hot pixel (random polarity, Poisson).
         seed: seeds the noise and the per-pixel draws; ``None`` draws a random seed.
+        max_events_per_step: the event budget of one env step (threshold crossings, before refractory filtering
+            and noise). A step over it raises a ``RuntimeError`` that counts its events, before anything of that
+            size is allocated: never a silent drop, never a process killed for memory. The simulator's peak
+            working memory is about ``BYTES_PER_EVENT`` (52) bytes per event, so the default of one million is
+            ~50 MB per env step (a 64x64 drone flight emits hundreds to thousands per step).
         in_keys: ``(pixels_key, time_key)``.
         out_keys: ``(events_key, window_key)``.
 
@@ -109,6 +117,7 @@ class EventSimulator(Transform):
         hot_pixel_fraction: float = 0.0,
         hot_pixel_rate_hz: float = 0.0,
         seed: int | None = None,
+        max_events_per_step: int = 1_000_000,
         in_keys: Sequence[str] = ("pixels", "time"),
         out_keys: Sequence[str] = ("events", "event_window"),
     ):
@@ -123,6 +132,10 @@ class EventSimulator(Transform):
             if c < MIN_THRESHOLD:
                 raise ValueError(f"{name} must be at least {MIN_THRESHOLD} (log intensity), got {c}: below it one "
                                  f"grey level's step crosses thousands of thresholds per pixel.")
+        if isinstance(max_events_per_step, bool) or int(max_events_per_step) != max_events_per_step \
+                or max_events_per_step < 1:
+            raise ValueError(f"max_events_per_step must be a positive integer, got {max_events_per_step!r}.")
+        self.max_events_per_step = int(max_events_per_step)
         self.log_eps = check_positive("log_eps", log_eps, allow_zero=False)
         if intensity_response not in ("log", "linlog"):
             raise ValueError(f"intensity_response must be 'log' or 'linlog', got {intensity_response!r}.")
@@ -144,11 +157,14 @@ class EventSimulator(Transform):
 
     # ------------------------------------------------------------------ pixel model
     def log_intensity(self, intensity: torch.Tensor) -> torch.Tensor:
-        """The pixel response: ``log(I + eps)``, or lin-log (linear below ``linlog_threshold``)."""
+        """The pixel response: ``log(I + eps)``, or lin-log: ``log(I)`` above ``linlog_threshold`` ``th`` and, below
+        it, the tangent line ``log(th) + (I - th) / th``: continuous, with a continuous slope, and increasing
+        everywhere, so a pixel that brightens never emits OFF events (v2e's ``I * log(th) / th`` is increasing
+        only in DN units, where ``log(th) > 0``; on intensities in [0, 1] it slopes downward)."""
         if self.intensity_response == "log":
             return torch.log(intensity + self.log_eps)
         th = self.linlog_threshold
-        lin = intensity * (math.log(th) / th)
+        lin = math.log(th) + (intensity - th) / th
         return torch.where(intensity < th, lin, torch.log(intensity.clamp(min=th)))
 
     def _sensor_draws(self, num_pixels: int) -> dict[str, torch.Tensor]:
@@ -242,6 +258,12 @@ class EventSimulator(Transform):
         start = torch.cumsum(cnt, 0) - cnt
         gamma = torch.addcmul(-a * inv_slope, (1 - start).double(), alpha)
         n_events = int(start[-1] + cnt[-1]) if cnt.numel() else 0
+        budget = self.max_events_per_step * n_env
+        if n_events > budget:  # counted before the event table is allocated
+            raise RuntimeError(f"EventSimulator: this step would emit {n_events} threshold crossings in {n_env} env(s), "
+                               f"over the budget of max_events_per_step={self.max_events_per_step} per env "
+                               f"(~{self.max_events_per_step * BYTES_PER_EVENT / 2**20:.0f} MiB of working memory "
+                               f"each); raise max_events_per_step or the threshold ({self.threshold_on}).")
         group = torch.repeat_interleave(torch.arange(nz.numel()), cnt, output_size=n_events)
         index = torch.arange(n_events, dtype=torch.float64)
         frac = torch.addcmul(torch.take(gamma, group), index, torch.take(alpha, group)).clamp_(0.0, 1.0)
