@@ -166,9 +166,9 @@ def test_lanes_and_heldout():
 
 def test_gymnasium_check_env_and_ids():
     check_env(DroneObstacleEnv(course="poles", **SMALL), skip_render_check=True)
-    env = gym.make("evrl/DroneConesTexture-v0", camera_size=16)
+    env = gym.make("evrl/DroneConesTexture-v1", camera_size=16)
     assert env.unwrapped.course_spec.course == "cones" and env.unwrapped.course_spec.variant == "texture"
-    env = gym.make("evrl/DroneObstacles-v0", course="gates", variant="shape", control_hz=100, camera_size=16)
+    env = gym.make("evrl/DroneObstacles-v1", course="gates", variant="shape", control_hz=100, camera_size=16)
     assert env.unwrapped.step_length == pytest.approx(0.2)
 
 
@@ -260,3 +260,22 @@ def test_randomize_layout_on_the_heldout_lane_gives_each_episode_its_own_layout(
     assert not np.allclose(env.layout.obstacle_xy[heldout], first)
     assert np.allclose(env.layout.obstacle_xy[others], fixed.layout.obstacle_xy[others])  # training lanes stay
     assert np.allclose(env.data.geom_xpos[env._ob_ids[heldout]][:, :2], env.layout.obstacle_xy[heldout])
+
+
+def test_what_the_camera_sees_after_a_seeded_reset_depends_on_the_seed_alone():
+    # two envs with different histories (other lanes flown, other layouts drawn), then one seed: one world (v1)
+    a = DroneObstacleEnv(course="poles", lane="train", randomize_layout=True, **SMALL)
+    b = DroneObstacleEnv(course="poles", lane="train", randomize_layout=True, **SMALL)
+    for s in (5, 6, 7, 8):
+        a.reset(seed=s)
+    b.reset(seed=11)
+    obs_a, _ = a.reset(seed=3)
+    obs_b, _ = b.reset(seed=3)
+    assert np.array_equal(a.layout.obstacle_xy, b.layout.obstacle_xy)
+    assert np.array_equal(obs_a["pixels"], obs_b["pixels"])
+    for action in (0, 1, 1, 2, 0):
+        obs_a, ra, *_ = a.step(action)
+        obs_b, rb, *_ = b.step(action)
+        assert np.array_equal(obs_a["pixels"], obs_b["pixels"]) and ra == rb
+    a.close()
+    b.close()

@@ -1,8 +1,8 @@
 """Environments: MuJoCo drone obstacle courses (gymnasium ids registered on import) and a synthetic camera env.
 
-Registered ids: ``evrl/DroneObstacles-v0`` (course, variant, lane... as kwargs) and named courses:
-``evrl/DronePoles-v0``, ``evrl/DroneCones-v0``, ``evrl/DroneGates-v0`` (training variants), and for
-evaluation ``evrl/DronePolesTexture-v0``, ``evrl/DronePolesShape-v0``, ``evrl/DronePolesTextureShape-v0``
+Registered ids: ``evrl/DroneObstacles-v1`` (course, variant, lane... as kwargs) and named courses:
+``evrl/DronePoles-v1``, ``evrl/DroneCones-v1``, ``evrl/DroneGates-v1`` (training variants), and for
+evaluation ``evrl/DronePolesTexture-v1``, ``evrl/DronePolesShape-v1``, ``evrl/DronePolesTextureShape-v1``
 (and the same for cones and gates).
 """
 from __future__ import annotations

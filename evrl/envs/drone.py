@@ -54,13 +54,18 @@ class DroneObstacleEnv(gym.Env):
         course_kwargs: further :class:`~evrl.envs.courses.CourseSpec` fields (``length``, ``density``, ...).
         randomize_layout: at each reset, place the episode's lane's obstacles afresh (same count and sizes,
             new positions drawn from the reset's seed), so a policy cannot learn the training layouts by
-            heart. Only the lane flown moves: with ``lane="train"`` the held-out lane keeps its layout; with
-            ``lane="heldout"`` every evaluation episode gets a held-out-lane layout of its own.
+            heart. With ``lane="train"`` (or a training lane's index) every training lane moves and the held-out
+            lane keeps its layout; with ``lane="heldout"`` every evaluation episode gets a held-out-lane layout of
+            its own and the training lanes keep theirs.
 
     Version History:
         * v0: the first versioned env (2026-12-16): swept-capsule collisions, ``"lateral"`` in the observation,
           ``randomize_layout``, obstacles culled beyond ``view_distance``. Policy checkpoints record the id
           they were trained on and are refused, with a message, by an evrl whose env has another version.
+        * v1 (2026-12-16): with ``randomize_layout=True`` on the training lanes a reset moves every training lane
+          (v0 moved only the lane about to be flown, so the neighbouring lanes in view kept earlier episodes'
+          layouts and two envs reset with one seed after different histories saw different worlds). What the
+          camera sees after ``reset(seed=s)`` is now a function of ``s`` alone.
 
     Examples:
         >>> from evrl.envs.drone import DroneObstacleEnv
@@ -74,7 +79,7 @@ class DroneObstacleEnv(gym.Env):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
-    VERSION = 0  # the ids' -vN: bumped (and written in the version history) whenever a behaviour changes
+    VERSION = 1  # the ids' -vN: bumped (and written in the version history) whenever a behaviour changes
 
     def __init__(
         self,
@@ -225,7 +230,11 @@ class DroneObstacleEnv(gym.Env):
         else:
             self._lane_idx = int(self.lane)
         if self.randomize_layout:
-            self._relayout(self._lane_idx)
+            # every lane this env may fly moves, from the reset's seed alone: neighbouring lanes are in view, so
+            # what the camera sees must not depend on which lanes earlier episodes flew (v1)
+            lanes = [cs.num_lanes - 1] if self.lane == "heldout" else range(cs.num_lanes - 1)
+            for lane in lanes:
+                self._relayout(lane)
         y0 = self.layout.lane_y[self._lane_idx] + self.np_random.uniform(-cs.lane_width / 4, cs.lane_width / 4)
         x0 = self.np_random.uniform(-2.0, 0.0)
         if options and "start" in options:
