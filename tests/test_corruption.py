@@ -133,3 +133,20 @@ def test_background_activity_bad_arguments():
     td = TensorDict(events=ev.from_csr(*ev.empty(1)), batch_size=[1])
     with pytest.raises(ValueError, match="event_window"):
         BackgroundActivity(rate_hz=1.0, sensor_size=(4, 4))(td)
+
+
+def test_background_activity_gives_each_env_its_own_stream():
+    """A partial reset of env 0 (its window of length 0 draws no noise) leaves env 1's later noise as it was."""
+    def windows(rows):
+        return TensorDict(events=ev.from_csr(torch.zeros(0, 4), torch.zeros(len(rows) + 1, dtype=torch.int64)),
+                          event_window=torch.tensor(rows, dtype=torch.float64), batch_size=[len(rows)])
+
+    def env1_noise(first_window_of_env0):
+        noise = BackgroundActivity(2000.0, sensor_size=(8, 8), seed=3)
+        noise._call(windows([first_window_of_env0, [0.0, 0.01]]))
+        out = noise._call(windows([[0.01, 0.02], [0.01, 0.02]]))
+        values, offsets = ev.to_csr(out["events"])
+        return values[int(offsets[1]):int(offsets[2])]
+
+    stepped, reset = env1_noise([0.0, 0.01]), env1_noise([0.0, 0.0])  # env 0 stepped, or reset (no noise)
+    assert stepped.shape[0] > 0 and torch.equal(stepped, reset)

@@ -7,6 +7,7 @@ from tensordict import TensorDictBase
 from evrl import events as ev
 from evrl.transforms._base import EventTransform
 from evrl.transforms._common import (
+    _ENV_SHIFT,
     assemble,
     check_positive,
     make_generator,
@@ -95,7 +96,7 @@ class BackgroundActivity(EventTransform):
     Args:
         rate_hz: noise rate per pixel, in events per second.
         sensor_size: ``(width, height)``; read from the parent env's ``"pixels"`` spec when omitted.
-        seed: seeds the noise.
+        seed: seeds the noise: env (or offline trajectory) ``i`` draws from its own stream, seeded ``seed + i``.
         in_keys: ``(events_key, window_key)``; out_keys: the events key.
 
     Examples:
@@ -114,7 +115,16 @@ class BackgroundActivity(EventTransform):
         super().__init__(in_keys, out_keys or in_keys[:1])
         self.rate_hz = check_positive("rate_hz", rate_hz)
         self.sensor_size = sensor_size
-        self._generator = make_generator(seed)
+        # one random stream per env (online) or trajectory (offline), seeded seed + i: what env i gets never
+        # depends on what the other envs did (a partial reset of env 0 leaves env 1's noise as it was)
+        self._base_seed = make_generator(seed).initial_seed()
+        self._streams: list[torch.Generator] = []
+
+    def stream(self, i: int) -> torch.Generator:
+        """The random stream of env (or trajectory) ``i``."""
+        while len(self._streams) <= i:
+            self._streams.append(make_generator(self._base_seed + len(self._streams)))
+        return self._streams[i]
 
     def _transform_events(self, td: TensorDictBase, traj_len: int | None) -> TensorDictBase:
         values, offsets = self.read_events(td)
@@ -126,6 +136,13 @@ class BackgroundActivity(EventTransform):
         if not bool(torch.isfinite(dt).all()) or bool((dt < 0).any()):
             raise ValueError(f"BackgroundActivity needs finite windows with t_end >= t_start; "
                              f"{int((~torch.isfinite(dt) | (dt < 0)).sum())} windows are not.")
-        counts = torch.poisson((self.rate_hz * w * h * dt).float(), generator=self._generator)
-        noise_values, noise_offsets = assemble(*random_events(counts, w * h, self._generator), t0, dt, w)
+        rows = traj_len or 1  # windows per stream: one env step online, a trajectory's T steps offline
+        fracs, codes = [], []
+        for i in range(-(-dt.numel() // rows)):
+            g, first = self.stream(i), i * rows
+            counts = torch.poisson((self.rate_hz * w * h * dt[first:first + rows]).float(), generator=g)
+            frac, code = random_events(counts, w * h, g)
+            fracs.append(frac)
+            codes.append(code + (first << _ENV_SHIFT))  # rows of this stream -> rows of the batch
+        noise_values, noise_offsets = assemble(torch.cat(fracs), torch.cat(codes), t0, dt, w)
         return self.write_events(td, *ev.merge(values, offsets, noise_values, noise_offsets))
