@@ -200,3 +200,31 @@ def test_no_recipe_imports_another():
         assert not imported & names, (path.name, imported & names)
         assert "load_recipe" not in text and "importlib" not in text, path.name
     assert len((RECIPES / "ppo_brp.py").read_text().splitlines()) <= 200
+
+
+@pytest.mark.slow
+def test_a_run_killed_after_a_checkpoint_and_resumed_equals_the_uninterrupted_run(evae_run, tmp_path):
+    """kill -9 after the checkpoint of rollout 2, resume: the same weights, bit for bit, and the same test."""
+    import signal
+
+    args = [*PPO_TINY, "ppo.total_frames=384", "eval.final_eval_episodes=2", "logger.checkpoint_every=2",
+            "logger.wandb_mode=disabled", f"representation.evae={evae_run / 'checkpoints' / 'last.pt'}", "threads=1"]
+    run_recipe("ppo_brp", *args, f"out={tmp_path / 'whole'}")
+    child = subprocess.Popen([sys.executable, str(RECIPES / "ppo_brp.py"), *args, f"out={tmp_path / 'killed'}"],
+                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ckpt, deadline = tmp_path / "killed" / "checkpoints" / "last.pt", time.time() + 300
+    while time.time() < deadline:  # the checkpoint is replaced atomically: whenever it exists, it loads
+        if ckpt.is_file() and torch.load(ckpt, weights_only=False)["frames"] == 256:
+            break
+        time.sleep(0.05)
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+    assert torch.load(ckpt, weights_only=False)["frames"] == 256  # killed before the run's end
+    run_recipe("ppo_brp", f"resume={ckpt}")
+    whole = torch.load(tmp_path / "whole" / "checkpoints" / "last.pt", weights_only=False)
+    resumed = torch.load(ckpt, weights_only=False)
+    assert resumed["frames"] == 384 and resumed["runs"] == 2
+    assert all(torch.equal(whole["loss_module"][k], resumed["loss_module"][k]) for k in whole["loss_module"])
+    assert whole["history"] == resumed["history"]
+    a, b = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("whole", "killed"))
+    assert (a["final_mean_distance"], a["last_mean_distance"]) == (b["final_mean_distance"], b["last_mean_distance"])

@@ -247,6 +247,22 @@ class DroneObstacleEnv(gym.Env):
         self._forward()
         return self._observe(), self._info()
 
+    def get_state(self) -> dict:
+        """Everything a mid-episode env needs to continue exactly (a resumed run's envs): the drone, the episode
+        counters, the layout and the RNG. :meth:`set_state` restores it."""
+        return {"pos": self._pos.copy(), "x0": self._x0, "steps": self._steps, "lane_idx": self._lane_idx,
+                "done": self._done, "obstacle_xy": self.layout.obstacle_xy.copy(),
+                "geom_pos": self.model.geom_pos[self._ob_ids].copy(), "np_random": self.np_random.bit_generator.state}
+
+    def set_state(self, state: dict) -> None:
+        """Restore a :meth:`get_state` (of an env built with the same arguments)."""
+        self._pos, self._x0, self._steps = state["pos"].copy(), state["x0"], state["steps"]
+        self._lane_idx, self._done = state["lane_idx"], state["done"]
+        self.layout.obstacle_xy[:] = state["obstacle_xy"]
+        self.model.geom_pos[self._ob_ids] = state["geom_pos"]
+        self.np_random.bit_generator.state = state["np_random"]
+        self._forward()
+
     def heading(self, action) -> float:
         """The heading angle (rad, positive = left) of an action."""
         if self.action_type == "discrete":

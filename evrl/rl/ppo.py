@@ -4,6 +4,8 @@ schedules, a KL stop, validation-based policy selection, atomic checkpoints that
 :class:`PPOTrainer` is built from the actor, the critic, a factory of training envs and a validation env;
 ``train()`` runs it to ``ppo.total_frames`` (or ``ppo.max_minutes``), writing ``checkpoints/last.pt`` every
 ``logger.checkpoint_every`` rollouts and ``checkpoints/best.pt`` at every new best validation (``eval.select``).
+A checkpoint also holds the training envs mid-episode and the RNG states (:mod:`evrl.rl.env_state`), so a run
+resumed from it continues exactly as the uninterrupted run would have.
 """
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ from tqdm.auto import tqdm
 from evrl.checkpoints import atomic_save
 from evrl.loggers import RunLoggers
 from evrl.rl.config import PPOBRPConfig, PPOConfig, value
+from evrl.rl.env_state import collector_state, restore_collector_state, restore_transforms_state, transforms_state
 from evrl.rl.evaluation import evaluate
 
 log = logging.getLogger(__name__)
@@ -83,11 +86,19 @@ class PPOTrainer:
             self.optimizer.load_state_dict(resume["optimizer"])
             self.start_frames, self.history = int(resume["frames"]), resume["history"]
             self.best = resume["best"]
-            torch.set_rng_state(resume["torch_rng"])
         # training wall time of the earlier runs this one resumes
         self.wall_before, self.runs = (resume["wall_s"], resume["runs"] + 1) if resume else (0.0, 1)
         self.collector = Collector(env_fn, actor, frames_per_batch=self.p.frames_per_batch,
                                    total_frames=self.p.total_frames - self.start_frames, device=cfg.device)
+        if resume:  # the envs mid-episode, the validation env's streams, then torch's RNG: the run goes on exactly
+            if resume["collector_state"] is not None:
+                restore_collector_state(self.collector, resume["collector_state"])
+            else:
+                log.warning("resuming a finished run: its envs start new episodes (its last checkpoint was written "
+                            "after the collector closed them)")
+            restore_transforms_state(validation_env, resume["validation_state"])
+            self.buffer.sampler.load_state_dict(resume["sampler"])
+            torch.set_rng_state(resume["torch_rng"])
         self.logs = RunLoggers(self.out, "ppo_brp", value(cfg.logger.wandb_mode), config=meta["config"],
                                run_id=resume["wandb_run_id"] if resume else None)
         self.checkpoints = self.out / "checkpoints"
@@ -105,7 +116,13 @@ class PPOTrainer:
         atomic_save({"kind": "ppo", "format": CHECKPOINT_FORMAT, **self.meta, "frames": frames,
                      "loss_module": self.loss_module.state_dict(), "optimizer": self.optimizer.state_dict(),
                      "history": self.history, "torch_rng": torch.get_rng_state(), "wandb_run_id": self.logs.run_id,
-                     "runs": self.runs, "best": self.best, "wall_s": self.wall_s()}, path)
+                     "runs": self.runs, "best": self.best, "wall_s": self.wall_s(),
+                     # a finished collector has closed its envs: a run extended from its last checkpoint restarts the
+                     # episodes (only a checkpoint taken mid-run continues them exactly)
+                     "collector_state": None if self.collector.env.is_closed else collector_state(self.collector),
+                     "validation_state": transforms_state(self.validation_env),
+                     # SamplerWithoutReplacement draws the next pass's permutation when a pass ends: keep it
+                     "sampler": self.buffer.sampler.state_dict()}, path)
         return path
 
     def validate(self, at: int) -> dict:
@@ -192,8 +209,8 @@ class PPOTrainer:
                             p.max_minutes, self.frames, self.checkpoints / "last.pt")
                 break
         bar.close()
-        self.collector.shutdown()
         self.save(self.frames)
+        self.collector.shutdown()
 
     def selected_checkpoint(self) -> pathlib.Path:
         """The policy the run delivers: best.pt (validation selection, once there was a validation) or last.pt."""

@@ -1,0 +1,90 @@
+"""The mid-episode state of a run's training envs, so that a resumed run continues exactly where it stopped.
+
+A TorchRL collector holds its envs in the middle of episodes: the drones' positions, the layouts and the RNGs of
+the MuJoCo courses, each transform's per-env state (the simulator's reference intensities, a CatFrames history,
+dead-pixel masks, noise streams) and the collector's current TensorDict. :func:`collector_state` captures them
+(into a checkpoint), :func:`restore_collector_state` puts them back into a freshly built collector.
+"""
+from __future__ import annotations
+
+import copy
+
+import torch
+from torchrl.envs import SerialEnv, TransformedEnv
+
+from evrl.envs import DroneTorchEnv
+
+
+def _drone_envs(env) -> list[DroneTorchEnv]:
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    if isinstance(base, SerialEnv):
+        return [e.base_env if isinstance(e, TransformedEnv) else e for e in base._envs]
+    return [base]
+
+
+def _capture(value):
+    """A copy of a transform attribute that holds state (generators by their state)."""
+    if isinstance(value, torch.Generator):
+        return ("generator", value.get_state())
+    if isinstance(value, list) and value and all(isinstance(v, torch.Generator) for v in value):
+        return ("generators", [v.get_state() for v in value])
+    return ("value", copy.deepcopy(value))
+
+
+def _restore(current, saved):
+    kind, data = saved
+    if kind == "generator":
+        current.set_state(data)
+        return current
+    if kind == "generators":
+        gens = [torch.Generator() for _ in data]
+        for g, s in zip(gens, data):
+            g.set_state(s)
+        return gens
+    return data
+
+
+# the transform attributes that are state, not configuration (the rest is rebuilt from the config)
+_STATE_ATTRS = ("_state", "_last", "_generator", "_sensor", "dead", "_streams")
+
+
+def transforms_state(env: TransformedEnv) -> list[dict]:
+    """Each transform's state attributes and buffers (its configuration is rebuilt from the run's config)."""
+    states = []
+    for t in env.transform:
+        state = {k: _capture(v) for k, v in vars(t).items() if k in _STATE_ATTRS}
+        state["buffers"] = {k: v.clone() for k, v in t._buffers.items() if v is not None}
+        states.append(state)
+    return states
+
+
+def restore_transforms_state(env: TransformedEnv, states: list[dict]) -> None:
+    """Put :func:`transforms_state`'s capture back into an env built with the same config."""
+    if len(states) != len(env.transform):
+        raise ValueError(f"the checkpoint holds {len(states)} transform states, the env has {len(env.transform)}.")
+    for t, saved in zip(env.transform, states):
+        for k, v in saved.items():
+            if k == "buffers":
+                for name, buf in v.items():
+                    setattr(t, name, buf.clone())
+            else:
+                setattr(t, k, _restore(getattr(t, k, None), v))
+
+
+def collector_state(collector) -> dict:
+    """The training envs' and the collector's current state (see the module docstring)."""
+    env = collector.env
+    return {"carrier": collector._carrier.clone(), "transforms": transforms_state(env),
+            "drones": [d.gym_env.get_state() for d in _drone_envs(env)]}
+
+
+def restore_collector_state(collector, state: dict) -> None:
+    """Put :func:`collector_state`'s capture back into a collector built with the same config."""
+    env = collector.env
+    restore_transforms_state(env, state["transforms"])
+    drones = _drone_envs(env)
+    if len(drones) != len(state["drones"]):
+        raise ValueError(f"the checkpoint holds {len(state['drones'])} env states, the collector has {len(drones)} envs.")
+    for d, s in zip(drones, state["drones"]):
+        d.gym_env.set_state(s)
+    collector._carrier = state["carrier"].clone()
