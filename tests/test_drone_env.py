@@ -279,3 +279,21 @@ def test_what_the_camera_sees_after_a_seeded_reset_depends_on_the_seed_alone():
         assert np.array_equal(obs_a["pixels"], obs_b["pixels"]) and ra == rb
     a.close()
     b.close()
+
+
+def test_get_state_and_set_state_continue_an_episode_exactly():
+    a = DroneObstacleEnv(course="poles", lane="train", randomize_layout=True, **SMALL)
+    b = DroneObstacleEnv(course="poles", lane="train", randomize_layout=True, **SMALL)
+    a.reset(seed=2)
+    for action in (1, 1, 0):
+        a.step(action)
+    state = a.get_state()
+    b.reset(seed=9)  # another episode, another layout
+    b.set_state(state)
+    for action in (2, 0, 0, 1):
+        obs_a, ra, ta, _, _ = a.step(action)
+        obs_b, rb, tb, _, _ = b.step(action)
+        assert np.array_equal(obs_a["pixels"], obs_b["pixels"]) and (ra, ta) == (rb, tb)
+    assert a.reset()[0]["pixels"].tobytes() == b.reset()[0]["pixels"].tobytes()  # the RNG went on alike
+    a.close()
+    b.close()
