@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import functools
 
+import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer
@@ -55,3 +56,14 @@ def test_offline_trajectories_padded():
     out = PadEvents(128)(EventSimulator(0.2)(video))
     assert out["events", "xytp"].shape == (2, 5, 128, 4)
     assert torch.equal(out["events", "count"][0], out["events", "count"][1])
+
+
+def test_an_env_that_still_carries_ragged_events_is_named_with_its_remedies():
+    from torchrl.envs import TransformedEnv
+
+    from evrl.envs import MovingBarEnv
+    from evrl.transforms import EventSimulator, PadEvents, check_events_contained
+
+    with pytest.raises(ValueError, match=r"ragged events under \['events'\].*PadEvents\(capacity\)"):
+        check_events_contained(TransformedEnv(MovingBarEnv(8, 8, seed=0), EventSimulator(0.2)))
+    check_events_contained(TransformedEnv(MovingBarEnv(8, 8, seed=0), Compose(EventSimulator(0.2), PadEvents(64))))

@@ -31,7 +31,7 @@ from evrl.envs import make_drone_env
 from evrl.rl.config import EnvConfig, RepresentationConfig, value
 from evrl.rl.encoders import check_encoder_fits
 from evrl.rl.representations import REPRESENTATIONS
-from evrl.transforms import BackgroundActivity, EventSimulator, PixelDropout
+from evrl.transforms import BackgroundActivity, EventSimulator, PixelDropout, check_events_contained
 
 
 @dataclass
@@ -95,6 +95,7 @@ class EnvFactory:
         env = TransformedEnv(base() if num_envs == 1 else SerialEnv(num_envs, base),
                              Compose(*transforms, StepCounter(), RewardSum(),  # episode_reward: the unscaled return
                                      RewardScaling(loc=0.0, scale=self.reward_scale)))
+        check_events_contained(env)  # a representation must consume the ragged events within the step
         env.set_seed(seed)
         return env
 

@@ -74,3 +74,30 @@ class PadEvents(EventTransform):
             device=dev,
         )
         return observation_spec
+
+
+def check_events_contained(env) -> None:
+    """Refuse an env whose observations still carry ragged events (a spec with a ``-1`` dimension).
+
+    TorchRL's batched paths (``rollout``'s time stacking, ``SerialEnv`` / ``ParallelEnv``, collectors, replay
+    buffers) cannot hold ragged tensors and fail deep inside ``tensordict`` when they meet them. Call this on the
+    env a policy will see: it names the keys and the two remedies.
+
+    Examples:
+        >>> from torchrl.envs import Compose, ExcludeTransform, TransformedEnv
+        >>> from evrl.envs import MovingBarEnv
+        >>> from evrl.transforms import EventSimulator
+        >>> check_events_contained(TransformedEnv(MovingBarEnv(8, 8), Compose(EventSimulator(0.2),
+        ...                                                                    ExcludeTransform("events"))))
+        >>> check_events_contained(TransformedEnv(MovingBarEnv(8, 8), EventSimulator(0.2)))
+        Traceback (most recent call last):
+        ...
+        ValueError: the env's observations hold ragged events under ['events']: TorchRL's batched paths cannot stack them. Consume them in the step and drop them (EventsToFrame or EventEncoder, then ExcludeTransform('events')), or export them padded with PadEvents(capacity).
+    """
+    spec = env.observation_spec
+    ragged = [k for k, s in spec.items(include_nested=True, leaves_only=True) if -1 in tuple(s.shape)]
+    if ragged:
+        names = [k if isinstance(k, str) else "/".join(k) for k in ragged]
+        raise ValueError(f"the env's observations hold ragged events under {names}: TorchRL's batched paths cannot "
+                         f"stack them. Consume them in the step and drop them (EventsToFrame or EventEncoder, then "
+                         f"ExcludeTransform('events')), or export them padded with PadEvents(capacity).")
