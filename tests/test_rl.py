@@ -83,3 +83,22 @@ def test_policy_checkpoints_of_another_format_or_env_version_are_refused(tmp_pat
     torch.save({"kind": "ppo", "format": CHECKPOINT_FORMAT, "env_id": "evrl/DroneObstacles-v99"}, tmp_path / "new.pt")
     with pytest.raises(ValueError, match=f"trained on 'evrl/DroneObstacles-v99'; this evrl builds '{ENV_ID}'"):
         load_ppo_checkpoint(tmp_path / "new.pt")
+
+
+@pytest.mark.slow
+def test_pretrained_evae_is_cached_once_per_config_and_never_rewritten(tmp_path):
+    from evrl.checkpoints import file_sha256
+    from evrl.rl import pretrained_evae
+    from evrl.rl.config import EVAEConfig, LoggerConfig
+
+    cfg = EVAEConfig(collect_steps=60, steps=3, batch_size=2, events_per_window=50, widths=[8, 16, 32],
+                     courses=["poles"], kl_warmup_steps=1, kl_anneal_steps=1)
+    logger = LoggerConfig(wandb_mode="disabled", progress=False, checkpoint_every=2, log_every=1)
+    path = pretrained_evae(cfg, tmp_path, logger)
+    assert path.name == "evae.pt" and path.parent.name.startswith("evae-")
+    digest, mtime = file_sha256(path), path.stat().st_mtime_ns
+    assert pretrained_evae(cfg, tmp_path, logger) == path  # cached: not trained again, not rewritten
+    assert (file_sha256(path), path.stat().st_mtime_ns) == (digest, mtime)
+    other = pretrained_evae(EVAEConfig(**{**cfg.__dict__, "threshold": 0.3}), tmp_path, logger)
+    assert other != path and other.parent != path.parent  # another config: another immutable file
+    assert EventVAE.load(other).config.extra["threshold"] == 0.3

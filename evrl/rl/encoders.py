@@ -10,9 +10,8 @@ from __future__ import annotations
 
 import logging
 import pathlib
-import shutil
 
-from evrl.checkpoints import file_sha256, load_checkpoint
+from evrl.checkpoints import atomic_write_bytes, file_sha256, load_checkpoint
 from evrl.rl.config import EnvConfig, EVAEConfig, LoggerConfig, config_hash
 from evrl.rl.representations import Representation
 
@@ -77,6 +76,5 @@ def pretrained_evae(cfg: EVAEConfig, cache: str | pathlib.Path, logger: LoggerCo
 
 
 def _publish(last: pathlib.Path, final: pathlib.Path) -> None:
-    tmp = final.with_suffix(".tmp")
-    shutil.copyfile(last, tmp)
-    tmp.replace(final)
+    """Write the finished pretraining's checkpoint as the immutable ``evae.pt`` (atomically)."""
+    atomic_write_bytes(last.read_bytes(), final)
