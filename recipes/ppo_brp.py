@@ -41,6 +41,7 @@ from evrl.rl import (
     evae_payload,
     evaluate,
     pretrained_evae,
+    random_evae,
     resolve_ppo_config,
     start_run,
     untrained_baseline,
@@ -56,9 +57,12 @@ def main(composed: DictConfig) -> dict:
     out = start_run(cfg.out, cfg.threads, cfg.seed)
     rep = REPRESENTATIONS[cfg.representation.name]
 
-    # 1. representation: the frozen eVAE (the run's, when resumed), embedded in every checkpoint
-    if resume:
-        evae = resume["evae"]
+    # 1. representation: the frozen eVAE (the run's, when resumed; untrained for the random_evae control; none for
+    # the blind one), embedded in every checkpoint
+    if resume or not rep.needs_evae:
+        evae = resume["evae"] if resume else None
+    elif rep.evae_weights == "random":
+        evae = random_evae(cfg.evae)
     else:
         path = cfg.representation.evae or pretrained_evae(cfg.evae, cfg.evae_cache, cfg.evae_logger)
         evae = evae_payload(path)
@@ -124,8 +128,8 @@ def main(composed: DictConfig) -> dict:
                "untrained": untrained_baseline(history), "select": config["eval"]["select"],
                "selected_frames": best["frames"] if best else frames, "selected_validation": best,
                **{f"last_{k}": v for k, v in last.items()}, "checkpoint": str(selected),
-               "last_checkpoint": str(trainer.checkpoints / "last.pt"), "evae_sha256": evae["sha256"],
-               "evae_source": evae["source"]}
+               "last_checkpoint": str(trainer.checkpoints / "last.pt"),
+               "evae_sha256": evae and evae["sha256"], "evae_source": evae and evae["source"]}
     atomic_write_bytes(json.dumps(summary, indent=2).encode(), out / "summary.json")
     low, high = final["success_ci95"]
     print(f"{rep.description.split(':')[0]} seed {cfg.seed}: {frames} env steps in {wall / 60:.1f} min "

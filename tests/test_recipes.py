@@ -188,7 +188,7 @@ def test_ppo_brp_refuses_a_bad_key_at_once(tmp_path, arg, key):
 
 def test_recipes_list_their_config_with_help():
     text = run_recipe("ppo_brp", "--help").stdout
-    for line in ("preset: none, paper, quick", "representation: full, xy", "total_frames: 500000", "lr_schedule:"):
+    for line in ("preset: none, paper, quick", "representation: full, none, random_evae, xy", "total_frames: 500000", "lr_schedule:"):
         assert line in text, line
 
 
@@ -228,3 +228,17 @@ def test_a_run_killed_after_a_checkpoint_and_resumed_equals_the_uninterrupted_ru
     assert whole["history"] == resumed["history"]
     a, b = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("whole", "killed"))
     assert (a["final_mean_distance"], a["last_mean_distance"]) == (b["final_mean_distance"], b["last_mean_distance"])
+
+
+@pytest.mark.slow
+def test_the_blind_control_trains_on_the_lateral_offset_alone(tmp_path):
+    out = tmp_path / "blind"
+    run_recipe("ppo_brp", *PPO_TINY, "representation=none", "ppo.total_frames=128", "eval.final_eval_episodes=2",
+               "logger.wandb_mode=disabled", f"out={out}", f"evae_cache={tmp_path / 'cache'}", "threads=1")
+    summary = json.loads((out / "summary.json").read_text())
+    ckpt = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
+    assert summary["representation"] == "none" and ckpt["evae"] is None and summary["evae_sha256"] is None
+    assert ckpt["obs_norm"][0].shape == (1,) and not (tmp_path / "cache").exists()  # no eVAE was pretrained
+    actor, env, cfg = load_policy(out / "checkpoints" / "last.pt", num_envs=1)
+    assert env.reset()["observation"].shape == (1,) and "EventSimulator" not in [type(t).__name__ for t in env.transform]
+    env.close()

@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 
 import pytest
+import torch
 from torchrl.envs.utils import check_env_specs
 
 from evrl.modules import EventVAE
@@ -102,3 +103,33 @@ def test_pretrained_evae_is_cached_once_per_config_and_never_rewritten(tmp_path)
     other = pretrained_evae(EVAEConfig(**{**cfg.__dict__, "threshold": 0.3}), tmp_path, logger)
     assert other != path and other.parent != path.parent  # another config: another immutable file
     assert EventVAE.load(other).config.extra["threshold"] == 0.3
+
+
+def test_the_random_evae_control_is_untrained_seeded_and_shaped_like_the_pretrained_one():
+    from evrl.rl import random_evae
+    from evrl.rl.config import EVAEConfig
+
+    cfg = EVAEConfig(widths=[8, 16, 32], seed=5)
+    a, b, c = random_evae(cfg), random_evae(cfg), random_evae(EVAEConfig(widths=[8, 16, 32], seed=6))
+    assert a["sha256"] == b["sha256"] != c["sha256"] and a["source"] == "untrained eVAE (seed 5)"
+    assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in a["state_dict"])
+    env = EnvFactory(EnvConfig(), RepresentationConfig(name="random_evae"), a).make("heldout", seed=0)
+    assert env.reset()["observation"].shape == (25,)
+    env.close()
+    with pytest.raises(ValueError, match="uses an untrained eVAE: representation.evae must be null"):
+        RepresentationConfig(name="random_evae", evae="some/evae.pt")
+    with pytest.raises(ValueError, match="uses no eVAE"):
+        RepresentationConfig(name="none", evae="some/evae.pt")
+
+
+def test_the_blind_control_needs_no_events_and_sees_the_lateral_offset():
+    env = EnvFactory(EnvConfig(), RepresentationConfig(name="none"), None).make("train", seed=0)
+    check_env_specs(env)
+    td = env.reset()
+    g = env.base_env.gym_env
+    lateral = (g._pos[1] - g.layout.lane_y[g._lane_idx]) / (g.course_spec.lane_width / 2)
+    assert td["observation"].tolist() == pytest.approx([lateral], abs=1e-6)
+    assert "EventSimulator" not in [type(t).__name__ for t in env.transform]
+    env.close()
+    with pytest.raises(ValueError, match="lateral_obs must be true"):
+        EnvFactory(EnvConfig(), RepresentationConfig(name="none", lateral_obs=False), None).make()

@@ -162,6 +162,11 @@ class RepresentationConfig:
 
         if self.name not in REPRESENTATIONS:
             raise ValueError(f"representation.name must be one of {sorted(REPRESENTATIONS)}, got {self.name!r}.")
+        rep = REPRESENTATIONS[self.name]
+        if self.evae is not None and (not rep.needs_evae or rep.evae_weights == "random"):
+            what = "uses no eVAE" if not rep.needs_evae else "uses an untrained eVAE"
+            raise ValueError(f"representation {self.name!r} {what}: representation.evae must be null, got "
+                             f"{self.evae!r}.")
         _positive("representation.frame_stack", self.frame_stack)
         if self.obs_norm_steps < 0:
             raise ValueError(f"representation.obs_norm_steps must be >= 0, got {self.obs_norm_steps!r}.")

@@ -8,6 +8,7 @@ a later pretraining with other settings goes elsewhere, and a finished ``evae.pt
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import pathlib
 
@@ -78,3 +79,21 @@ def pretrained_evae(cfg: EVAEConfig, cache: str | pathlib.Path, logger: LoggerCo
 def _publish(last: pathlib.Path, final: pathlib.Path) -> None:
     """Write the finished pretraining's checkpoint as the immutable ``evae.pt`` (atomically)."""
     atomic_write_bytes(last.read_bytes(), final)
+
+
+def random_evae(cfg: EVAEConfig, sensor_size: tuple[int, int] = (64, 64)) -> dict:
+    """The payload of a frozen, untrained eVAE of ``cfg``'s shape, initialised from ``cfg.seed`` (the control of
+    representation ``random_evae``): the same architecture and camera as a pretrained one, no training."""
+    import io
+
+    import torch
+
+    from evrl.rl.evae_training import build_model
+
+    with torch.random.fork_rng():
+        torch.manual_seed(cfg.seed)
+        vae = build_model(cfg, sensor_size)
+    buf = io.BytesIO()
+    torch.save(vae.payload(), buf)
+    return {**vae.payload(), "sha256": hashlib.sha256(buf.getvalue()).hexdigest(),
+            "source": f"untrained eVAE (seed {cfg.seed})"}

@@ -82,11 +82,13 @@ class EnvFactory:
             raise ValueError(f"lane must be 'train' or 'heldout', got {lane!r}.")
         if fresh_layouts is None:
             fresh_layouts = self.env.randomize_layout if lane == "train" else self.env.heldout_layouts == "fresh"
-        transforms = [EventSimulator(self.env.threshold, seed=seed)]
-        if self.env.dead_pixels:
-            transforms.append(PixelDropout(self.env.dead_pixels, seed=seed))
-        if self.env.background_rate_hz:
-            transforms.append(BackgroundActivity(self.env.background_rate_hz, seed=seed))
+        transforms = []
+        if self.rep.uses_events:
+            transforms.append(EventSimulator(self.env.threshold, seed=seed))
+            if self.env.dead_pixels:
+                transforms.append(PixelDropout(self.env.dead_pixels, seed=seed))
+            if self.env.background_rate_hz:
+                transforms.append(BackgroundActivity(self.env.background_rate_hz, seed=seed))
         transforms += self.rep.observation_transforms(self.representation, self.evae)
         if self.obs_norm is not None:
             transforms.append(ObservationNorm(loc=self.obs_norm[0], scale=self.obs_norm[1], in_keys=["observation"],

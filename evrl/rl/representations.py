@@ -9,8 +9,8 @@ Examples:
     >>> from evrl.modules import EventVAE
     >>> from evrl.rl.config import RepresentationConfig
     >>> rep = REPRESENTATIONS["full"]
-    >>> rep.use_polarity, rep.needs_evae
-    (True, True)
+    >>> rep.use_polarity, rep.needs_evae, REPRESENTATIONS["none"].needs_evae
+    (True, True, False)
     >>> vae = EventVAE(sensor_size=(16, 16), widths=(8, 16, 32))
     >>> [type(t).__name__ for t in rep.observation_transforms(RepresentationConfig(), vae.payload())]
     ['EventEncoder', 'CatFrames', 'ExcludeTransform', 'CatTensors']
@@ -36,11 +36,19 @@ class Representation:
         name: the registry key (``representation.name``).
         description: one line for docs and ``--help``.
         use_polarity: the eVAE's inputs: ``True`` (x, y, p), ``False`` (x, y), ``None`` (no eVAE).
+        evae_weights: ``"pretrained"`` (given, or pretrained and cached) or ``"random"`` (a frozen, untrained eVAE of
+            the same shape: the control that shows what pretraining contributes).
     """
 
     name: str
     description: str
     use_polarity: bool | None = None
+    evae_weights: str = "pretrained"
+
+    @property
+    def uses_events(self) -> bool:
+        """Whether the env must simulate events for this representation."""
+        return True
 
     @property
     def needs_evae(self) -> bool:
@@ -77,6 +85,22 @@ class Representation:
         return actor, ValueOperator(value_net, in_keys=["observation"])
 
 
+@dataclass(frozen=True)
+class Blind(Representation):
+    """No camera input: the drone's lateral offset in its lane alone (the control that shows what a policy achieves
+    without seeing the obstacles; the offset is an addition of this project, not the paper's)."""
+
+    @property
+    def uses_events(self) -> bool:
+        return False
+
+    def observation_transforms(self, cfg: RepresentationConfig, evae: dict | None) -> list[Transform]:
+        if not cfg.lateral_obs:
+            raise ValueError(f"representation {self.name!r} observes the lateral offset alone: "
+                             f"representation.lateral_obs must be true.")
+        return [ExcludeTransform("pixels"), CatTensors(in_keys=["lateral"], out_key="observation", del_keys=False)]
+
+
 REPRESENTATIONS: dict[str, Representation] = {}
 
 
@@ -91,4 +115,7 @@ def register(rep: Representation) -> Representation:
 register(Representation("full", "BRP-full: eVAE latents of (x, y, p, t) events, the latest three stacked", True))
 register(Representation("xy", "BRP-xy: eVAE latents of (x, y, t) events (no polarity), the latest three stacked",
                         False))
+register(Representation("random_evae", "random eVAE: BRP-full's inputs through a frozen untrained eVAE (a control)", True,
+                        evae_weights="random"))
+register(Blind("none", "blind: the lateral offset alone, no camera (a control)"))
 
