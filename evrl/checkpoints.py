@@ -31,6 +31,8 @@ import torch
 # what each kind of checkpoint is written by (for the error messages)
 WRITERS = {"ppo": "recipes/ppo_brp.py (checkpoints/last.pt or best.pt)",
            "evae": "recipes/train_evae.py or EventVAE.save"}
+# files of a kind written before checkpoints carried their "kind": recognised by their keys
+LEGACY = {"evae": lambda ckpt: "config" in ckpt and "state_dict" in ckpt}
 
 
 def atomic_write_bytes(data: bytes, path: str | os.PathLike) -> None:
@@ -86,6 +88,8 @@ def load_checkpoint(path: str | os.PathLike, kind: str, formats: Sequence[int] |
     if not isinstance(ckpt, dict):
         raise ValueError(f"{path} holds a {type(ckpt).__name__}, not a checkpoint dict; expected {expected}{written}.")
     found = ckpt.get("kind")
+    if found is None and kind in LEGACY and LEGACY[kind](ckpt):
+        return ckpt
     if found is None:
         raise ValueError(f"{path} has no 'kind' entry (keys: {sorted(map(str, ckpt))[:8]}): it predates evrl's "
                          f"checkpoint format or was not written by evrl; expected {expected}{written}.")

@@ -257,24 +257,39 @@ def to_numpy(values: torch.Tensor, polarity: str = "bool") -> np.ndarray:
     return out
 
 
-def _check_table(v: np.ndarray, name: str) -> None:
-    """Refuse event rows no tonic array (int16 x, y; int64 us t; p = +-1) can hold, counting them."""
+def check_values(values: torch.Tensor, name: str = "events") -> None:
+    """Refuse, counting them, event rows that are no events: a NaN or infinite column, a non-integer ``x`` or
+    ``y``, a polarity other than +-1 (``values`` ``[E, 4]``, torch or numpy)."""
+    v = torch.as_tensor(values)
     if not v.shape[0]:
         return
-    bad = ~np.isfinite(v).all(1)
-    if bad.any():
-        raise ValueError(f"{name}: {int(bad.sum())} events have a NaN or infinite x, y, t or p.")
+    bad = ~torch.isfinite(v).all(-1)
+    if bool(bad.any()):
+        raise ValueError(f"{name} must be finite; {int(bad.sum())} events have a NaN or infinite x, y, t or p.")
     xy = v[:, [X, Y]]
-    bad = ((xy < 0) | (xy > np.iinfo(np.int16).max) | (xy != np.floor(xy))).any(1)
+    bad = (xy != xy.floor()).any(-1)
+    if bool(bad.any()):
+        raise ValueError(f"{name}: x and y must be integer pixel coordinates; {int(bad.sum())} events are not "
+                         f"(e.g. {v[bad][0, :2].tolist()}).")
+    bad = (v[:, P] != 1) & (v[:, P] != -1)
+    if bool(bad.any()):
+        raise ValueError(f"{name}: polarity must be +1 or -1; {int(bad.sum())} events have other values "
+                         f"(e.g. {float(v[bad][0, P])}).")
+
+
+def _check_table(v: np.ndarray, name: str) -> None:
+    """Refuse event rows no tonic array (int16 x, y; int64 us t; p = +-1) can hold, counting them."""
+    check_values(v, name)
+    if not v.shape[0]:
+        return
+    xy = v[:, [X, Y]]
+    bad = ((xy < 0) | (xy > np.iinfo(np.int16).max)).any(1)
     if bad.any():
-        raise ValueError(f"{name}: {int(bad.sum())} events have x or y outside the int16 pixel range [0, 32767] or "
-                         f"not integers (e.g. {v[bad][0, :2].tolist()}).")
+        raise ValueError(f"{name}: {int(bad.sum())} events have x or y outside the int16 pixel range [0, 32767] "
+                         f"(e.g. {v[bad][0, :2].tolist()}).")
     bad = np.abs(v[:, T]) * 1e6 >= 2.0 ** 63
     if bad.any():
         raise ValueError(f"{name}: {int(bad.sum())} events have |t| beyond int64 microseconds.")
-    bad = (v[:, P] != 1) & (v[:, P] != -1)
-    if bad.any():
-        raise ValueError(f"{name}: {int(bad.sum())} events have a polarity other than +-1 (e.g. {v[bad][0, P]}).")
 
 
 def from_numpy(events: np.ndarray) -> torch.Tensor:

@@ -1,6 +1,8 @@
 """EventVAE: a real overfitting test, KL schedule, checkpoints, TensorDict interface, config checks."""
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -128,3 +130,12 @@ def test_checkpoints_from_before_context_norm_still_load(tmp_path):
     del ckpt["config"]["context_norm"]  # what a checkpoint written before the field looks like
     torch.save(ckpt, tmp_path / "old.pt")
     assert EventVAE.load(tmp_path / "old.pt").config.context_norm is False
+
+
+def test_files_written_before_checkpoints_had_a_kind_still_load(tmp_path):
+    from evrl.rl import evae_payload
+
+    vae = EventVAE(sensor_size=(16, 16), widths=(8, 16, 32))
+    torch.save({"config": dataclasses.asdict(vae.config), "state_dict": vae.state_dict(), "step": 3}, tmp_path / "o.pt")
+    assert EventVAE.load(tmp_path / "o.pt").config == vae.config
+    assert evae_payload(tmp_path / "o.pt")["config"] == dataclasses.asdict(vae.config)

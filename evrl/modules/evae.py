@@ -191,15 +191,7 @@ class EventVAE(nn.Module):
         """
         from evrl.checkpoints import load_checkpoint
 
-        try:
-            ckpt = load_checkpoint(path, "evae", map_location=map_location)
-        except ValueError as exc:
-            if "has no 'kind' entry" not in str(exc):
-                raise
-            ckpt = torch.load(path, map_location=map_location, weights_only=False)  # written before "kind" existed
-            if "config" not in ckpt or "state_dict" not in ckpt:
-                raise
-        return cls.from_payload(ckpt)
+        return cls.from_payload(load_checkpoint(path, "evae", map_location=map_location))
 
 
 class _MeanEncoder(nn.Module):

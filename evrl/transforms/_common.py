@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 
 import torch
 from tensordict import TensorDictBase
@@ -87,6 +88,13 @@ def check_positive(name: str, value: float, allow_zero: bool = True) -> float:
         expected = "a finite non-negative number" if allow_zero else "a finite positive number"
         raise ValueError(f"{name} must be {expected}, got {value}.")
     return value
+
+
+def check_positive_int(name: str, value) -> int:
+    """``value`` as an int, or a ``ValueError`` naming ``name``: a positive integer (not a bool, not 2.7)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or int(value) != value or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+    return int(value)
 
 
 def sensor_size_from_parent(transform, sensor_size, pixels_key: str = "pixels") -> tuple[int, int]:

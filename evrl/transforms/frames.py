@@ -31,21 +31,9 @@ def check_event_contents(values: torch.Tensor, seg: torch.Tensor, window: torch.
     if window.numel() and bool((window[:, 1] < window[:, 0]).any()):
         raise ValueError(f"event_window must have t_end >= t_start; {int((window[:, 1] < window[:, 0]).sum())} "
                          f"windows are reversed.")
+    ev.check_values(values)
     if not values.shape[0]:
         return
-    bad = ~torch.isfinite(values).all(-1)
-    if bool(bad.any()):
-        raise ValueError(f"events must be finite; {int(bad.sum())} events have a NaN or infinite x, y, t or p.")
-    xy = values[:, [ev.X, ev.Y]]
-    frac = (xy != xy.floor()).any(-1)
-    if bool(frac.any()):
-        raise ValueError(f"event x and y must be integer pixel coordinates; {int(frac.sum())} events are not "
-                         f"(e.g. {values[frac][0, :2].tolist()}).")
-    pol = values[:, ev.P]
-    odd = (pol != 1) & (pol != -1)
-    if bool(odd.any()):
-        raise ValueError(f"event polarity must be +1 or -1; {int(odd.sum())} events have other values "
-                         f"(e.g. {float(pol[odd][0])}).")
     t = values[:, ev.T].double()
     w = window.double()[seg]
     tol = 1e-6 * w.abs().amax(-1).clamp(min=1.0)  # event times are float32, windows float64

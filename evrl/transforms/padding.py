@@ -9,6 +9,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 
 from evrl import events as ev
 from evrl.transforms._base import EventTransform
+from evrl.transforms._common import check_positive_int
 
 logger = logging.getLogger(__name__)
 
@@ -38,9 +39,7 @@ class PadEvents(EventTransform):
 
     def __init__(self, capacity: int, in_keys=("events",), out_keys=None):
         super().__init__(in_keys, out_keys or in_keys)
-        if isinstance(capacity, bool) or int(capacity) != capacity or int(capacity) < 1:
-            raise ValueError(f"capacity must be a positive number of events, got {capacity}.")
-        self.capacity = int(capacity)
+        self.capacity = check_positive_int("capacity", capacity)
         self.total_overflow = 0
 
     def _transform_events(self, td: TensorDictBase, traj_len: int | None) -> TensorDictBase:

@@ -13,6 +13,7 @@ from evrl import events as ev
 from evrl.transforms._common import (
     assemble,
     check_positive,
+    check_positive_int,
     event_code,
     luminance,
     make_generator,
@@ -132,10 +133,7 @@ class EventSimulator(Transform):
             if c < MIN_THRESHOLD:
                 raise ValueError(f"{name} must be at least {MIN_THRESHOLD} (log intensity), got {c}: below it one "
                                  f"grey level's step crosses thousands of thresholds per pixel.")
-        if isinstance(max_events_per_step, bool) or int(max_events_per_step) != max_events_per_step \
-                or max_events_per_step < 1:
-            raise ValueError(f"max_events_per_step must be a positive integer, got {max_events_per_step!r}.")
-        self.max_events_per_step = int(max_events_per_step)
+        self.max_events_per_step = check_positive_int("max_events_per_step", max_events_per_step)
         self.log_eps = check_positive("log_eps", log_eps, allow_zero=False)
         if intensity_response not in ("log", "linlog"):
             raise ValueError(f"intensity_response must be 'log' or 'linlog', got {intensity_response!r}.")
