@@ -114,7 +114,7 @@ def main(composed: DictConfig) -> dict:
     curves({"training episode return": (history["frames"], history["train_return"]),
             f"{kind} success rate": (history["eval_frames"], history["success"]),
             f"{kind} mean distance (m)": (history["eval_frames"], history["distance"])},
-           out / "learning_curve.png", "env steps", f"{rep.description.split(':')[0]} PPO on {config['env']['course']}",
+           out / "learning_curve.png", "env steps", f"{rep.label} PPO on {config['env']['course']}",
            ylim={f"{kind} success rate": (-0.03, 1.03)})
     trainer.logs.log({**{f"final_{k}": final[k] for k in ("success_rate", "mean_distance")},
                       **{f"last_{k}": last[k] for k in ("success_rate", "mean_distance")}}, frames)
@@ -132,7 +132,7 @@ def main(composed: DictConfig) -> dict:
                "evae_sha256": evae and evae["sha256"], "evae_source": evae and evae["source"]}
     atomic_write_bytes(json.dumps(summary, indent=2).encode(), out / "summary.json")
     low, high = final["success_ci95"]
-    print(f"{rep.description.split(':')[0]} seed {cfg.seed}: {frames} env steps in {wall / 60:.1f} min "
+    print(f"{rep.label} seed {cfg.seed}: {frames} env steps in {wall / 60:.1f} min "
           f"({summary['env_steps_per_s']:.0f} steps/s this run); held-out success {final['success_rate']:.2f} "
           f"(95% CI {low:.2f}-{high:.2f}) over {final['episodes']} episodes, distance {final['mean_distance']:.1f} "
           f"+- {final['mean_distance_se']:.1f} m (policy of step {summary['selected_frames']}; the last policy: "

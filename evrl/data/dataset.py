@@ -15,6 +15,7 @@ from evrl.checkpoints import atomic_write_bytes
 # column name -> dtype on disk (events: flat, E rows; steps: one row per frame / env step)
 EVENT_COLUMNS = {"x": np.int16, "y": np.int16, "t": np.int64, "p": np.int8}
 STEP_COLUMNS = {"episode": np.int64, "window": np.int64}  # window: (t_start, t_end) in microseconds
+STEP_WIDTH = {"episode": 1, "window": 2}  # values per step of each step column
 
 
 class EventDataset:
@@ -65,7 +66,8 @@ class EventDataset:
         """Each column file's size as of the last committed append."""
         e, s = int(self.meta["num_events"]), int(self.meta["num_steps"])
         sizes = {n: e * np.dtype(d).itemsize for n, d in EVENT_COLUMNS.items()}
-        sizes.update(episode=s * 8, window=s * 16, offsets=(s + 1) * 8)
+        sizes.update({n: s * STEP_WIDTH[n] * np.dtype(d).itemsize for n, d in STEP_COLUMNS.items()})
+        sizes["offsets"] = (s + 1) * np.dtype(np.int64).itemsize
         return sizes
 
     @classmethod

@@ -51,6 +51,11 @@ class Representation:
         return True
 
     @property
+    def label(self) -> str:
+        """The short name of figures and summaries: the description up to its colon ("BRP-full")."""
+        return self.description.split(":")[0]
+
+    @property
     def needs_evae(self) -> bool:
         return self.use_polarity is not None
 

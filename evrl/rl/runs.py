@@ -12,7 +12,9 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from evrl.checkpoints import load_checkpoint
+from evrl.envs import ENV_ID
 from evrl.rl.config import PPOBRPConfig, from_dict, to_config
+from evrl.rl.ppo import CHECKPOINT_FORMAT
 
 # config groups a resume cannot change (they set many keys at once; the run's saved values stand)
 _GROUPS = ("representation", "preset")
@@ -48,9 +50,6 @@ def resolve_ppo_config(composed: DictConfig, task_overrides: list[str]) -> tuple
 
 def load_ppo_checkpoint(path: str | pathlib.Path) -> dict:
     """A policy checkpoint of this evrl's format, or an error naming the file and what it should be."""
-    from evrl.envs import ENV_ID
-    from evrl.rl.ppo import CHECKPOINT_FORMAT
-
     ckpt = load_checkpoint(path, "ppo", formats=(CHECKPOINT_FORMAT,))
     if ckpt.get("env_id") != ENV_ID:
         raise ValueError(f"{path} was trained on {ckpt.get('env_id')!r}; this evrl builds {ENV_ID!r} (see the "
