@@ -20,6 +20,7 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig
 
+from evrl.checkpoints import atomic_write_bytes
 from evrl.plots import curves
 from evrl.rl import load_ppo_checkpoint, untrained_baseline
 from evrl.rl.config import register_configs, to_config
@@ -121,7 +122,7 @@ def main(composed: DictConfig) -> dict:
            out, "env steps", cfg.title or f"{first['representation']['name']} PPO on {first['env']['course']}",
            ylim={"periodic success rate": (-0.03, 1.03)})
     text = table(runs)
-    out.with_suffix(".md").write_text(text + "\n")
+    atomic_write_bytes((text + "\n").encode(), out.with_suffix(".md"))
     print(text)
     return {"table": text, "figure": out, "runs": runs}
 
