@@ -1,6 +1,7 @@
 """EventContextNetwork: permutation invariance, ragged == padded == per-window, streaming == one-shot, empties."""
 from __future__ import annotations
 
+import pytest
 import torch
 
 from evrl import events as ev
@@ -92,3 +93,128 @@ def test_time_code_changes_the_context():
     without = _net(use_time=False)
     assert not torch.allclose(with_t.forward_ragged(values, offsets, window),
                               without.forward_ragged(values, offsets, window))
+
+
+# ---------------------------------------------------------------- the table path against the dense reference
+def _paper_net(use_polarity=True, use_time=True, seed=0):
+    torch.manual_seed(seed)
+    return EventContextNetwork((64, 64), use_polarity=use_polarity, use_time=use_time)
+
+
+def _paper_events(counts, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    offsets = ev.counts_to_offsets(torch.tensor(counts))
+    e = int(offsets[-1])
+    seg = ev.segment_ids(offsets)
+    window = torch.stack([torch.arange(len(counts)) * 0.005, torch.arange(1, len(counts) + 1) * 0.005], -1).double()
+    t = (window[seg, 0] + torch.rand(e, generator=g, dtype=torch.float64) * 0.005).float()
+    values = torch.stack([torch.randint(64, (e,), generator=g).float(), torch.randint(64, (e,), generator=g).float(), t,
+                          torch.randint(2, (e,), generator=g).float() * 2 - 1], -1)
+    return (*ev.sort_segments(values, offsets), window)
+
+
+def _close(a, b, tol=1e-5):
+    """|a - b| <= tol relative to the contexts' scale (their largest value)."""
+    return float((a - b).abs().max()) <= tol * float(b.abs().max().clamp(min=1.0))
+
+
+@pytest.mark.parametrize("use_polarity,use_time", [(True, True), (False, True), (True, False)])
+def test_table_path_equals_dense_reference_at_paper_width(use_polarity, use_time):
+    net = _paper_net(use_polarity, use_time)
+    values, offsets, window = _paper_events([300, 0, 2000, 1, 57], seed=1)
+    with torch.no_grad():
+        net.backend = "dense"
+        dense = net.forward_ragged(values, offsets, window)
+        net.backend = "table"
+        table = net.forward_ragged(values, offsets, window)
+    assert table.shape == (5, 1024) and torch.equal(table[1], torch.zeros(1024))
+    assert _close(table, dense), float((table - dense).abs().max())
+    assert float((table - dense).abs().max()) > 0 or not use_time  # two computations, not one path twice
+
+
+def test_table_training_gradients_equal_dense_and_forward_equals_inference():
+    net = _paper_net()
+    values, offsets, window = _paper_events([40, 25, 0, 60], seed=2)  # few events: no near-ties in the maxima
+    grads, ctx = {}, {}
+    for backend in ("dense", "table"):
+        net.backend = backend
+        net.zero_grad(set_to_none=True)
+        ctx[backend] = net.forward_ragged(values, offsets, window)
+        (ctx[backend] * torch.linspace(-1, 1, 1024)).sum().backward()
+        grads[backend] = [p.grad.clone() for p in net.mlp.parameters()]
+    assert ctx["table"].requires_grad
+    assert _close(ctx["table"].detach(), ctx["dense"].detach())
+    for g_table, g_dense in zip(grads["table"], grads["dense"]):
+        assert float((g_table - g_dense).norm() / g_dense.norm()) < 1e-5
+    with torch.no_grad():  # the training pass's values are the inference pass's, bit for bit
+        assert torch.equal(net.forward_ragged(values, offsets, window), ctx["table"].detach())
+
+
+def test_rows_of_a_large_sensor_equal_the_whole_table():
+    net = _paper_net()
+    values, offsets, window = _paper_events([500, 80], seed=3)
+    with torch.no_grad():
+        whole = net.forward_ragged(values, offsets, window)
+        net.table_bytes = 0  # as a sensor too large for one table: rows of the codes a batch uses
+        assert torch.allclose(net.forward_ragged(values, offsets, window), whole, rtol=0, atol=1e-6)
+
+
+def test_torch_table_path_used_off_cpu_equals_the_kernel():
+    net = _paper_net()
+    values, offsets, window = _paper_events([300, 0, 120], seed=4)
+    from evrl.transforms.frames import normalised_time
+
+    with torch.no_grad():
+        kernel = net.forward_ragged(values, offsets, window)
+        codes = net.codes(values)
+        torch_path = net._table_contexts_torch(net.table(), codes, codes, offsets,
+                                               normalised_time(values, offsets, window), training=False)
+    assert _close(torch_path, kernel, 1e-6)
+
+
+def test_table_follows_weight_updates():
+    net = _paper_net()
+    values, offsets, window = _paper_events([200, 100], seed=5)
+    with torch.no_grad():
+        before = net.forward_ragged(values, offsets, window)
+    opt = torch.optim.SGD(net.parameters(), lr=0.5)
+    net.forward_ragged(values, offsets, window).sum().backward()
+    opt.step()
+    with torch.no_grad():
+        after = net.forward_ragged(values, offsets, window)
+        net.backend = "dense"
+        dense = net.forward_ragged(values, offsets, window)
+    assert not torch.allclose(after, before)
+    assert _close(after, dense)
+
+
+@pytest.mark.parametrize("column,value,match", [(0, 1.7, "integer"), (0, 64.0, "outside the sensor_size"),
+                                               (1, -1.0, "outside the sensor_size"), (3, 0.0, "polarity"),
+                                               (2, float("nan"), "finite")])
+def test_table_path_refuses_events_no_code_holds(column, value, match):
+    net = _net()
+    values, offsets, window = _table([5, 3])
+    if column == 0 and value == 64.0:
+        value = 32.0  # this sensor is 32 wide
+    values[4, column] = value
+    with pytest.raises(ValueError, match=match):
+        net.forward_ragged(values, offsets, window)
+    net.backend = "dense"  # the reference takes real coordinates
+    if column in (0, 1):
+        net.forward_ragged(values, offsets, window)
+
+
+def test_kernel_sincos_accuracy():
+    import numpy as np
+
+    from evrl.modules.context_kernels import _sincos_array
+
+    x = np.linspace(0.0, 101.0, 400_001).astype(np.float32)  # the time code's phases: t in [0, 1], f <= 100
+    s, c = _sincos_array(x)
+    assert np.abs(s - np.sin(x.astype(np.float64))).max() < 2e-7
+    assert np.abs(c - np.cos(x.astype(np.float64))).max() < 2e-7
+
+
+def test_unknown_backend_is_refused():
+    with pytest.raises(ValueError, match="backend must be one of"):
+        EventContextNetwork((8, 8), backend="fast")

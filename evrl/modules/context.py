@@ -8,9 +8,41 @@ from torch import nn
 
 from evrl import events as ev
 from evrl.modules.temporal import TemporalEmbedding
+from evrl.transforms._common import check_positive_int
 from evrl.transforms.frames import normalised_time
 
 _MIN_ROWS = 16
+
+
+BACKENDS = ("auto", "table", "dense")
+TABLE_BYTES = 256 * 2 ** 20
+
+
+class _WinnerEntries(torch.autograd.Function):
+    """``row[v] = hidden[u[v]] . weight[c[v]] + bias[c[v]]`` for the winners ``v``, as a zero-valued forward
+    (the values are the kernel's; only the gradient is wanted) and a backward that picks the cheaper of a
+    sparse scatter (``V x hidden`` work) and two matmuls through a ``[U, C]`` gradient (the dense path's)."""
+
+    SPARSE_FACTOR = 8  # a scattered element costs about this many matmul multiply-adds here (measured, 2 cores)
+
+    @staticmethod
+    def forward(ctx, hidden, weight, bias, unique_index, channel):
+        ctx.save_for_backward(hidden, weight, unique_index, channel)
+        return hidden.new_zeros(channel.shape[0])
+
+    @staticmethod
+    def backward(ctx, grad):
+        hidden, weight, u, c = ctx.saved_tensors
+        n_rows, n_channels = hidden.shape[0], weight.shape[0]
+        if grad.numel() * _WinnerEntries.SPARSE_FACTOR < n_rows * n_channels:
+            g = grad[:, None]
+            d_hidden = hidden.new_zeros(hidden.shape).index_add_(0, u, g * weight[c])
+            d_weight = weight.new_zeros(weight.shape).index_add_(0, c, g * hidden[u])
+            d_bias = grad.new_zeros(n_channels).index_add_(0, c, grad)
+        else:
+            dense = grad.new_zeros(n_rows, n_channels).index_put_((u, c), grad, accumulate=True)
+            d_hidden, d_weight, d_bias = dense @ weight, dense.t() @ hidden, dense.sum(0)
+        return d_hidden, d_weight, d_bias, None, None
 
 
 class EventContextNetwork(nn.Module):
@@ -26,13 +58,30 @@ class EventContextNetwork(nn.Module):
     No batch normalisation: the context of a window must not depend on the other windows of a batch (the
     paper's code used BatchNorm and had to treat training and control differently).
 
+    Two exact ways compute the same contexts (``backend``):
+
+    - ``"dense"`` (the reference): the MLP on every event, the time code added, a segment max.
+    - ``"table"``: an event's input is discrete (``W x H [x 2]`` values), so the last layer's pre-activations are
+      a table ``A[code]`` computed once per weight update (kept while the weights are unchanged: in inference,
+      once) and gathered per event; on the CPU a fused kernel (:mod:`evrl.modules.context_kernels`) adds the
+      time code and takes the max in one pass. In training the max's winners are found that way, and only
+      the winners' table rows are recomputed with autograd, so gradients reach the MLP exactly as in the dense
+      pass (ties, which have probability 0 for distinct events, give all gradient to the first event instead of
+      sharing it). A sensor whose table would exceed ``table_bytes`` computes the rows of the codes a batch uses.
+      The table path needs integer pixel coordinates inside the sensor and polarities of +-1 (else a
+      ``ValueError`` says which events are not); ``"dense"`` takes any real coordinates.
+
+    ``"auto"`` (default) is ``"table"``. The two agree within float32 rounding (see the tests: 1e-5 relative).
+
     Args:
         sensor_size: ``(width, height)`` used to normalise coordinates.
         use_polarity: include ``p`` as an input feature (BRP-full) or not (BRP-xy).
         widths: the three layer widths; the last is the context size.
         use_time: add the temporal embedding (the paper's design; off for ablations).
-        chunk_size: events per chunk in the ragged path: bounds memory (``chunk_size * widths[-1]`` floats) and
+        chunk_size: events per chunk in the dense path: bounds memory (``chunk_size * widths[-1]`` floats) and
             keeps the per-event features in cache (2048 events x 1024 channels: 8 MB).
+        backend: ``"auto"``, ``"table"`` or ``"dense"`` (see above).
+        table_bytes: the largest table kept whole (bytes); larger sensors compute the rows a batch uses.
 
     Examples:
         >>> import torch
@@ -42,10 +91,15 @@ class EventContextNetwork(nn.Module):
         >>> ctx = ecn.forward_ragged(table, torch.tensor([0, 2, 2]), torch.tensor([[0.0, 1.0], [1.0, 2.0]]))
         >>> ctx.shape, bool(ctx[1].eq(0).all())  # the second window is empty: zero context
         (torch.Size([2, 1024]), True)
+        >>> ecn.backend = "dense"  # the reference path gives the same contexts
+        >>> torch.allclose(ecn.forward_ragged(table, torch.tensor([0, 2, 2]), torch.tensor([[0.0, 1.0], [1.0, 2.0]])),
+        ...                ctx, rtol=1e-5, atol=1e-5)
+        True
     """
 
     def __init__(self, sensor_size: tuple[int, int], use_polarity: bool = True,
-                 widths: Sequence[int] = (64, 128, 1024), use_time: bool = True, chunk_size: int = 2048):
+                 widths: Sequence[int] = (64, 128, 1024), use_time: bool = True, chunk_size: int = 2048,
+                 backend: str = "auto", table_bytes: int = TABLE_BYTES):
         super().__init__()
         if len(widths) != 3 or any(int(w) < 1 for w in widths):
             raise ValueError(f"widths must be three positive layer sizes, got {tuple(widths)}.")
@@ -56,7 +110,9 @@ class EventContextNetwork(nn.Module):
             raise ValueError(f"sensor_size must be (width, height) with positive entries, got {tuple(sensor_size)}.")
         self.sensor_size = (w, h)
         self.use_polarity, self.use_time = bool(use_polarity), bool(use_time)
-        self.chunk_size = int(chunk_size)
+        self.chunk_size = check_positive_int("chunk_size", chunk_size)
+        self.backend = backend
+        self.table_bytes = int(table_bytes)
         n_in = 3 if use_polarity else 2
         self.mlp = nn.Sequential(nn.Linear(n_in, widths[0]), nn.ReLU(), nn.Linear(widths[0], widths[1]), nn.ReLU(),
                                  nn.Linear(widths[1], widths[2]))
@@ -65,7 +121,20 @@ class EventContextNetwork(nn.Module):
         self.register_buffer("scale", torch.tensor([2.0 / w, 2.0 / h, 1.0][:n_in]), persistent=False)
         self.register_buffer("shift", torch.tensor([1.0 - 1.0 / w, 1.0 - 1.0 / h, 0.0][:n_in]), persistent=False)
         self.out_features = int(widths[2])
+        self.num_codes = w * h * (2 if use_polarity else 1)
+        self._table: tuple[tuple, torch.Tensor] | None = None
 
+    @property
+    def backend(self) -> str:
+        return self._backend
+
+    @backend.setter
+    def backend(self, value: str) -> None:
+        if value not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {value!r}.")
+        self._backend = value
+
+    # ------------------------------------------------------------------ the reference (dense) path
     def event_features(self, values: torch.Tensor, t_norm: torch.Tensor, relu: bool = True) -> torch.Tensor:
         """Per-event features ``[E, C]`` from the table ``[E, 4]`` and normalised times ``[E]``.
 
@@ -92,9 +161,12 @@ class EventContextNetwork(nn.Module):
         n = offsets.numel() - 1
         if window.shape != (n, 2):
             raise ValueError(f"window must be [{n}, 2] (t_start, t_end per segment), got {tuple(window.shape)}.")
+        training = torch.is_grad_enabled() and any(p.requires_grad for p in self.mlp.parameters())
+        if self.backend != "dense":
+            return self._table_contexts(values, offsets, window, training)
         t_norm = normalised_time(values, offsets, window.to(torch.float64))
         seg = ev.segment_ids(offsets)
-        if not (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())):
+        if not training:
             return self._pool(values, t_norm, seg, n)[0]
         # Training: the max passes gradient only to the events that attain it ("winners"). Find them without
         # autograd, then run the differentiable pass on the winners alone: the same context and the same
@@ -118,15 +190,138 @@ class EventContextNetwork(nn.Module):
                 kept.append((s, feats))
         return out, kept
 
+    # ------------------------------------------------------------------ the table path
+    def codes(self, values: torch.Tensor) -> torch.Tensor:
+        """The discrete input of each event, ``[E]`` int64: ``x + W (y + H [p > 0])``.
+
+        Raises ``ValueError`` (counting them) for events no code holds: non-integer, non-finite or
+        out-of-sensor coordinates, polarities other than +-1.
+        """
+        ev.check_values(values, "events")
+        w, h = self.sensor_size
+        x, y = values[:, ev.X], values[:, ev.Y]
+        bad = (x < 0) | (x >= w) | (y < 0) | (y >= h)
+        if bool(bad.any()):
+            raise ValueError(f"events: {int(bad.sum())} events lie outside the sensor_size {self.sensor_size} "
+                             f"(e.g. x, y = {values[bad][0, :2].tolist()}); pass events of this sensor.")
+        code = x.long() + w * y.long()
+        if self.use_polarity:
+            code = code + (w * h) * (values[:, ev.P] > 0).long()
+        return code
+
+    def inputs(self, codes: torch.Tensor) -> torch.Tensor:
+        """The MLP's inputs (normalised ``x, y[, p]``) of the codes ``[U]``: ``[U, 2 or 3]``."""
+        w, h = self.sensor_size
+        cols = [codes % w, (codes // w) % h]
+        if self.use_polarity:
+            cols.append(codes // (w * h) * 2 - 1)
+        return torch.stack(cols, -1).to(self.scale.dtype) * self.scale - self.shift
+
+    def rows(self, codes: torch.Tensor) -> torch.Tensor:
+        """The last layer's pre-activations (bias included, no time code) of the inputs ``codes`` ``[U]``."""
+        x = self.inputs(codes)
+        u = x.shape[0]
+        if u < _MIN_ROWS:  # as in event_features: the same BLAS kernel for any number of rows
+            x = torch.cat([x, x.new_zeros(_MIN_ROWS - u, x.shape[1])])
+        return self.mlp(x)[:u]
+
+    def table(self, layout: str = "natural") -> torch.Tensor:
+        """The whole table ``[num_codes, C]``, kept until a weight changes (call it to build it ahead of time).
+
+        ``layout="split"`` gives its columns as the CPU kernel reads them (sin channels, then cos channels)."""
+        key = (self.scale.device, *((p.data_ptr(), p._version) for p in self.mlp.parameters()))
+        if self._table is None or self._table[0] != key:
+            with torch.no_grad():
+                table = torch.cat([self.rows(c) for c in torch.arange(self.num_codes, device=self.scale.device)
+                                   .split(8192)])
+            self._table = (key, {"natural": table})
+        cache = self._table[1]
+        if layout not in cache:
+            from evrl.modules.context_kernels import split_pairs
+
+            cache[layout] = split_pairs(cache["natural"]).contiguous()
+        return cache[layout]
+
+    def _lookup(self, codes: torch.Tensor, layout: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(table, rows)`` with ``table[rows[e]]`` the pre-activation of event ``e`` (no autograd)."""
+        if self.num_codes * self.out_features * 4 <= self.table_bytes:
+            return self.table(layout), codes
+        unique, inverse = torch.unique(codes, return_inverse=True)
+        with torch.no_grad():
+            rows = self.rows(unique)
+        if layout == "split":
+            from evrl.modules.context_kernels import split_pairs
+
+            rows = split_pairs(rows).contiguous()
+        return rows, inverse
+
+    def _table_contexts(self, values, offsets, window, training: bool) -> torch.Tensor:
+        n, c = offsets.numel() - 1, self.out_features
+        if values.device.type != "cpu":
+            codes = self.codes(values)
+            t_norm = normalised_time(values, offsets, window.to(torch.float64))
+            table, rows = self._lookup(codes, "natural")
+            return self._table_contexts_torch(table, rows, codes, offsets, t_norm, training)
+        from evrl.modules import context_kernels as k
+
+        offsets = offsets.to(torch.int64)
+        codes, t_norm, bad = k.prepare(values, offsets, window, self.sensor_size, self.use_polarity)
+        if bad:
+            self.codes(values)  # raises, naming what is wrong
+        table, rows = self._lookup(codes, "split")
+        out = values.new_zeros(n, c)
+        freq = self.time_code.frequency
+        if not training:
+            return k.segment_max(table, rows, t_norm, offsets, freq, self.use_time, out)
+        # training: the winners of the max, found by the kernel, and only their rows again with autograd
+        arg = torch.full((n, c), -1, dtype=torch.int64)
+        k.segment_argmax(table, rows, t_norm, offsets, freq, self.use_time, out, arg)
+        return self._winners_contexts(out, arg, codes)
+
+    def _table_contexts_torch(self, table, rows, codes, offsets, t_norm, training: bool) -> torch.Tensor:
+        """The table path in torch ops (for CUDA and other devices): gather, time code, segment max."""
+        n = offsets.numel() - 1
+        seg = ev.segment_ids(offsets)
+        out = table.new_zeros(n, self.out_features)
+        kept = []
+        for s in range(0, rows.shape[0], self.chunk_size):
+            sl = slice(s, s + self.chunk_size)
+            feats = table[rows[sl]]
+            if self.use_time:
+                feats = feats + self.time_code(t_norm[sl])
+            out = out.scatter_reduce(0, seg[sl, None].expand_as(feats), feats, "amax", include_self=True)
+            if training:
+                kept.append((s, feats))
+        if not training:
+            return out
+        arg = torch.full_like(out, -1, dtype=torch.int64)
+        for s, feats in reversed(kept):  # the first event in table order wins ties, as in the CPU kernel
+            hit = (feats == out[seg[s:s + feats.shape[0]]]) & (feats > 0)
+            e, ch = torch.nonzero(hit, as_tuple=True)
+            arg[seg[s + e], ch] = s + e
+        return self._winners_contexts(out, arg, codes)
+
+    def _winners_contexts(self, out: torch.Tensor, arg: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
+        """Differentiable contexts: ``out`` ``[N, C]`` (the max, computed without autograd) with the gradient
+        of the winning event ``arg`` ``[N, C]`` of each (window, channel) (``-1``: none beat 0, no gradient).
+
+        The winners' entries are recomputed with autograd (the first two layers on the winners' codes, then one
+        dot product per winner with its channel's weights: ``N x C`` of them, never a ``[U, C]`` matmul) and enter
+        as ``row - row.detach()``: zero in the forward pass (the values stay exactly the no-grad ones), the
+        identity for the gradient."""
+        valid = arg >= 0
+        win, channel = arg[valid], torch.nonzero(valid, as_tuple=True)[1]
+        unique, inverse = torch.unique(codes[win], return_inverse=True)
+        last = self.mlp[-1]
+        hidden = self.mlp[:-1](self.inputs(unique))
+        row = _WinnerEntries.apply(hidden, last.weight, last.bias, inverse, channel)
+        flat = torch.nonzero(valid.reshape(-1)).squeeze(1)
+        return out.reshape(-1).index_put((flat,), out.reshape(-1)[flat] + (row - row.detach())).reshape(out.shape)
+
     def forward_padded(self, xytp: torch.Tensor, count: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
         """Contexts ``[B, C]`` of padded events ``[B, N, 4]`` with valid counts ``[B]`` and windows ``[B, 2]``."""
-        b, n = xytp.shape[:2]
-        mask = torch.arange(n, device=xytp.device) < count[:, None]
-        w = window.to(torch.float32)
-        span = (w[:, 1] - w[:, 0]).clamp(min=1e-12)
-        t_norm = ((xytp[..., ev.T] - w[:, :1]) / span[:, None]).clamp(0, 1)
-        feats = self.event_features(xytp.reshape(b * n, 4), t_norm.reshape(-1)).reshape(b, n, -1)
-        return (feats * mask[..., None]).amax(1) if n else xytp.new_zeros(b, self.out_features)
+        values, offsets = ev.from_padded(xytp, count)
+        return self.forward_ragged(values, offsets, window.reshape(-1, 2))
 
     def forward(self, events: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
         """Contexts from the TensorDict carrier (nested ``[B, j, 4]`` or dense ``[E, 4]`` for one window)."""

@@ -1,8 +1,6 @@
 """TemporalEmbedding: the eVAE paper's sinusoidal code of normalised event time."""
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import nn
 
@@ -30,13 +28,13 @@ class TemporalEmbedding(nn.Module):
             raise ValueError(f"dim must be a positive even number, got {dim}.")
         self.dim = dim
         i = torch.arange(dim // 2, dtype=torch.float64)
-        frequency = 100.0 / 1000.0 ** (i / dim)
-        # one sin per channel: cos(x) = sin(x + pi / 2), frequencies and offsets interleaved
-        self.register_buffer("_channel_frequency", frequency.repeat_interleave(2).float(), persistent=False)
-        self.register_buffer("_channel_offset", torch.tensor([0.0, math.pi / 2]).repeat(dim // 2).float(),
-                             persistent=False)
+        self.register_buffer("frequency", (100.0 / 1000.0 ** (i / dim)).float(), persistent=False)
+
+    def phase(self, t: torch.Tensor) -> torch.Tensor:
+        """``t`` ``[*]`` -> the float32 phases ``t * frequency`` ``[*, dim / 2]`` (one rounding: the product)."""
+        return t[..., None].float() * self.frequency
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
-        """``t`` ``[*]`` -> ``[*, dim]`` with sin at even and cos at odd positions."""
-        phase = torch.addcmul(self._channel_offset, t[..., None].float(), self._channel_frequency)
-        return phase.sin_()
+        """``t`` ``[*]`` -> ``[*, dim]`` with sin at even and cos at odd positions (both of one phase)."""
+        phase = self.phase(t)
+        return torch.stack([phase.sin(), phase.cos()], -1).flatten(-2)

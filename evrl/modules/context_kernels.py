@@ -1,0 +1,206 @@
+"""Numba CPU kernels of the fast context path: a segment max of ``table[row] + time code`` over events.
+
+The context network's per-event feature before its final ReLU is ``A[code] + te(t)``: ``A`` depends on the
+event's discrete ``(x, y[, p])`` alone (a table, computed once per weight update), ``te`` is the sinusoidal
+time code. These kernels fuse the gather, the time code and the max over each window's events in one pass
+(no ``[E, C]`` intermediate), vectorised over channels and parallel over windows and channel blocks.
+
+Channel layout: the kernels read the table's columns as ``[sin channels | cos channels]`` (the time code's
+pairs split in two contiguous halves, :func:`split_pairs`) so that the inner loop reads contiguous memory;
+their outputs are in the natural (interleaved) layout.
+
+The time code is evaluated as the reference :class:`~evrl.modules.TemporalEmbedding` defines it: the float32
+phase ``t * f`` (one rounding, the same as torch's), then ``sin`` and ``cos`` of that phase. Here the pair shares
+one Cody-Waite reduction modulo pi/2 and two short polynomials; their error is below 2e-7 absolute for the
+phases of the code (``|t f| <= 100``), the order of torch's own float32 ``sin``.
+"""
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+import torch
+from numba import njit, prange
+
+_F = np.float32
+# 'reassoc' is left out on purpose: it would let LLVM fold the three-part reduction back into one product.
+_FASTMATH = {"nnan", "ninf", "nsz", "contract", "arcp"}
+
+_TWO_OVER_PI = _F(2.0 / math.pi)
+
+
+def _split(value: float, bits: int) -> tuple[np.float32, float]:
+    """``value``'s leading ``bits`` significant bits as float32 and the remainder (for Cody-Waite)."""
+    e = math.frexp(value)[1]
+    hi = math.floor(value * 2.0 ** (bits - e)) / 2.0 ** (bits - e)
+    return _F(hi), value - hi
+
+
+_PIO2_A, _rest = _split(math.pi / 2, 16)  # n * _PIO2_A is exact in float32 for |n| < 2^8
+_PIO2_B = _F(_rest)  # the rest: its rounding (2^-40 of pi/2) times n <= 64 stays below 1e-10
+# Taylor coefficients on |r| <= pi/4: truncation errors 1.8e-9 (sin to r^9) and 1.1e-10 (cos to r^10)
+_S3, _S5, _S7, _S9 = (_F(-1 / 6), _F(1 / 120), _F(-1 / 5040), _F(1 / 362880))
+_C2, _C4, _C6, _C8, _C10 = (_F(-1 / 2), _F(1 / 24), _F(-1 / 720), _F(1 / 40320), _F(-1 / 3628800))
+
+
+@njit(inline="always", fastmath=_FASTMATH)
+def _sincos(x):
+    """``(sin x, cos x)`` of a float32 ``0 <= x < 2^8 pi / 2``: no branch and no call (the quadrant is an
+    integer, the swaps and signs are selects), so the loops that use it vectorise."""
+    q = np.int32(x * _TWO_OVER_PI + _F(0.5))  # the nearest quadrant, x >= 0
+    n = _F(q)
+    r = (x - n * _PIO2_A) - n * _PIO2_B  # |r| <= pi / 4
+    r2 = r * r
+    s = r + r * r2 * (_S3 + r2 * (_S5 + r2 * (_S7 + r2 * _S9)))
+    c = _F(1.0) + r2 * (_C2 + r2 * (_C4 + r2 * (_C6 + r2 * (_C8 + r2 * _C10))))
+    odd = (q & 1) != 0  # quadrants 1 and 3: sin and cos swap
+    sin_x = c if odd else s
+    cos_x = s if odd else c
+    sin_x = -sin_x if (q & 2) != 0 else sin_x  # quadrants 2 and 3
+    cos_x = -cos_x if ((q + 1) & 2) != 0 else cos_x  # quadrants 1 and 2
+    return sin_x, cos_x
+
+
+@njit(fastmath=_FASTMATH, cache=True)
+def _sincos_array(x):
+    """Element-wise :func:`_sincos` (for tests of its accuracy)."""
+    s = np.empty_like(x)
+    c = np.empty_like(x)
+    for k in range(x.size):
+        s[k], c[k] = _sincos(x[k])
+    return s, c
+
+
+# Each (window, channel block) is a job. The sin and cos halves are separate contiguous runs (of the table in
+# the split layout and of local accumulators), so LLVM vectorises the inner loop (indexing one row at i and
+# half + i defeats it: 7x slower); ``out`` (natural layout) is read and written once per job.
+@njit(parallel=True, fastmath=_FASTMATH, cache=True)
+def _segment_max(table, rows, t, offsets, frequency, use_time, blocks, out):
+    half = table.shape[1] // 2
+    size = (half + blocks - 1) // blocks
+    for job in prange((offsets.size - 1) * blocks):
+        w = job // blocks
+        a = (job % blocks) * size
+        b = min(a + size, half)
+        acc_s, acc_c = out[w, 2 * a:2 * b:2].copy(), out[w, 2 * a + 1:2 * b:2].copy()
+        freq = frequency[a:b]
+        for e in range(offsets[w], offsets[w + 1]):
+            row_s, row_c = table[rows[e], a:b], table[rows[e], half + a:half + b]
+            if use_time:
+                te = t[e]
+                for i in range(b - a):
+                    s, c = _sincos(te * freq[i])
+                    acc_s[i] = max(acc_s[i], row_s[i] + s)
+                    acc_c[i] = max(acc_c[i], row_c[i] + c)
+            else:
+                for i in range(b - a):
+                    acc_s[i] = max(acc_s[i], row_s[i])
+                    acc_c[i] = max(acc_c[i], row_c[i])
+        out[w, 2 * a:2 * b:2] = acc_s
+        out[w, 2 * a + 1:2 * b:2] = acc_c
+
+
+@njit(parallel=True, fastmath=_FASTMATH, cache=True)
+def _segment_argmax(table, rows, t, offsets, frequency, use_time, blocks, out, arg):
+    half = table.shape[1] // 2
+    size = (half + blocks - 1) // blocks
+    zero = _F(0.0)
+    for job in prange((offsets.size - 1) * blocks):
+        w = job // blocks
+        a = (job % blocks) * size
+        b = min(a + size, half)
+        acc_s, acc_c = out[w, 2 * a:2 * b:2].copy(), out[w, 2 * a + 1:2 * b:2].copy()
+        arg_s, arg_c = arg[w, 2 * a:2 * b:2].copy(), arg[w, 2 * a + 1:2 * b:2].copy()
+        freq = frequency[a:b]
+        for e in range(offsets[w], offsets[w + 1]):
+            row_s, row_c = table[rows[e], a:b], table[rows[e], half + a:half + b]
+            te = t[e]
+            for i in range(b - a):
+                s, c = _sincos(te * freq[i])
+                vs = row_s[i] + (s if use_time else zero)
+                vc = row_c[i] + (c if use_time else zero)
+                if vs > acc_s[i]:
+                    acc_s[i] = vs
+                    arg_s[i] = e
+                if vc > acc_c[i]:
+                    acc_c[i] = vc
+                    arg_c[i] = e
+        out[w, 2 * a:2 * b:2] = acc_s
+        out[w, 2 * a + 1:2 * b:2] = acc_c
+        arg[w, 2 * a:2 * b:2] = arg_s
+        arg[w, 2 * a + 1:2 * b:2] = arg_c
+
+
+@njit(cache=True)
+def _prepare(values, offsets, window, width, height, polarity, codes, t_norm):
+    """Codes ``x + W (y + H [p > 0])`` and normalised times of the events (float64 arithmetic, as
+    :func:`~evrl.transforms.frames.normalised_time`); returns how many events no code holds."""
+    bad = 0
+    for w in range(offsets.size - 1):
+        t0 = np.float64(np.float32(window[w, 0]))
+        span = max(np.float64(np.float32(window[w, 1])) - t0, 1e-12)
+        for e in range(offsets[w], offsets[w + 1]):
+            x, y, t, p = values[e, 0], values[e, 1], values[e, 2], values[e, 3]
+            ok = (np.isfinite(t) and x >= 0 and x < width and y >= 0 and y < height
+                  and x == np.floor(x) and y == np.floor(y) and (p == 1 or p == -1))
+            if not ok:
+                bad += 1
+                codes[e] = 0
+            else:
+                codes[e] = np.int64(x) + width * np.int64(y) + (width * height if polarity and p > 0 else 0)
+            t_norm[e] = np.float32(min(max((np.float64(t) - t0) / span, 0.0), 1.0))
+    return bad
+
+
+def prepare(values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor, sensor_size: tuple[int, int],
+            polarity: bool) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """``(codes [E] int64, t_norm [E] float32, number of events no code holds)`` in one pass over the events."""
+    e = values.shape[0]
+    codes = torch.empty(e, dtype=torch.int64)
+    t_norm = torch.empty(e, dtype=torch.float32)
+    bad = _prepare(values.float().contiguous().numpy(), offsets.contiguous().numpy(),
+                   window.double().contiguous().numpy(), int(sensor_size[0]), int(sensor_size[1]), bool(polarity),
+                   codes.numpy(), t_norm.numpy())
+    return codes, t_norm, int(bad)
+
+
+def split_pairs(x: torch.Tensor) -> torch.Tensor:
+    """Columns ``[s0, c0, s1, c1, ...]`` -> ``[s0, s1, ... | c0, c1, ...]`` (the kernels' layout)."""
+    return torch.cat([x[..., 0::2], x[..., 1::2]], -1)
+
+
+def _blocks(num_windows: int, half: int) -> int:
+    """Channel blocks per window so that every thread has work (a single window splits its channels)."""
+    threads = numba.get_num_threads()
+    if num_windows >= 2 * threads:
+        return 1
+    return max(1, min(half // 16, -(-2 * threads // max(num_windows, 1))))
+
+def _threads() -> None:
+    """Numba's pool follows torch's intra-op thread count (``threads=1`` runs side by side stay on one core)."""
+    n = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
+    if numba.get_num_threads() != n:
+        numba.set_num_threads(n)
+
+
+def segment_max(table: torch.Tensor, rows: torch.Tensor, t: torch.Tensor, offsets: torch.Tensor,
+                frequency: torch.Tensor, use_time: bool, out: torch.Tensor) -> torch.Tensor:
+    """``out[w] = max(out[w], max_e table[rows[e]] + te(t[e]))`` over each window's events, in place.
+
+    ``table`` ``[R, C]`` in the split-pairs layout and ``out`` ``[N, C]`` (natural layout), float32, contiguous, CPU;
+    ``rows`` ``[E]`` int64 in ``[0, R)``; ``t`` ``[E]`` float32; ``offsets`` ``[N + 1]``; ``frequency`` ``[C / 2]``.
+    """
+    _threads()
+    _segment_max(table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), frequency.numpy(), use_time,
+                 _blocks(out.shape[0], table.shape[1] // 2), out.numpy())
+    return out
+
+
+def segment_argmax(table: torch.Tensor, rows: torch.Tensor, t: torch.Tensor, offsets: torch.Tensor,
+                   frequency: torch.Tensor, use_time: bool, out: torch.Tensor, arg: torch.Tensor) -> None:
+    """:func:`segment_max` that also records in ``arg`` ``[N, C]`` (int64, ``-1`` initially) the event that
+    attains each maximum (the first in table order on ties); entries where no event beats ``out`` stay."""
+    _threads()
+    _segment_argmax(table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), frequency.numpy(), use_time,
+                    _blocks(out.shape[0], table.shape[1] // 2), out.numpy(), arg.numpy())

@@ -1,0 +1,85 @@
+"""Intra-op threads that fit the machine: the cores this process may use, less those others keep busy.
+
+Two torch threads on a machine that something else also loads oversubscribe the cores (the eVAE pretraining
+ran 7x slower so, measured on 2 cores). ``threads="auto"`` (the recipes' default) therefore counts the cores
+that are idle now (from ``/proc/stat`` over a short interval, or the load average where that is missing)
+among the ones this process may run on (its CPU affinity), and takes that many, at least one. Runs started at
+the same moment cannot see each other: start seeds side by side with ``threads=1`` each (or let a launcher
+set it). torch's intra-op pool and numba's (the eVAE's table kernel) get the same count.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import time
+
+import torch
+
+log = logging.getLogger(__name__)
+
+
+def allowed_cores() -> int:
+    """The CPUs this process may run on (its affinity mask; ``os.cpu_count()`` where that is unknown)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def _cpu_times() -> tuple[float, float] | None:
+    try:
+        with open("/proc/stat") as f:
+            fields = [float(v) for v in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    return fields[3] + (fields[4] if len(fields) > 4 else 0.0), sum(fields)  # idle + iowait, total
+
+
+def busy_cores(interval_s: float = 0.25) -> float:
+    """How many cores other work keeps busy now: ``/proc/stat`` sampled over ``interval_s``, else the 1-min load."""
+    a = _cpu_times()
+    if a is not None:
+        time.sleep(interval_s)
+        b = _cpu_times()
+        total = b[1] - a[1] if b is not None else 0.0
+        if total > 0:
+            return (1.0 - (b[0] - a[0]) / total) * (os.cpu_count() or 1)
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return 0.0
+
+
+def choose_threads(threads: int | str = "auto") -> int:
+    """``threads`` as a count: a positive integer as given, or ``"auto"``: the idle cores among the allowed ones.
+
+    Examples:
+        >>> from evrl.rl.threads import choose_threads
+        >>> choose_threads(3)
+        3
+        >>> 1 <= choose_threads("auto") <= allowed_cores()
+        True
+    """
+    if isinstance(threads, str) and threads.strip().lower() == "auto":
+        allowed = allowed_cores()
+        return max(1, min(allowed, allowed - int(round(busy_cores()))))
+    try:
+        n = int(threads)
+    except (TypeError, ValueError):
+        n = 0
+    if isinstance(threads, bool) or n < 1 or str(n) != str(threads).strip():
+        raise ValueError(f"threads must be 'auto' or a positive integer, got {threads!r}.")
+    return n
+
+
+def set_threads(threads: int | str = "auto") -> int:
+    """Set torch's (and numba's) intra-op threads from :func:`choose_threads`; returns the count."""
+    n = choose_threads(threads)
+    torch.set_num_threads(n)
+    try:
+        import numba
+
+        numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+    except ImportError:  # pragma: no cover - numba is a dependency; the dense eVAE path works without it
+        pass
+    log.info("intra-op threads: %d (asked %r, %d cores allowed)", n, threads, allowed_cores())
+    return n
