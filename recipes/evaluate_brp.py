@@ -23,13 +23,13 @@ import time
 os.environ.setdefault("MUJOCO_GL", "egl")  # before torchrl / mujoco are imported
 
 import hydra
-import torch
 from omegaconf import DictConfig
 
 from evrl.checkpoints import atomic_write_bytes
 from evrl.rl import evaluate, load_policy
 from evrl.rl.config import register_configs, to_config, value
 from evrl.rl.evaluation import DEFAULT_LAYOUTS, result_name
+from evrl.rl.threads import set_threads
 
 register_configs()
 
@@ -42,7 +42,7 @@ def main(composed: DictConfig) -> dict:
                          "checkpoints/best.pt; got None.")
     lane, policy = value(cfg.lane), value(cfg.policy)
     layouts = value(cfg.layouts) or DEFAULT_LAYOUTS[lane]
-    torch.set_num_threads(cfg.threads)
+    set_threads(cfg.threads)
     ckpt = pathlib.Path(cfg.checkpoint)
     actor, env, train_cfg = load_policy(ckpt, lane, seed=cfg.seed, num_envs=cfg.num_envs, env_overrides={
         "randomize_layout": layouts == "fresh", "heldout_layouts": layouts})

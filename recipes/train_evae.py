@@ -18,11 +18,11 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")  # before torchrl / mujoco are imported
 
 import hydra
-import torch
 from omegaconf import DictConfig
 
 from evrl.rl.config import register_configs, to_config
 from evrl.rl.evae_training import train_evae
+from evrl.rl.threads import set_threads
 
 register_configs()
 
@@ -30,7 +30,7 @@ register_configs()
 @hydra.main(version_base="1.3", config_path="config/train_evae", config_name="config")
 def main(composed: DictConfig) -> None:
     cfg = to_config(composed)
-    torch.set_num_threads(cfg.threads)
+    set_threads(cfg.threads)
     result = train_evae(cfg.evae, cfg.out, cfg.logger, resume=cfg.resume)
     recon = result["history"]["recon"]
     print(f"eVAE: {cfg.evae.steps} steps, final recon {recon[-1] if recon else float('nan'):.4f}; checkpoint "

@@ -41,7 +41,7 @@ def test_defaults_and_the_quick_and_paper_presets():
 
 
 @pytest.mark.parametrize("arg, key", [("ppo.total_frames=abc", "ppo.total_frames"), ("ppo.lr=fast", "ppo.lr"),
-                                      ("threads=two", "threads"), ("env.randomize_layout=maybe", "randomize_layout"),
+                                      ("env.randomize_layout=maybe", "randomize_layout"),
                                       ("seed=1.5", "seed"), ("ppo.lr_schedule=cosine", "lr_schedule"),
                                       ("eval.select=best", "select"), ("lr=fast", "lr")])
 def test_wrong_types_and_unknown_keys_fail_at_composition(arg, key):
@@ -52,7 +52,9 @@ def test_wrong_types_and_unknown_keys_fail_at_composition(arg, key):
 @pytest.mark.parametrize("arg, match", [("ppo.reward_scale=0", "ppo.reward_scale"), ("ppo.target_kl=0", "target_kl"),
                                         ("eval.eval_episodes=501", "eval.eval_episodes"),
                                         ("env.dead_pixels=1.5", "env.dead_pixels"),
-                                        ("representation.name=eip", "representation.name")])
+                                        ("representation.name=eip", "representation.name"),
+                                        ("threads=two", "threads must be 'auto' or a positive integer"),
+                                        ("threads=0", "threads")])
 def test_ranges_are_checked_before_any_work(arg, match):
     with pytest.raises(ValueError, match=match):
         to_config(composed(arg))

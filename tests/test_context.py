@@ -218,3 +218,18 @@ def test_kernel_sincos_accuracy():
 def test_unknown_backend_is_refused():
     with pytest.raises(ValueError, match="backend must be one of"):
         EventContextNetwork((8, 8), backend="fast")
+
+
+def test_the_kernel_keeps_torchs_thread_count():
+    """numba's OpenMP layer resets the OpenMP thread count when it starts; threads=1 runs must stay at 1."""
+    import subprocess
+    import sys
+
+    code = ("import torch; torch.set_num_threads(1)\n"
+            "from evrl.modules import EventContextNetwork\n"
+            "n = EventContextNetwork((8, 8), widths=(4, 4, 8))\n"
+            "with torch.no_grad(): n.forward_ragged(torch.tensor([[1., 1., .5, 1.]]), torch.tensor([0, 1]), "
+            "torch.tensor([[0., 1.]]))\n"
+            "print(torch.get_num_threads())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "1"

@@ -177,11 +177,20 @@ def _blocks(num_windows: int, half: int) -> int:
         return 1
     return max(1, min(half // 16, -(-2 * threads // max(num_windows, 1))))
 
-def _threads() -> None:
-    """Numba's pool follows torch's intra-op thread count (``threads=1`` runs side by side stay on one core)."""
-    n = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
-    if numba.get_num_threads() != n:
-        numba.set_num_threads(n)
+def _launch(run, num_windows: int, half: int) -> None:
+    """``run(blocks)`` with numba's pool sized as torch's intra-op pool (``threads=1`` runs side by side stay on
+    one core each) and ``blocks`` from :func:`_blocks`. Numba's OpenMP layer resets the process's OpenMP thread
+    count when it starts (to all cores; the first ``numba.get_num_threads`` starts it), which is torch's pool
+    too: torch's count is put back."""
+    n = torch.get_num_threads()
+    try:
+        want = max(1, min(n, numba.config.NUMBA_NUM_THREADS))
+        if numba.get_num_threads() != want:
+            numba.set_num_threads(want)
+        run(_blocks(num_windows, half))
+    finally:
+        if torch.get_num_threads() != n:
+            torch.set_num_threads(n)
 
 
 def segment_max(table: torch.Tensor, rows: torch.Tensor, t: torch.Tensor, offsets: torch.Tensor,
@@ -191,9 +200,8 @@ def segment_max(table: torch.Tensor, rows: torch.Tensor, t: torch.Tensor, offset
     ``table`` ``[R, C]`` in the split-pairs layout and ``out`` ``[N, C]`` (natural layout), float32, contiguous, CPU;
     ``rows`` ``[E]`` int64 in ``[0, R)``; ``t`` ``[E]`` float32; ``offsets`` ``[N + 1]``; ``frequency`` ``[C / 2]``.
     """
-    _threads()
-    _segment_max(table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), frequency.numpy(), use_time,
-                 _blocks(out.shape[0], table.shape[1] // 2), out.numpy())
+    args = (table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), frequency.numpy(), use_time)
+    _launch(lambda blocks: _segment_max(*args, blocks, out.numpy()), out.shape[0], table.shape[1] // 2)
     return out
 
 
@@ -201,6 +209,6 @@ def segment_argmax(table: torch.Tensor, rows: torch.Tensor, t: torch.Tensor, off
                    frequency: torch.Tensor, use_time: bool, out: torch.Tensor, arg: torch.Tensor) -> None:
     """:func:`segment_max` that also records in ``arg`` ``[N, C]`` (int64, ``-1`` initially) the event that
     attains each maximum (the first in table order on ties); entries where no event beats ``out`` stay."""
-    _threads()
-    _segment_argmax(table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), frequency.numpy(), use_time,
-                    _blocks(out.shape[0], table.shape[1] // 2), out.numpy(), arg.numpy())
+    args = (table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), frequency.numpy(), use_time)
+    _launch(lambda blocks: _segment_argmax(*args, blocks, out.numpy(), arg.numpy()), out.shape[0],
+            table.shape[1] // 2)

@@ -81,6 +81,12 @@ class WandbMode(str, enum.Enum):
     disabled = "disabled"
 
 
+def _threads(name: str, value) -> None:
+    from evrl.rl.threads import check_threads
+
+    check_threads(value, name)
+
+
 def _positive(name: str, value, allow_none: bool = False) -> None:
     if value is None and allow_none:
         return
@@ -239,7 +245,7 @@ class PPOBRPConfig:
     seed: int = 0
     out: str = "outputs/ppo_brp"
     device: str = "cpu"
-    threads: int = 2
+    threads: str = "auto"              # intra-op threads: auto (the idle cores, evrl.rl.threads) or a count
     resume: str | None = None           # a run's checkpoints/last.pt: continue it with its saved config
     env: EnvConfig = field(default_factory=EnvConfig)
     representation: RepresentationConfig = field(default_factory=RepresentationConfig)
@@ -251,7 +257,7 @@ class PPOBRPConfig:
     evae_logger: LoggerConfig = field(default_factory=lambda: LoggerConfig(checkpoint_every=500))  # the pretraining's
 
     def __post_init__(self):
-        _positive("threads", self.threads)
+        _threads("threads", self.threads)
 
 
 @dataclass
@@ -259,10 +265,13 @@ class TrainEVAEConfig:
     """``recipes/train_evae.py``: pretrain an eVAE."""
 
     out: str = "outputs/evae"
-    threads: int = 2
+    threads: str = "auto"              # intra-op threads: auto (the idle cores, evrl.rl.threads) or a count
     resume: str | None = None
     evae: EVAEConfig = field(default_factory=EVAEConfig)
     logger: LoggerConfig = field(default_factory=lambda: LoggerConfig(checkpoint_every=1000))
+
+    def __post_init__(self):
+        _threads("threads", self.threads)
 
 
 @dataclass
@@ -276,12 +285,13 @@ class EvaluateConfig:
     policy: EvalPolicy = EvalPolicy.greedy
     seed: int = 20_000                  # start positions (and fresh layouts) are drawn from seed + episode
     num_envs: int = 8
-    threads: int = 2
+    threads: str = "auto"              # intra-op threads: auto (the idle cores, evrl.rl.threads) or a count
     out: str | None = None              # where the result JSON goes; None: the checkpoint's run directory
 
     def __post_init__(self):
         _positive("episodes", self.episodes)
         _positive("num_envs", self.num_envs)
+        _threads("threads", self.threads)
 
 
 @dataclass

@@ -14,6 +14,7 @@ from omegaconf import DictConfig, OmegaConf
 from evrl.checkpoints import load_checkpoint
 from evrl.envs import ENV_ID
 from evrl.rl.config import PPOBRPConfig, from_dict, to_config
+from evrl.rl.threads import set_threads
 from evrl.rl.ppo import CHECKPOINT_FORMAT
 
 # config groups a resume cannot change (they set many keys at once; the run's saved values stand)
@@ -57,11 +58,12 @@ def load_ppo_checkpoint(path: str | pathlib.Path) -> dict:
     return ckpt
 
 
-def start_run(out: str | pathlib.Path, threads: int, seed: int) -> pathlib.Path:
-    """Create the run directory, set torch's thread count and seed; return the directory."""
+def start_run(out: str | pathlib.Path, threads: int | str, seed: int) -> pathlib.Path:
+    """Create the run directory, set the intra-op threads (``"auto"``: :func:`evrl.rl.threads.set_threads`)
+    and torch's seed; return the directory."""
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(int(threads))
+    set_threads(threads)
     torch.manual_seed(int(seed))
     return out
 

@@ -49,37 +49,40 @@ def busy_cores(interval_s: float = 0.25) -> float:
         return 0.0
 
 
+def check_threads(threads: int | str, name: str = "threads") -> int | None:
+    """``None`` for ``"auto"``, else the positive integer ``threads`` names; a ``ValueError`` naming ``name``
+    for anything else (``0``, ``-1``, ``2.5``, ``"two"``)."""
+    if isinstance(threads, str) and threads.strip().lower() == "auto":
+        return None
+    if isinstance(threads, bool) or not isinstance(threads, (int, str)) or not str(threads).strip().isdigit() \
+            or int(threads) < 1:
+        raise ValueError(f"{name} must be 'auto' or a positive integer, got {threads!r}.")
+    return int(threads)
+
+
 def choose_threads(threads: int | str = "auto") -> int:
     """``threads`` as a count: a positive integer as given, or ``"auto"``: the idle cores among the allowed ones.
 
     Examples:
-        >>> from evrl.rl.threads import choose_threads
-        >>> choose_threads(3)
-        3
+        >>> from evrl.rl.threads import allowed_cores, choose_threads
+        >>> choose_threads(3), choose_threads("2")
+        (3, 2)
         >>> 1 <= choose_threads("auto") <= allowed_cores()
         True
     """
-    if isinstance(threads, str) and threads.strip().lower() == "auto":
-        allowed = allowed_cores()
-        return max(1, min(allowed, allowed - int(round(busy_cores()))))
-    try:
-        n = int(threads)
-    except (TypeError, ValueError):
-        n = 0
-    if isinstance(threads, bool) or n < 1 or str(n) != str(threads).strip():
-        raise ValueError(f"threads must be 'auto' or a positive integer, got {threads!r}.")
-    return n
+    n = check_threads(threads)
+    if n is not None:
+        return n
+    allowed = allowed_cores()
+    return max(1, min(allowed, allowed - int(round(busy_cores()))))
 
 
 def set_threads(threads: int | str = "auto") -> int:
     """Set torch's (and numba's) intra-op threads from :func:`choose_threads`; returns the count."""
     n = choose_threads(threads)
-    torch.set_num_threads(n)
-    try:
-        import numba
+    import numba
 
-        numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
-    except ImportError:  # pragma: no cover - numba is a dependency; the dense eVAE path works without it
-        pass
+    numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))  # first: starting numba's OpenMP pool
+    torch.set_num_threads(n)  # resets the process's OpenMP thread count, torch's too
     log.info("intra-op threads: %d (asked %r, %d cores allowed)", n, threads, allowed_cores())
     return n
