@@ -18,10 +18,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import logging
+
 import numpy as np
 import torch
 
 X, Y, T, P = 0, 1, 2, 3
+log = logging.getLogger(__name__)
 NUM_COLUMNS = 4
 
 #: tonic's structured dtype for events (time in microseconds, polarity as bool: True = ON).
@@ -292,24 +295,49 @@ def _check_table(v: np.ndarray, name: str) -> None:
         raise ValueError(f"{name}: {int(bad.sum())} events have |t| beyond int64 microseconds.")
 
 
-def from_numpy(events: np.ndarray) -> torch.Tensor:
+FLOAT32_EXACT_US = 2 ** 24  # float32 seconds keep 1 us resolution (spacing <= 0.95 us) below 2^24 us (16.8 s)
+
+
+def from_numpy(events: np.ndarray, origin_us: int = 0) -> torch.Tensor:
     """A structured array with fields ``x, y, t`` (us) and ``p`` (bool or {0, 1} or {-1, 1}) as ``[E, 4]``.
 
-    Negative or non-integer coordinates and non-finite times are refused, counted.
+    Times become float32 seconds since ``origin_us`` (subtracted in int64, exactly): pass a recording's first
+    timestamp (``events["t"][0]``) when its clock is absolute, or float32 rounds them (at 1e6 s every event
+    of a 5 ms window gets the same time). Times more than 2^24 us (16.8 s) from the origin are coarser than
+    1 us: a warning counts them. Negative or non-integer coordinates and non-finite times are refused, counted.
+
+    Examples:
+        >>> import numpy as np
+        >>> from evrl import events as ev
+        >>> rec = np.zeros(2, dtype=ev.NUMPY_DTYPE)
+        >>> rec["t"] = [1_000_000_000_000, 1_000_000_000_001]  # 1e6 s after the camera's epoch, 1 us apart
+        >>> table = ev.from_numpy(rec, origin_us=int(rec["t"][0]))
+        >>> round(float(table[1, ev.T] - table[0, ev.T]) * 1e6, 3)
+        1.0
     """
     names = events.dtype.names or ()
     missing = {"x", "y", "t", "p"} - set(names)
     if missing:
         raise ValueError(f"events must be a structured array with fields x, y, t, p; missing {sorted(missing)} in {names}.")
+    if isinstance(origin_us, bool) or not isinstance(origin_us, (int, np.integer)):
+        raise ValueError(f"origin_us must be an integer number of microseconds, got {origin_us!r}.")
     p = events["p"].astype(np.int64)
     if p.size and not np.isin(p, (-1, 0, 1)).all():
         raise ValueError(f"events['p'] must be bool, {{0, 1}} or {{-1, 1}}, got values {np.unique(p)[:5]}.")
+    t = events["t"]
+    rel = (t.astype(np.int64) - np.int64(origin_us)).astype(np.float64) if np.issubdtype(t.dtype, np.integer) \
+        else t.astype(np.float64) - float(origin_us)
     out = np.empty((events.shape[0], NUM_COLUMNS), dtype=np.float64)
     out[:, X] = events["x"]
     out[:, Y] = events["y"]
-    out[:, T] = events["t"].astype(np.float64) * 1e-6
+    out[:, T] = rel * 1e-6
     out[:, P] = np.where(p > 0, 1.0, -1.0)
     _check_table(out, "events")
+    coarse = int((np.abs(rel) >= FLOAT32_EXACT_US).sum())
+    if coarse:
+        log.warning("from_numpy: %d of %d events lie more than 2^24 us (16.8 s) from origin_us=%d: float32 keeps "
+                    "their times to %.1f us only; pass origin_us near their times (e.g. a window's start).", coarse,
+                    out.shape[0], origin_us, float(np.spacing(np.float32(np.abs(rel).max() * 1e-6))) * 1e6)
     return torch.from_numpy(out).float()
 
 

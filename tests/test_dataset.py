@@ -99,7 +99,8 @@ def test_fixed_time_windows(tmp_path):
     sampler = FixedTimeWindows(ds, duration_s=0.012, batch_size=8, target_mode="recency", seed=1)
     batch = sampler.sample()
     v, o = ev.to_csr(batch["events"])
-    w = batch["event_window"]
+    w = batch["event_window"] + batch["time_origin"][:, None]  # windows are relative to their start
+    assert torch.equal(batch["event_window"][:, 0], torch.zeros(8, dtype=torch.float64))
     t_all = values[:, 2].double()
     for i in range(8):
         expected = int(((t_all >= w[i, 0] - 5e-7) & (t_all <= w[i, 1] + 5e-7)).sum())
@@ -115,7 +116,8 @@ def test_interleaved_episodes_are_ordered(tmp_path):
         ds.append(b[0][b[1][i]:b[1][i + 1]], torch.tensor([0, 25]), b[2][i:i + 1], episode=1)
     batch = FixedCountWindows(ds, num_events=100, batch_size=4, seed=0).sample()
     v, o = ev.to_csr(batch["events"])
-    firsts = [v[o[i]:o[i + 1]] for i in range(4)]
+    shift = torch.stack([torch.zeros(4), torch.zeros(4), batch["time_origin"].float(), torch.zeros(4)], -1)
+    firsts = [v[o[i]:o[i + 1]] + shift[i] for i in range(4)]  # times are relative to the window's start
     for seg in firsts:  # each window is one whole episode here, in time order
         assert (seg[:, 2].diff() >= 0).all()
         assert any(torch.allclose(seg, src[0], atol=1e-6) for src in (a, b))
@@ -204,3 +206,31 @@ def test_the_bytes_of_an_uncommitted_append_are_written_over(tmp_path):
     ds.append(torch.tensor([[k % 64, 1.0, 0.0, 1.0]] * (k % 7 + 1)), torch.tensor([0, k % 7 + 1]),
               torch.tensor([[0.0, 0.01]]), episode=k // 3)
     _check_steps(EventDataset(path))
+
+
+def test_absolute_clock_keeps_microseconds(tmp_path):
+    """Issue 19 (12): at t = 1e6 s float32 seconds round every event of a 5 ms step to one time. Stored as int64
+    us and read relative to each window's start, the recording keeps its microseconds."""
+    origin = 10 ** 12  # 1e6 s on the camera's clock
+    values, offsets, window = _steps(6, 40, seed=7)  # relative times, on whole microseconds
+    ds = EventDataset.create(tmp_path / "d", sensor_size=(16, 12))
+    ds.append(values, offsets, window, episode=0, origin_us=origin)
+    events, steps = ds.tensordict()
+    assert int(events["t"][0]) == origin + round(float(values[0, ev.T]) * 1e6)
+    assert int(steps["window"][1, 0]) == origin + 5000
+    absolute = ds.gather(torch.arange(40, 80)) - torch.tensor([0.0, 0.0, 1e6, 0.0])  # the old reading
+    assert absolute[:, ev.T].unique().numel() <= 2  # float32 at 1e6 s: 62.5 ms spacing, all times collapse
+    rel, rel_offsets, rel_window = ds.steps(torch.arange(6), relative=True)
+    assert torch.equal(rel_offsets, offsets)
+    assert torch.allclose(rel_window, window - window[:, :1], atol=1e-12)
+    expected = values[:, ev.T].double() - window[ev.segment_ids(offsets), 0]
+    assert (rel[:, ev.T].double() - expected).abs().max() < 1e-8  # float32 of the given times; 1 us = 1e-6
+    batch = FixedTimeWindows(ds, duration_s=0.005, batch_size=8, seed=0).sample()
+    v, o = ev.to_csr(batch["events"])
+    t_abs = batch["time_origin"][ev.segment_ids(o)] + v[:, ev.T].double()  # recovers the absolute clock
+    assert t_abs.min() >= 1e6 and (t_abs - 1e6).max() <= float(window[-1, 1]) + 1e-6
+    for i in range(8):
+        seg = v[o[i]:o[i + 1], ev.T]
+        us = seg.double() * 1e6
+        assert (us - us.round()).abs().max() < 0.01 and seg.unique().numel() > seg.numel() // 2  # not collapsed
+        assert float(seg.max()) <= float(batch["event_window"][i, 1]) + 1e-9 and float(seg.min()) >= 0

@@ -127,3 +127,19 @@ def test_numpy_interop_refuses_what_the_dtypes_cannot_hold_and_offers_signed_pol
     bad["x"] = -3
     with pytest.raises(ValueError, match="int16 pixel range"):
         ev.from_numpy(bad)
+
+
+def test_from_numpy_keeps_microseconds_from_an_origin_and_counts_coarse_times(caplog):
+    rec = np.zeros(4, dtype=ev.NUMPY_DTYPE)
+    rec["t"] = 10 ** 12 + np.array([0, 1, 2, 5000])  # 1e6 s on an absolute clock, 1 us apart
+    rec["p"] = True
+    collapsed = ev.from_numpy(rec)
+    assert collapsed[:, ev.T].unique().numel() == 1  # float32 at 1e6 s: one time for all
+    assert "4 of 4 events" in caplog.text
+    caplog.clear()
+    table = ev.from_numpy(rec, origin_us=int(rec["t"][0]))
+    assert torch.allclose(table[:, ev.T].double(), torch.tensor([0.0, 1e-6, 2e-6, 5e-3], dtype=torch.float64),
+                          rtol=0, atol=1e-9)  # float32 of 5 ms: 2e-10
+    assert caplog.text == ""
+    with pytest.raises(ValueError, match="origin_us must be an integer"):
+        ev.from_numpy(rec, origin_us=1.5)

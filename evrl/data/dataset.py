@@ -102,9 +102,14 @@ class EventDataset:
     def disk_bytes(self) -> int:
         return sum(f.stat().st_size for f in self.path.iterdir())
 
-    def append(self, values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor, episode: int | torch.Tensor):
+    def append(self, values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor, episode: int | torch.Tensor,
+               origin_us: int = 0):
         """Append the steps of a CSR table: ``offsets`` ``[S + 1]``, ``window`` ``[S, 2]`` (seconds), and the
-        episode id of each step (one int for all, or ``[S]``). Event times are stored in microseconds."""
+        episode id of each step (one int for all, or ``[S]``). Event times are stored in int64 microseconds:
+        ``origin_us`` plus the (rounded) times and windows given, which are seconds since ``origin_us`` (a recording
+        on an absolute clock: ``events.from_numpy(rec, origin_us=t0)``, then ``append(..., origin_us=t0)``)."""
+        if isinstance(origin_us, bool) or not isinstance(origin_us, (int, np.integer)):
+            raise ValueError(f"origin_us must be an integer number of microseconds, got {origin_us!r}.")
         ev._check_csr(values, offsets)
         s = offsets.numel() - 1
         if window.shape != (s, 2):
@@ -115,8 +120,10 @@ class EventDataset:
         if v.shape[0] and (v[:, 0].min() < 0 or v[:, 0].max() >= w or v[:, 1].min() < 0 or v[:, 1].max() >= h):
             raise ValueError(f"events fall outside the {w}x{h} sensor of this dataset.")
         episode = torch.as_tensor(episode, dtype=torch.int64).expand(s).numpy()
-        cols = {"x": v[:, 0], "y": v[:, 1], "t": np.rint(v[:, 2] * 1e6), "p": v[:, 3]}
-        steps = {"episode": episode, "window": np.rint(window.detach().cpu().double().numpy() * 1e6)}
+        origin = np.int64(origin_us)
+        cols = {"x": v[:, 0], "y": v[:, 1], "t": np.rint(v[:, 2] * 1e6).astype(np.int64) + origin, "p": v[:, 3]}
+        steps = {"episode": episode,
+                 "window": np.rint(window.detach().cpu().double().numpy() * 1e6).astype(np.int64) + origin}
         data = {**{n: cols[n].astype(d).tobytes() for n, d in EVENT_COLUMNS.items()},
                 **{n: steps[n].astype(d).tobytes() for n, d in STEP_COLUMNS.items()},
                 "offsets": (offsets[1:].cpu().numpy().astype(np.int64) + self.num_events).tobytes()}
@@ -160,11 +167,14 @@ class EventDataset:
         self.tensordict()
         return self._cache["offsets"]
 
-    def gather(self, index: torch.Tensor) -> torch.Tensor:
-        """Events at flat indices ``index`` as a float32 table ``[len(index), 4]`` (t in seconds)."""
+    def gather(self, index: torch.Tensor, origin_us: torch.Tensor | int = 0) -> torch.Tensor:
+        """Events at flat indices ``index`` as a float32 table ``[len(index), 4]``, t in seconds since
+        ``origin_us`` (one int, or one per event), subtracted from the stored int64 microseconds exactly: a
+        recording on an absolute clock keeps its microseconds when the origin is near the events' times."""
         events, _ = self.tensordict()
-        return torch.stack([events["x"][index].float(), events["y"][index].float(),
-                            (events["t"][index].double() * 1e-6).float(), events["p"][index].float()], -1)
+        t = events["t"][index] - torch.as_tensor(origin_us, dtype=torch.int64)
+        return torch.stack([events["x"][index].float(), events["y"][index].float(), (t.double() * 1e-6).float(),
+                            events["p"][index].float()], -1)
 
     def step_events(self, i: int) -> torch.Tensor:
         """The events of step ``i`` as ``[E, 4]``."""
@@ -173,11 +183,20 @@ class EventDataset:
         off = self.offsets
         return self.gather(torch.arange(int(off[i]), int(off[i + 1])))
 
-    def steps(self, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(values, offsets, window [S, 2] seconds)`` of the steps ``index``: their events as a CSR table."""
+    def steps(self, index: torch.Tensor, relative: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(values, offsets, window [S, 2] seconds)`` of the steps ``index``: their events as a CSR table.
+
+        ``relative=True`` gives each step's times from its own window start (window ``[0, length]``), exact
+        whatever the clock (the absolute start is ``tensordict()[1]["window"][index, 0]``, microseconds); the
+        default keeps the stored clock, in float32 seconds (microsecond resolution up to 16.8 s)."""
         index = torch.as_tensor(index, dtype=torch.int64)
         _, steps = self.tensordict()
         start, count = steps["start"][index], steps["count"][index]
         offsets = ev.counts_to_offsets(count)
         flat = torch.repeat_interleave(start - offsets[:-1], count) + torch.arange(int(offsets[-1]))
-        return self.gather(flat), offsets, steps["window"][index].double() * 1e-6
+        window_us = steps["window"][index]
+        if not relative:
+            return self.gather(flat), offsets, window_us.double() * 1e-6
+        origin = window_us[:, :1]
+        return (self.gather(flat, torch.repeat_interleave(origin[:, 0], count)), offsets,
+                (window_us - origin).double() * 1e-6)

@@ -26,16 +26,20 @@ class _WindowSampler:
         self.key = key if self.order is None else key[self.order]
         self.episode = self.episode if self.order is None else self.episode[self.order]
 
-    def _gather(self, start: torch.Tensor, count: torch.Tensor, window: torch.Tensor) -> TensorDict:
+    def _gather(self, start: torch.Tensor, count: torch.Tensor, window_us: torch.Tensor) -> TensorDict:
+        """The windows' events with times from each window's start (exact on any clock: the stored int64
+        microseconds minus the start), windows ``[0, length]`` s, and ``"time_origin"``: their starts (s)."""
         offsets = ev.counts_to_offsets(count)
         flat = torch.repeat_interleave(start - offsets[:-1], count) + torch.arange(int(offsets[-1]))
         if self.order is not None:
             flat = self.order[flat]
-        values = self.dataset.gather(flat)
+        origin = window_us[:, 0]
+        values = self.dataset.gather(flat, torch.repeat_interleave(origin, count))
+        window = (window_us - origin[:, None]).double() * 1e-6
         w, h = self.dataset.sensor_size
         target = event_frame(values, offsets, window, w, h, self.target_mode)
         return TensorDict(events=ev.from_csr(values, offsets), event_window=window, target=target,
-                          batch_size=[offsets.numel() - 1])
+                          time_origin=origin.double() * 1e-6, batch_size=[offsets.numel() - 1])
 
     def __iter__(self):
         while True:
@@ -50,8 +54,9 @@ class FixedCountWindows(_WindowSampler):
     training batches: 50 windows of 2000 events). The window runs from its first to its last event, so
     the normalised time of the newest event is 1.
 
-    Returns TensorDicts ``[batch_size]`` with ``"events"`` (nested), ``"event_window"`` and ``"target"``
-    (the :func:`~evrl.transforms.frames.event_frame` of ``target_mode``).
+    Returns TensorDicts ``[batch_size]`` with ``"events"`` (nested; times from the window's start),
+    ``"event_window"`` (``[0, length]`` s), ``"time_origin"`` (the window's start on the dataset's clock, s) and
+    ``"target"`` (the :func:`~evrl.transforms.frames.event_frame` of ``target_mode``).
 
     Examples:
         >>> import tempfile, torch
@@ -82,8 +87,7 @@ class FixedCountWindows(_WindowSampler):
         start = self.valid_starts[pick]
         count = torch.full((self.batch_size,), self.num_events, dtype=torch.int64)
         t_us = self.key & ((1 << 40) - 1)
-        window = torch.stack([t_us[start], t_us[start + self.num_events - 1]], -1).double() * 1e-6
-        return self._gather(start, count, window)
+        return self._gather(start, count, torch.stack([t_us[start], t_us[start + self.num_events - 1]], -1))
 
 
 class FixedTimeWindows(_WindowSampler):
@@ -105,5 +109,4 @@ class FixedTimeWindows(_WindowSampler):
         t_start = (t_end - self.duration_us).clamp(min=0)
         lo = torch.searchsorted(self.key, (ep << 40) | t_start)
         hi = torch.searchsorted(self.key, (ep << 40) | t_end, right=True)
-        window = torch.stack([t_start, t_end], -1).double() * 1e-6
-        return self._gather(lo, hi - lo, window)
+        return self._gather(lo, hi - lo, torch.stack([t_start, t_end], -1))

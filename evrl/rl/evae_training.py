@@ -71,10 +71,10 @@ def write_figures(model: EventVAE, ds: EventDataset, cfg: EVAEConfig, out: pathl
         episodes = steps["episode"]
         longest = int(torch.bincount(episodes).argmax())
         idx = torch.nonzero(episodes == longest).squeeze(1)[:400]
-        values, offsets, window = ds.steps(idx)
+        values, offsets, window = ds.steps(idx, relative=True)
         mu, _ = model.encode(values, offsets, window)
         figs["latent_traces"] = out / "latent_traces.png"
-        latent_traces(mu, window[:, 1].numpy(), figs["latent_traces"],
+        latent_traces(mu, steps["window"][idx, 1].double().numpy() * 1e-6, figs["latent_traces"],
                       f"eVAE latents, episode {longest}, one window per control step")
 
         # (c) sparsity invariance: distance to the full-window latent when keeping k events
