@@ -350,3 +350,53 @@ def test_a_step_over_the_event_budget_is_refused_counting_its_events():
         EventSimulator(0.2, log_eps=1e-3, max_events_per_step=expected - 1)(td)
     with pytest.raises(ValueError, match="max_events_per_step"):
         EventSimulator(0.2, max_events_per_step=0)
+
+
+# ---------------------------------------------------------------- the numba step against the torch reference
+def _stepped(backend, log_frames, n_env, reset_at=(), **kw):
+    """Step a simulator through ``log_frames`` ``[T, N, H, W]`` (log intensities, as luminance), with partial
+    resets of env 0 at the steps ``reset_at``; return each step's (values, offsets) and the final state."""
+    sim = EventSimulator(0.2, log_eps=1e-9, seed=0, backend=backend, **kw)
+    frames = torch.exp(log_frames).clamp(max=1.0)
+    t = lambda i: torch.full((n_env, 1), i / 200.0, dtype=torch.float64)  # noqa: E731
+    sim._reset(TensorDict(batch_size=[n_env]), TensorDict(pixels=frames[0], time=t(0), batch_size=[n_env]))
+    out = []
+    for i in range(1, frames.shape[0]):
+        if i in reset_at:
+            mask = torch.zeros(n_env, 1, dtype=torch.bool)
+            mask[0] = True
+            sim._reset(TensorDict(_reset=mask, batch_size=[n_env]),
+                       TensorDict(pixels=frames[i], time=t(i), batch_size=[n_env]))
+            continue
+        td = sim._call(TensorDict(pixels=frames[i], time=t(i), batch_size=[n_env]))
+        out.append(ev.to_csr(td["events"]))
+    return out, sim._state
+
+
+@pytest.mark.parametrize("kw", [{}, {"threshold_off": 0.3}, {"leak_rate_hz": 5.0}, {"threshold_sigma": 0.1},
+                                {"intensity_response": "linlog"}])
+def test_numba_step_equals_the_torch_reference_bit_for_bit(kw):
+    log_frames = torch.stack([_random_walk(25, 16, 12, seed=s) for s in range(3)], 1) - 1.5  # [T, 3, H, W]
+    ref, ref_state = _stepped("torch", log_frames, 3, reset_at=(9,), **kw)
+    fast, fast_state = _stepped("numba", log_frames, 3, reset_at=(9,), **kw)
+    assert sum(v.shape[0] for v, _ in ref) > 1000  # a busy scene: many crossings per pixel and step
+    for (v_ref, o_ref), (v_fast, o_fast) in zip(ref, fast, strict=True):
+        assert torch.equal(o_fast, o_ref)
+        assert torch.equal(v_fast, v_ref)
+    assert torch.equal(fast_state.ref, ref_state.ref) and torch.equal(fast_state.last_log, ref_state.last_log)
+
+
+def test_numba_step_keeps_the_event_budget():
+    flash = torch.tensor([0.05, 1.0])[:, None, None, None].expand(2, 2, 8, 8)
+    for backend in ("torch", "numba"):
+        # floor(ln(1 / 0.05) / 0.2) = 14 crossings per pixel, x 64 pixels x 2 envs
+        with pytest.raises(RuntimeError, match="would emit 1792 threshold crossings in 2 env"):
+            _stepped(backend, torch.log(flash), 2, max_events_per_step=100)
+
+
+def test_numba_backend_refuses_what_it_does_not_model():
+    with pytest.raises(ValueError, match="refractory_s"):
+        EventSimulator(0.2, refractory_s=1e-3, backend="numba")
+    with pytest.raises(ValueError, match="backend must be one of"):
+        EventSimulator(0.2, backend="fast")
+    assert not EventSimulator(0.2, shot_noise_rate_hz=1.0)._uses_kernel(torch.zeros(1, 4))  # auto: torch for noise

@@ -29,6 +29,7 @@ _LEVEL_TOL = 1e-4
 
 # the smallest contrast threshold accepted (log units): real sensors reach ~0.1, ESIM users go to ~0.05
 MIN_THRESHOLD = 1e-3
+BACKENDS = ("auto", "numba", "torch")
 # peak working memory of the simulator per event (measured 2026-12-16 on 64x64 flashes: 52-53 bytes of peak RSS
 # per event for 0.4 M and 17 M events; the transforms and encoders downstream add their own)
 BYTES_PER_EVENT = 52
@@ -85,6 +86,11 @@ class EventSimulator(Transform):
             size is allocated: never a silent drop, never a process killed for memory. The simulator's peak
             working memory is about ``BYTES_PER_EVENT`` (52) bytes per event, so the default of one million is
             ~50 MB per env step (a 64x64 drone flight emits hundreds to thousands per step).
+        backend: ``"auto"`` (default), ``"numba"`` or ``"torch"``. ``"numba"`` runs a step as two fused passes
+            over each env's pixels (:mod:`evrl.transforms.simulator_kernels`: count, then fill and sort), with
+            the torch path's arithmetic, so both give the same events; it does not model the refractory period
+            or shot and hot-pixel noise. ``"torch"`` is the reference, in vectorised torch ops, and takes every
+            option and device. ``"auto"`` uses numba on the CPU when no option needs torch.
         in_keys: ``(pixels_key, time_key)``.
         out_keys: ``(events_key, window_key)``.
 
@@ -119,6 +125,7 @@ class EventSimulator(Transform):
         hot_pixel_rate_hz: float = 0.0,
         seed: int | None = None,
         max_events_per_step: int = 1_000_000,
+        backend: str = "auto",
         in_keys: Sequence[str] = ("pixels", "time"),
         out_keys: Sequence[str] = ("events", "event_window"),
     ):
@@ -147,6 +154,12 @@ class EventSimulator(Transform):
         if self.hot_pixel_fraction > 1:
             raise ValueError(f"hot_pixel_fraction must lie in [0, 1], got {hot_pixel_fraction}.")
         self.hot_pixel_rate_hz = check_positive("hot_pixel_rate_hz", hot_pixel_rate_hz)
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}.")
+        self.backend = backend
+        if backend == "numba" and self._torch_only_options():
+            raise ValueError(f"backend='numba' does not model {self._torch_only_options()}: use backend='torch' "
+                             f"or 'auto' (which picks torch for them).")
         self.seed = seed
         self._generator = make_generator(seed)
         self._sensor: dict[str, torch.Tensor] | None = None  # per-pixel draws, fixed per sensor size
@@ -217,6 +230,8 @@ class EventSimulator(Transform):
                 f"'time' must increase strictly within an episode: env {bad} went from {float(t0[bad])} s "
                 f"to {float(t1[bad])} s."
             )
+        if self._uses_kernel(log_i):
+            return self._kernel_step(state, log_i, t0, t1, width)
         s = self._sensor
         c_on, c_off = s["c_on"], s["c_off"]
         leak = (self.leak_rate_hz * dt.float())[:, None] * c_on if self.leak_rate_hz > 0 else None
@@ -256,12 +271,8 @@ class EventSimulator(Transform):
         start = torch.cumsum(cnt, 0) - cnt
         gamma = torch.addcmul(-a * inv_slope, (1 - start).double(), alpha)
         n_events = int(start[-1] + cnt[-1]) if cnt.numel() else 0
-        budget = self.max_events_per_step * n_env
-        if n_events > budget:  # counted before the event table is allocated
-            raise RuntimeError(f"EventSimulator: this step would emit {n_events} threshold crossings in {n_env} env(s), "
-                               f"over the budget of max_events_per_step={self.max_events_per_step} per env "
-                               f"(~{self.max_events_per_step * BYTES_PER_EVENT / 2**20:.0f} MiB of working memory "
-                               f"each); raise max_events_per_step or the threshold ({self.threshold_on}).")
+        if n_events > self.max_events_per_step * n_env:  # counted before the event table is allocated
+            raise self._over_budget(n_events, n_env)
         group = torch.repeat_interleave(torch.arange(nz.numel()), cnt, output_size=n_events)
         index = torch.arange(n_events, dtype=torch.float64)
         frac = torch.addcmul(torch.take(gamma, group), index, torch.take(alpha, group)).clamp_(0.0, 1.0)
@@ -274,6 +285,38 @@ class EventSimulator(Transform):
 
         frac, code = self._add_noise(frac, code, n_env, n_pix, dt)
         values, offsets = assemble(frac, code, t0, dt, width)
+        return values, offsets, torch.stack([t0, t1], -1)
+
+    def _over_budget(self, n_events: int, n_env: int) -> RuntimeError:
+        return RuntimeError(f"EventSimulator: this step would emit {n_events} threshold crossings in {n_env} env(s), "
+                            f"over the budget of max_events_per_step={self.max_events_per_step} per env "
+                            f"(~{self.max_events_per_step * BYTES_PER_EVENT / 2**20:.0f} MiB of working memory "
+                            f"each); raise max_events_per_step or the threshold ({self.threshold_on}).")
+
+    def _uses_kernel(self, log_i: torch.Tensor) -> bool:
+        """The numba step serves the CPU without refractory period or shot / hot-pixel noise."""
+        return self.backend != "torch" and log_i.device.type == "cpu" and not self._torch_only_options()
+
+    def _torch_only_options(self) -> list[str]:
+        return [name for name, on in (("refractory_s", self.refractory_s > 0),
+                                      ("shot_noise_rate_hz", self.shot_noise_rate_hz > 0),
+                                      ("hot_pixel_rate_hz", self.hot_pixel_rate_hz > 0 and self.hot_pixel_fraction > 0))
+                if on]
+
+    def _kernel_step(self, state: _SensorState, log_i: torch.Tensor, t0: torch.Tensor, t1: torch.Tensor, width: int):
+        from evrl.transforms import simulator_kernels
+
+        n_env = log_i.shape[0]
+        dt = t1 - t0
+        s = self._sensor
+        leak = (self.leak_rate_hz * dt.float()) if self.leak_rate_hz > 0 else torch.zeros(n_env)
+        values, offsets = simulator_kernels.step(
+            log_i.contiguous(), state.last_log, state.ref, s["c_on"].reshape(-1).contiguous(),
+            s["c_off"].reshape(-1).contiguous(), leak.contiguous(), _LEVEL_TOL, t0.contiguous(), dt.contiguous(), width,
+            self.max_events_per_step * n_env)
+        if offsets is None:
+            raise self._over_budget(values, n_env)
+        state.t = t1.clone()
         return values, offsets, torch.stack([t0, t1], -1)
 
     def _refractory(self, state, pix, group, cnt, k, frac, t0, dt, env) -> torch.Tensor:

@@ -1,0 +1,120 @@
+"""Numba kernels of :class:`~evrl.transforms.EventSimulator`'s fast path: one step of the per-pixel model.
+
+Two passes over each env's pixels (parallel over envs): a count pass (threshold crossings per pixel, events
+per env: the event budget is checked before anything is allocated) and a fill pass that writes each crossing's
+quantised time and code into its env's segment and moves the pixel's reference level; then each env's events
+are stably sorted by time. The arithmetic is the torch path's, operation for operation (float32 levels, the
+crossing fraction ``-a / (b - a) + k c / (b - a)`` in float64 from float32 terms, times on a grid of 2^-24 of
+the step), so the two paths give the same events (tested); the torch path stays the reference and serves the
+options this one does not take (refractory period, shot and hot-pixel noise, devices other than the CPU).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from numba import njit, prange
+
+from evrl.transforms._common import _FRAC_BITS
+
+_SCALE = float(2 ** _FRAC_BITS)
+
+
+@njit(parallel=True, cache=True)
+def _count(log_i, ref, c_on, inv_c_on, neg_inv_c_off, leak, tol, counts):
+    """Crossings per pixel (signed: ON > 0, OFF < 0) into ``counts`` ``[N, P]``; returns events per env."""
+    n_env, n_pix = log_i.shape
+    per_env = np.zeros(n_env, np.int64)
+    for e in prange(n_env):
+        total = 0
+        for p in range(n_pix):
+            d1 = log_i[e, p] - ref[e, p]
+            if leak[e] != 0:
+                d1 += leak[e] * c_on[p]
+            n_on = np.floor(d1 * inv_c_on[p] + tol)
+            n_off = np.floor(d1 * neg_inv_c_off[p] + tol)
+            c = np.int64(max(n_on, np.float32(0.0))) - np.int64(max(n_off, np.float32(0.0)))
+            counts[e, p] = c
+            total += abs(c)
+        per_env[e] = total
+    return per_env
+
+
+@njit(parallel=True, cache=True)
+def _fill(log_i, last_log, ref, c_on, c_off, leak, counts, starts, keys, codes):
+    """Write each crossing's quantised time ``keys`` and code ``pixel << 1 | on`` into its env's segment
+    (``starts`` ``[N + 1]``), sort each segment by time (stable), and advance ``ref`` and ``last_log``."""
+    n_env, n_pix = log_i.shape
+    for e in prange(n_env):
+        i = starts[e]
+        for p in range(n_pix):
+            n = counts[e, p]
+            if n == 0:
+                continue
+            lk = leak[e] * c_on[p] if leak[e] != 0 else np.float32(0.0)
+            a = last_log[e, p] - ref[e, p]
+            b = log_i[e, p] - ref[e, p]
+            if leak[e] != 0:
+                b += lk
+            inv = np.float32(1.0) / (b - a)
+            on = n > 0
+            c = c_on[p] if on else -c_off[p]
+            alpha = np.float64(np.float32(c * inv))
+            base = np.float64(np.float32(-a * inv))
+            for k in range(1, abs(n) + 1):
+                frac = min(max(base + k * alpha, 0.0), 1.0)
+                keys[i] = np.int64(np.rint(frac * _SCALE))
+                codes[i] = (p << 1) | (1 if on else 0)
+                i += 1
+        seg = slice(starts[e], starts[e + 1])
+        order = np.argsort(keys[seg], kind="mergesort")
+        keys[seg] = keys[seg][order]
+        codes[seg] = codes[seg][order]
+        for p in range(n_pix):
+            n = counts[e, p]
+            r = ref[e, p]
+            if n > 0:  # one rounding of r + n c, as torch's add / addcmul (a fused multiply-add)
+                r = np.float32(np.float64(r) + np.float64(n) * np.float64(c_on[p]))
+            elif n < 0:
+                r = np.float32(np.float64(r) - np.float64(-n) * np.float64(c_off[p]))
+            if leak[e] != 0:
+                r = r - leak[e] * c_on[p]
+            ref[e, p] = r
+            last_log[e, p] = log_i[e, p]
+
+
+@njit(parallel=True, cache=True)
+def _decode(keys, codes, starts, t0, dt, width, values):
+    for e in prange(starts.size - 1):
+        for i in range(starts[e], starts[e + 1]):
+            pix = codes[i] >> 1
+            values[i, 0] = np.float32(pix % width)
+            values[i, 1] = np.float32(pix // width)
+            values[i, 2] = np.float32(t0[e] + (keys[i] * (1.0 / _SCALE)) * dt[e])
+            values[i, 3] = np.float32(1.0) if codes[i] & 1 else np.float32(-1.0)
+
+
+def step(log_i: torch.Tensor, last_log: torch.Tensor, ref: torch.Tensor, c_on: torch.Tensor, c_off: torch.Tensor,
+         leak: torch.Tensor, tol: float, t0: torch.Tensor, dt: torch.Tensor, width: int, budget: int):
+    """One simulator step for ``N`` envs (``log_i``, ``last_log``, ``ref`` ``[N, P]`` float32, updated in place;
+    thresholds ``[P]``; ``leak`` ``[N]`` (leak rate x dt, 0: none); ``t0``, ``dt`` ``[N]`` float64).
+
+    Returns ``(values [E, 4], offsets [N + 1])``, or ``(number of events, None)`` without touching the state when
+    the step would emit more than ``budget`` events (the caller raises)."""
+    n_env, n_pix = log_i.shape
+    counts = np.empty((n_env, n_pix), np.int64)
+    inv_on = (1.0 / c_on).numpy()
+    neg_inv_off = (-1.0 / c_off).numpy()
+    per_env = _count(log_i.numpy(), ref.numpy(), c_on.numpy(), inv_on, neg_inv_off, leak.numpy(), np.float32(tol),
+                     counts)
+    total = int(per_env.sum())
+    if total > budget:
+        return total, None
+    starts = np.zeros(n_env + 1, np.int64)
+    np.cumsum(per_env, out=starts[1:])
+    keys = np.empty(total, np.int64)
+    codes = np.empty(total, np.int64)
+    _fill(log_i.numpy(), last_log.numpy(), ref.numpy(), c_on.numpy(), c_off.numpy(), leak.numpy(), counts, starts,
+          keys, codes)
+    values = np.empty((total, 4), np.float32)
+    _decode(keys, codes, starts, t0.numpy(), dt.numpy(), int(width), values)
+    return torch.from_numpy(values), torch.from_numpy(starts)
