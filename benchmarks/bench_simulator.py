@@ -1,11 +1,16 @@
-"""EventSimulator speed: frames/s, events/s and step latency, against the per-pixel reference.
+"""EventSimulator speed: env-frames/s, events/s and step latency, against a numba per-pixel baseline.
 
 Run: python benchmarks/bench_simulator.py [--frames 200] [--threads 2]
 
 Two scenes: "texture", a sinusoidal texture sliding 1 px per frame (busy: ~0.6 events per pixel per frame),
 and "edges", a few poles of moderate contrast sliding over a smooth background (sparse, like the drone
-courses: ~0.05 events per pixel per frame). Our path is the env step path (``_call`` on a TensorDict per step, events sorted, noise off); the
-reference is evrl._reference.reference_events, a plain per-pixel loop, timed on a few frames.
+courses: ~0.05 events per pixel per frame). Our paths are the env step path (``_call`` on a TensorDict per
+step: luminance, log, events sorted in time, packed as a nested tensor; noise off) with ``backend="numba"``
+(the default on the CPU) and ``backend="torch"`` (the reference). The baseline is a compiled per-pixel
+simulator in the style of Prophesee's CPU video-to-event converter, written here with numba: per frame a
+count pass and a fill pass over the pixels (log, threshold crossings, linearly interpolated times), then a
+sort by time, one env after the other (single-threaded), on the same frames and threshold: equal work, no
+TorchRL around it. ``ratio`` is our numba path's env-frames/s over the baseline's.
 """
 from __future__ import annotations
 
@@ -16,7 +21,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from evrl._reference import reference_events
+from numba import njit
+
 from evrl.transforms import EventSimulator
 
 
@@ -41,9 +47,9 @@ def moving_texture(n_frames: int, n_envs: int, h: int, w: int) -> torch.Tensor:
     return torch.stack(frames)  # [T, N, H, W]
 
 
-def bench_ours(frames: torch.Tensor, hz: float = 200.0):
+def bench_ours(frames: torch.Tensor, backend: str, hz: float = 200.0):
     n_t, n_env = frames.shape[:2]
-    sim = EventSimulator(0.2)
+    sim = EventSimulator(0.2, backend=backend)
     bs = [n_env] if n_env > 1 else []
     px = (lambda i: frames[i]) if n_env > 1 else (lambda i: frames[i, 0])
     t = lambda i: torch.full((*bs, 1), i / hz, dtype=torch.float64)  # noqa: E731
@@ -56,7 +62,7 @@ def bench_ours(frames: torch.Tensor, hz: float = 200.0):
         lat.append(time.perf_counter() - t0)
         ev = out["events"]
         n_events += (ev.values() if ev.is_nested else ev).shape[0]
-    lat = np.asarray(lat[5:])  # skip warm-up
+    lat = np.asarray(lat[5:])  # skip warm-up (and numba's first call)
     return {
         "env_frames_s": n_env * len(lat) / lat.sum(),
         "events_s": n_events / (n_t - 1) * len(lat) / lat.sum(),
@@ -66,43 +72,79 @@ def bench_ours(frames: torch.Tensor, hz: float = 200.0):
     }
 
 
-def bench_reference(frames: torch.Tensor, n_ref: int, hz: float = 200.0):
-    sim = EventSimulator(0.2)
-    n_env = frames.shape[1]
-    logs = sim.log_intensity(frames[:n_ref]).double().numpy()
-    times = np.arange(n_ref) / hz
-    t0 = time.perf_counter()
-    n_events = 0
-    for e in range(n_env):
-        n_events += sum(len(s) for s in reference_events(logs[:, e], times, 0.2, 0.2))
-    dt = time.perf_counter() - t0
-    return {"env_frames_s": n_env * (n_ref - 1) / dt, "events_s": n_events / dt}
+@njit(cache=True)
+def _baseline_frame(img, ref, last, c, eps, t0, dt, out_t, out_xyp):
+    """One frame of one env: count pass, fill pass (events in pixel order), sort by time; returns the count."""
+    h, w = img.shape
+    n = 0
+    for y in range(h):  # count pass
+        for x in range(w):
+            d = np.log(img[y, x] + eps) - ref[y, x]
+            n += int(abs(d) / c)
+    k = 0
+    for y in range(h):  # fill pass
+        for x in range(w):
+            new = np.log(img[y, x] + eps)
+            d = new - ref[y, x]
+            m = int(abs(d) / c)
+            if m:
+                s = 1.0 if d > 0 else -1.0
+                a = last[y, x] - ref[y, x]
+                slope = new - last[y, x]
+                for j in range(1, m + 1):  # a level left over from rounding on a still pixel fires at the end
+                    out_t[k] = t0 + dt * ((s * j * c - a) / slope if slope != 0 else 1.0)
+                    out_xyp[k, 0], out_xyp[k, 1], out_xyp[k, 2] = x, y, s
+                    k += 1
+                ref[y, x] += s * m * c
+            last[y, x] = new
+    order = np.argsort(out_t[:n])
+    out_t[:n] = out_t[:n][order]
+    out_xyp[:n] = out_xyp[:n][order]
+    return n
+
+
+def bench_baseline(frames: torch.Tensor, hz: float = 200.0, eps: float = 1e-3):
+    f = frames.double().numpy()
+    n_t, n_env = f.shape[:2]
+    ref = np.log(f[0] + eps)
+    last = ref.copy()
+    cap = 8 * f.shape[-1] * f.shape[-2]
+    out_t, out_xyp = np.empty(cap), np.empty((cap, 3))
+    _baseline_frame(f[1, 0], ref[0].copy(), last[0].copy(), 0.2, eps, 0.0, 1 / hz, out_t, out_xyp)  # compile
+    lat, n_events = [], 0
+    for i in range(1, n_t):
+        t0 = time.perf_counter()
+        for e in range(n_env):
+            n_events += _baseline_frame(f[i, e], ref[e], last[e], 0.2, eps, (i - 1) / hz, 1 / hz, out_t, out_xyp)
+        lat.append(time.perf_counter() - t0)
+    lat = np.asarray(lat[5:])
+    return {"env_frames_s": n_env * len(lat) / lat.sum(), "events_s": n_events / (n_t - 1) * len(lat) / lat.sum()}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--frames", type=int, default=200, help="frames per configuration (ours)")
+    ap.add_argument("--frames", type=int, default=200, help="frames per configuration")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    configs = [("64x64", 1, 64, 64, 4), ("64x64", 64, 64, 64, 2), ("346x260", 1, 260, 346, 2)]
-    rows = []
-    for scene, make in (("edges", moving_edges), ("texture", moving_texture)):
-        for name, n_env, h, w, n_ref in configs:
-            frames = make(args.frames, n_env, h, w)
-            ours = bench_ours(frames)
-            ref = bench_reference(frames[:, : min(n_env, 2)], n_ref)
-            rows.append((scene, name, n_env, ours, ref))
-    head = (f"{'scene':>8} {'size':>8} {'envs':>4} {'ev/px':>6} | {'env-frames/s':>12} {'Mev/s':>6} {'p50 ms':>7} "
-            f"{'p99 ms':>7} | {'ref env-frames/s':>16} {'ref Mev/s':>9} | {'ratio':>6}")
+    configs = [("64x64", 1, 64, 64), ("64x64", 64, 64, 64), ("346x260", 1, 260, 346)]
+    head = (f"{'scene':>8} {'size':>8} {'envs':>4} {'ev/px':>6} | {'numba env-fr/s':>14} {'Mev/s':>6} {'p50 ms':>7} "
+            f"{'p99 ms':>7} | {'torch env-fr/s':>14} {'p99 ms':>7} | {'baseline env-fr/s':>17} {'Mev/s':>6} | "
+            f"{'ratio':>6} {'vs torch':>8}")
     print(head)
     print("-" * len(head))
-    for scene, name, n_env, o, r in rows:
-        print(f"{scene:>8} {name:>8} {n_env:>4} {o['ev_px']:>6.3f} | {o['env_frames_s']:>12.0f} {o['events_s'] / 1e6:>6.2f} "
-              f"{o['p50_ms']:>7.3f} {o['p99_ms']:>7.3f} | {r['env_frames_s']:>16.1f} {r['events_s'] / 1e6:>9.3f} | "
-              f"{o['env_frames_s'] / r['env_frames_s']:>5.0f}x")
-    print(f"(torch threads: {args.threads}; {args.frames} frames per config; ours: EventSimulator env step path, "
-          "sorted, noise off; ref: per-pixel Python loop)")
+    for scene, make in (("edges", moving_edges), ("texture", moving_texture)):
+        for name, n_env, h, w in configs:
+            frames = make(args.frames if n_env == 1 else max(20, args.frames // 8), n_env, h, w)
+            fast, ref, base = bench_ours(frames, "numba"), bench_ours(frames, "torch"), bench_baseline(frames)
+            print(f"{scene:>8} {name:>8} {n_env:>4} {fast['ev_px']:>6.3f} | {fast['env_frames_s']:>14.0f} "
+                  f"{fast['events_s'] / 1e6:>6.2f} {fast['p50_ms']:>7.3f} {fast['p99_ms']:>7.3f} | "
+                  f"{ref['env_frames_s']:>14.0f} {ref['p99_ms']:>7.3f} | {base['env_frames_s']:>17.0f} "
+                  f"{base['events_s'] / 1e6:>6.2f} | {fast['env_frames_s'] / base['env_frames_s']:>5.2f}x "
+                  f"{fast['env_frames_s'] / ref['env_frames_s']:>7.1f}x")
+    print(f"(torch threads: {args.threads}; {args.frames} frames at 1 env, {max(20, args.frames // 8)} at 64 envs; "
+          "ours: the EventSimulator env step path, sorted, noise off; baseline: numba count + fill per pixel, "
+          "sorted, single-threaded, no TorchRL)")
 
 
 if __name__ == "__main__":

@@ -165,6 +165,15 @@ def prepare(values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor, s
     return codes, t_norm, int(bad)
 
 
+# Serial twins (prange runs as range): a parallel region costs a wake-up of the pool's threads, and on a loaded
+# machine it waits for a free core (measured on 2 busy cores: 1.2-2 ms per call, against 0.1 ms of work), and
+# OpenMP's idle threads spin after it, slowing what runs next. Below this much work (events x channels) the
+# serial kernel runs.
+PARALLEL_WORK = 8 * 2 ** 20
+_segment_max_serial = njit(fastmath=_FASTMATH, cache=True)(_segment_max.py_func)
+_segment_argmax_serial = njit(fastmath=_FASTMATH, cache=True)(_segment_argmax.py_func)
+
+
 def split_pairs(x: torch.Tensor) -> torch.Tensor:
     """Columns ``[s0, c0, s1, c1, ...]`` -> ``[s0, s1, ... | c0, c1, ...]`` (the kernels' layout)."""
     return torch.cat([x[..., 0::2], x[..., 1::2]], -1)
@@ -177,11 +186,14 @@ def _blocks(num_windows: int, half: int) -> int:
         return 1
     return max(1, min(half // 16, -(-2 * threads // max(num_windows, 1))))
 
-def _launch(run, num_windows: int, half: int) -> None:
+def _launch(run, serial: bool, num_windows: int, half: int) -> None:
     """``run(blocks)`` with numba's pool sized as torch's intra-op pool (``threads=1`` runs side by side stay on
-    one core each) and ``blocks`` from :func:`_blocks`. Numba's OpenMP layer resets the process's OpenMP thread
-    count when it starts (to all cores; the first ``numba.get_num_threads`` starts it), which is torch's pool
-    too: torch's count is put back."""
+    one core each) and ``blocks`` from :func:`_blocks` (1 when ``serial``). Numba's OpenMP layer resets the
+    process's OpenMP thread count when it starts (to all cores; the first ``numba.get_num_threads`` starts it),
+    which is torch's pool too: torch's count is put back."""
+    if serial:
+        run(1)
+        return
     n = torch.get_num_threads()
     try:
         want = max(1, min(n, numba.config.NUMBA_NUM_THREADS))
@@ -193,15 +205,22 @@ def _launch(run, num_windows: int, half: int) -> None:
             torch.set_num_threads(n)
 
 
+def _serial(work: int) -> bool:
+    return work < PARALLEL_WORK or torch.get_num_threads() == 1
+
+
 def segment_max(table: torch.Tensor, rows: torch.Tensor, t: torch.Tensor, offsets: torch.Tensor,
                 frequency: torch.Tensor, use_time: bool, out: torch.Tensor) -> torch.Tensor:
     """``out[w] = max(out[w], max_e table[rows[e]] + te(t[e]))`` over each window's events, in place.
 
     ``table`` ``[R, C]`` in the split-pairs layout and ``out`` ``[N, C]`` (natural layout), float32, contiguous, CPU;
     ``rows`` ``[E]`` int64 in ``[0, R)``; ``t`` ``[E]`` float32; ``offsets`` ``[N + 1]``; ``frequency`` ``[C / 2]``.
+    Parallel over windows and channel blocks from ``PARALLEL_WORK`` events x channels on, serial below.
     """
     args = (table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), frequency.numpy(), use_time)
-    _launch(lambda blocks: _segment_max(*args, blocks, out.numpy()), out.shape[0], table.shape[1] // 2)
+    serial = _serial(rows.shape[0] * table.shape[1])
+    kernel = _segment_max_serial if serial else _segment_max
+    _launch(lambda blocks: kernel(*args, blocks, out.numpy()), serial, out.shape[0], table.shape[1] // 2)
     return out
 
 
@@ -210,5 +229,7 @@ def segment_argmax(table: torch.Tensor, rows: torch.Tensor, t: torch.Tensor, off
     """:func:`segment_max` that also records in ``arg`` ``[N, C]`` (int64, ``-1`` initially) the event that
     attains each maximum (the first in table order on ties); entries where no event beats ``out`` stay."""
     args = (table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), frequency.numpy(), use_time)
-    _launch(lambda blocks: _segment_argmax(*args, blocks, out.numpy(), arg.numpy()), out.shape[0],
+    serial = _serial(rows.shape[0] * table.shape[1])
+    kernel = _segment_argmax_serial if serial else _segment_argmax
+    _launch(lambda blocks: kernel(*args, blocks, out.numpy(), arg.numpy()), serial, out.shape[0],
             table.shape[1] // 2)

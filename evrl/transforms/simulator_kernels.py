@@ -19,7 +19,7 @@ from evrl.transforms._common import _FRAC_BITS
 _SCALE = float(2 ** _FRAC_BITS)
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=True, error_model="numpy")
 def _count(log_i, ref, c_on, inv_c_on, neg_inv_c_off, leak, tol, counts):
     """Crossings per pixel (signed: ON > 0, OFF < 0) into ``counts`` ``[N, P]``; returns events per env."""
     n_env, n_pix = log_i.shape
@@ -39,7 +39,7 @@ def _count(log_i, ref, c_on, inv_c_on, neg_inv_c_off, leak, tol, counts):
     return per_env
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=True, error_model="numpy")
 def _fill(log_i, last_log, ref, c_on, c_off, leak, counts, starts, keys, codes):
     """Write each crossing's quantised time ``keys`` and code ``pixel << 1 | on`` into its env's segment
     (``starts`` ``[N + 1]``), sort each segment by time (stable), and advance ``ref`` and ``last_log``."""
@@ -82,7 +82,7 @@ def _fill(log_i, last_log, ref, c_on, c_off, leak, counts, starts, keys, codes):
             last_log[e, p] = log_i[e, p]
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=True, error_model="numpy")
 def _decode(keys, codes, starts, t0, dt, width, values):
     for e in prange(starts.size - 1):
         for i in range(starts[e], starts[e + 1]):
@@ -93,6 +93,29 @@ def _decode(keys, codes, starts, t0, dt, width, values):
             values[i, 3] = np.float32(1.0) if codes[i] & 1 else np.float32(-1.0)
 
 
+# Serial twins (prange runs as range) for small batches: a parallel region wakes the pool's threads and, on a
+# busy machine, waits for a free core (measured on 2 loaded cores: ~1 ms per call for 0.1 ms of work); OpenMP's
+# idle threads then spin, slowing what runs next. From PARALLEL_PIXELS env-pixels on, the parallel kernels run.
+PARALLEL_PIXELS = 2 ** 18
+_KERNELS = {True: (_count, _fill, _decode)}
+_KERNELS[False] = tuple(njit(cache=True, error_model="numpy")(k.py_func) for k in _KERNELS[True])
+
+
+def _launch(parallel: bool):
+    """The kernels to run, with numba's pool sized as torch's (and torch's count kept: see context_kernels)."""
+    if not parallel:
+        return _KERNELS[False]
+    import numba
+
+    n = torch.get_num_threads()
+    want = max(1, min(n, numba.config.NUMBA_NUM_THREADS))
+    if numba.get_num_threads() != want:
+        numba.set_num_threads(want)
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+    return _KERNELS[True]
+
+
 def step(log_i: torch.Tensor, last_log: torch.Tensor, ref: torch.Tensor, c_on: torch.Tensor, c_off: torch.Tensor,
          leak: torch.Tensor, tol: float, t0: torch.Tensor, dt: torch.Tensor, width: int, budget: int):
     """One simulator step for ``N`` envs (``log_i``, ``last_log``, ``ref`` ``[N, P]`` float32, updated in place;
@@ -101,10 +124,11 @@ def step(log_i: torch.Tensor, last_log: torch.Tensor, ref: torch.Tensor, c_on: t
     Returns ``(values [E, 4], offsets [N + 1])``, or ``(number of events, None)`` without touching the state when
     the step would emit more than ``budget`` events (the caller raises)."""
     n_env, n_pix = log_i.shape
+    count, fill, decode = _launch(n_env * n_pix >= PARALLEL_PIXELS and n_env > 1 and torch.get_num_threads() > 1)
     counts = np.empty((n_env, n_pix), np.int64)
     inv_on = (1.0 / c_on).numpy()
     neg_inv_off = (-1.0 / c_off).numpy()
-    per_env = _count(log_i.numpy(), ref.numpy(), c_on.numpy(), inv_on, neg_inv_off, leak.numpy(), np.float32(tol),
+    per_env = count(log_i.numpy(), ref.numpy(), c_on.numpy(), inv_on, neg_inv_off, leak.numpy(), np.float32(tol),
                      counts)
     total = int(per_env.sum())
     if total > budget:
@@ -113,8 +137,8 @@ def step(log_i: torch.Tensor, last_log: torch.Tensor, ref: torch.Tensor, c_on: t
     np.cumsum(per_env, out=starts[1:])
     keys = np.empty(total, np.int64)
     codes = np.empty(total, np.int64)
-    _fill(log_i.numpy(), last_log.numpy(), ref.numpy(), c_on.numpy(), c_off.numpy(), leak.numpy(), counts, starts,
+    fill(log_i.numpy(), last_log.numpy(), ref.numpy(), c_on.numpy(), c_off.numpy(), leak.numpy(), counts, starts,
           keys, codes)
     values = np.empty((total, 4), np.float32)
-    _decode(keys, codes, starts, t0.numpy(), dt.numpy(), int(width), values)
+    decode(keys, codes, starts, t0.numpy(), dt.numpy(), int(width), values)
     return torch.from_numpy(values), torch.from_numpy(starts)
