@@ -5,7 +5,9 @@ Run: python benchmarks/profile_ppo.py [--steps 256] [--num-envs 8] [--minibatch 
 Times the pieces of the composed env with timers around each transform (the real env and transforms,
 stepping a random policy; ``--num-envs`` courses in a SerialEnv as ppo_brp.py does, ``--steps`` batched
 steps), then one PPO update pass (GAE + 8 epochs of ``--minibatch``, 64 as in ppo_brp.py) on the collected
-frames, and prints a table of ms per env step and the share of each part.
+frames, and prints a table of ms per env step and the share of each part: evrl's paths (the eVAE's table
+kernel, the simulator's numba step) beside the reference paths (``backend="dense"`` for the context network,
+``backend="torch"`` for the simulator), measured in the same run.
 """
 from __future__ import annotations
 
@@ -51,9 +53,28 @@ def main() -> None:
     ap.add_argument("--num-envs", type=int, default=8, help="envs stepped together (SerialEnv), as ppo_brp.py")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    runs = {name: profile(args, reference) for name, reference in (("evrl", False), ("reference", True))}
+    print(f"{'part':<40} {'evrl ms/step':>12} {'share':>6} | {'reference ms/step':>17} {'share':>6} | {'ratio':>6}")
+    print("-" * 96)
+    ours, ref = runs["evrl"], runs["reference"]
+    for name in ours["parts"]:
+        a, b = ours["parts"][name], ref["parts"][name]
+        print(f"{name:<40} {a:>12.3f} {a / ours['total']:>6.1%} | {b:>17.3f} {b / ref['total']:>6.1%} | {b / a:>5.1f}x")
+    print("-" * 96)
+    print(f"{'total':<40} {ours['total']:>12.3f} {'':>6} | {ref['total']:>17.3f} {'':>6} | "
+          f"{ref['total'] / ours['total']:>5.1f}x")
+    print(f"env steps/s end to end: evrl {1e3 / ours['total']:.0f}, reference {1e3 / ref['total']:.0f} "
+          f"({ours['steps']} steps each; torch threads {args.threads}; reference: context backend='dense', "
+          f"simulator backend='torch')")
+
+
+def profile(args, reference: bool) -> dict:
+    """ms per env step of each part, for evrl's paths or (``reference``) the reference ones."""
+    TIMES.clear()
     torch.manual_seed(0)
-    sim = EventSimulator(0.2)
+    sim = EventSimulator(0.2, backend="torch" if reference else "auto")
     enc = EventEncoder.from_checkpoint(args.evae) if args.evae else EventEncoder(EventVAE(sensor_size=(64, 64)).encoder_module())
+    enc.module.module.vae.context.backend = "dense" if reference else "auto"
     def course():
         e = make_drone_env(course="poles", control_hz=200)
         g = e.gym_env
@@ -100,13 +121,7 @@ def main() -> None:
     parts = dict(TIMES)
     parts["TorchRL env + transforms bookkeeping"] = total_env - sum(parts.values())
     parts[f"PPO update (GAE + 8 epochs, mb {args.minibatch})"] = update
-    total = total_env + update
-    print(f"{'part':<40} {'ms / env step':>13} {'share':>7}")
-    print("-" * 62)
-    for name, sec in parts.items():
-        print(f"{name:<40} {sec / n * 1e3:>13.3f} {sec / total:>6.1%}")
-    print("-" * 62)
-    print(f"{'total':<40} {total / n * 1e3:>13.3f}   -> {n / total:.0f} env steps/s end to end ({n} steps)")
+    return {"parts": {k: v / n * 1e3 for k, v in parts.items()}, "total": (total_env + update) / n * 1e3, "steps": n}
 
 
 if __name__ == "__main__":

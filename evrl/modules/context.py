@@ -7,6 +7,7 @@ import torch
 from torch import nn
 
 from evrl import events as ev
+from evrl.modules import context_kernels as kernels
 from evrl.modules.temporal import TemporalEmbedding
 from evrl.transforms._common import check_positive_int
 from evrl.transforms.frames import normalised_time
@@ -237,9 +238,7 @@ class EventContextNetwork(nn.Module):
             self._table = (key, {"natural": table})
         cache = self._table[1]
         if layout not in cache:
-            from evrl.modules.context_kernels import split_pairs
-
-            cache[layout] = split_pairs(cache["natural"]).contiguous()
+            cache[layout] = kernels.split_pairs(cache["natural"]).contiguous()
         return cache[layout]
 
     def _lookup(self, codes: torch.Tensor, layout: str) -> tuple[torch.Tensor, torch.Tensor]:
@@ -250,9 +249,7 @@ class EventContextNetwork(nn.Module):
         with torch.no_grad():
             rows = self.rows(unique)
         if layout == "split":
-            from evrl.modules.context_kernels import split_pairs
-
-            rows = split_pairs(rows).contiguous()
+            rows = kernels.split_pairs(rows).contiguous()
         return rows, inverse
 
     def _table_contexts(self, values, offsets, window, training: bool) -> torch.Tensor:
@@ -262,8 +259,7 @@ class EventContextNetwork(nn.Module):
             t_norm = normalised_time(values, offsets, window.to(torch.float64))
             table, rows = self._lookup(codes, "natural")
             return self._table_contexts_torch(table, rows, codes, offsets, t_norm, training)
-        from evrl.modules import context_kernels as k
-
+        k = kernels
         offsets = offsets.to(torch.int64)
         codes, t_norm, bad = k.prepare(values, offsets, window, self.sensor_size, self.use_polarity)
         if bad:

@@ -169,7 +169,7 @@ def prepare(values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor, s
 # machine it waits for a free core (measured on 2 busy cores: 1.2-2 ms per call, against 0.1 ms of work), and
 # OpenMP's idle threads spin after it, slowing what runs next. Below this much work (events x channels) the
 # serial kernel runs.
-PARALLEL_WORK = 8 * 2 ** 20
+PARALLEL_WORK = 2 * 2 ** 20
 _segment_max_serial = njit(fastmath=_FASTMATH, cache=True)(_segment_max.py_func)
 _segment_argmax_serial = njit(fastmath=_FASTMATH, cache=True)(_segment_argmax.py_func)
 

@@ -10,6 +10,7 @@ from torchrl.data import Unbounded
 from torchrl.envs.transforms import Transform
 
 from evrl import events as ev
+from evrl.transforms import simulator_kernels
 from evrl.transforms._common import (
     assemble,
     check_positive,
@@ -304,8 +305,6 @@ class EventSimulator(Transform):
                 if on]
 
     def _kernel_step(self, state: _SensorState, log_i: torch.Tensor, t0: torch.Tensor, t1: torch.Tensor, width: int):
-        from evrl.transforms import simulator_kernels
-
         n_env = log_i.shape[0]
         dt = t1 - t0
         s = self._sensor
