@@ -72,15 +72,14 @@ def main(composed: DictConfig) -> dict:
     factory = EnvFactory(cfg.env, cfg.representation, evae, reward_scale=cfg.ppo.reward_scale)
     if resume:
         factory.obs_norm = resume["obs_norm"]
-    elif cfg.representation.obs_norm_steps:
+    elif cfg.representation.obs_norm_steps and rep.normalise:
         factory.obs_norm = factory.observation_stats(cfg.representation.obs_norm_steps, cfg.seed + 777,
                                                      cfg.env.num_envs)
     env_fn = functools.partial(factory.make, "train", cfg.seed, cfg.env.num_envs)
     probe = factory.make("train", cfg.seed, 1)
 
     # 3. models: policy and value networks on the representation's observation
-    actor, critic = rep.make_models(cfg.representation, probe.observation_spec["observation"].shape[-1],
-                                    probe.action_spec)
+    actor, critic = rep.make_models(cfg.representation, probe.observation_spec, probe.action_spec)
     actor(probe.reset())  # materialise parameters before the collector copies the policy
     max_steps = probe.base_env.gym_env.max_steps
     probe.close()

@@ -188,7 +188,7 @@ def test_ppo_brp_refuses_a_bad_key_at_once(tmp_path, arg, key):
 
 def test_recipes_list_their_config_with_help():
     text = run_recipe("ppo_brp", "--help").stdout
-    for line in ("preset: none, paper, quick", "representation: full, none, random_evae, xy", "total_frames: 500000", "lr_schedule:"):
+    for line in ("preset: none, paper, quick", "representation: eip, full, none, random_evae, rgb, xy, xy_notime", "total_frames: 500000", "lr_schedule:"):
         assert line in text, line
 
 
@@ -242,3 +242,33 @@ def test_the_blind_control_trains_on_the_lateral_offset_alone(tmp_path):
     actor, env, cfg = load_policy(out / "checkpoints" / "last.pt", num_envs=1)
     assert env.reset()["observation"].shape == (1,) and "EventSimulator" not in [type(t).__name__ for t in env.transform]
     env.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, channels, events", [("eip", 3, True), ("rgb", 9, False)])
+def test_image_baselines_train_a_cnn_end_to_end(tmp_path, name, channels, events):
+    """EIP (event images) and RGB (frames): a NatureCNN trained by the same PPO loop; no eVAE, no ObservationNorm."""
+    out = tmp_path / name
+    run_recipe("ppo_brp", *PPO_TINY, f"representation={name}", "ppo.total_frames=128", "eval.final_eval_episodes=2",
+               "logger.wandb_mode=disabled", f"out={out}", f"evae_cache={tmp_path / 'cache'}", "threads=1")
+    summary = json.loads((out / "summary.json").read_text())
+    ckpt = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
+    assert summary["representation"] == name and ckpt["evae"] is None and ckpt["obs_norm"] is None
+    assert not (tmp_path / "cache").exists()
+    actor, env, cfg = load_policy(out / "checkpoints" / "last.pt", num_envs=1)
+    td = env.reset()
+    assert td["observation"].shape == (channels, 64, 64) and ("EventSimulator" in [type(t).__name__ for t in
+                                                                                  env.transform]) == events
+    assert actor(td)["action"].shape == ()
+    env.close()
+
+
+@pytest.mark.slow
+def test_faithful_brp_xy_pretrains_an_evae_without_time_code(tmp_path):
+    out = tmp_path / "xy"
+    run_recipe("ppo_brp", *PPO_TINY, *TINY_EVAE[:-2], "representation=xy_notime", "ppo.total_frames=128",
+               "eval.final_eval_episodes=2", "logger.wandb_mode=disabled", f"out={out}",
+               f"evae_cache={tmp_path / 'cache'}", "threads=1")
+    ckpt = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
+    assert ckpt["evae"]["config"]["use_time"] is False and ckpt["evae"]["config"]["use_polarity"] is False
+    assert json.loads((out / "summary.json").read_text())["representation"] == "xy_notime"

@@ -24,7 +24,8 @@ class _WinnerEntries(torch.autograd.Function):
     (the values are the kernel's; only the gradient is wanted) and a backward that picks the cheaper of a
     sparse scatter (``V x hidden`` work) and two matmuls through a ``[U, C]`` gradient (the dense path's)."""
 
-    SPARSE_FACTOR = 8  # a scattered element costs about this many matmul multiply-adds here (measured, 2 cores)
+    SPARSE_FACTOR = 256  # a winner's scatter (gathers, products, index_add of 128-wide rows) costs about this
+    # many [U, C] matmul elements (measured on 2 cores: sparse wins at 10k winners of ~5k codes, loses at 65k)
 
     @staticmethod
     def forward(ctx, hidden, weight, bias, unique_index, channel):
@@ -218,53 +219,66 @@ class EventContextNetwork(nn.Module):
             cols.append(codes // (w * h) * 2 - 1)
         return torch.stack(cols, -1).to(self.scale.dtype) * self.scale - self.shift
 
-    def rows(self, codes: torch.Tensor) -> torch.Tensor:
-        """The last layer's pre-activations (bias included, no time code) of the inputs ``codes`` ``[U]``."""
+    def rows(self, codes: torch.Tensor, layout: str = "natural") -> torch.Tensor:
+        """The last layer's pre-activations (bias included, no time code) of the inputs ``codes`` ``[U]``.
+
+        ``layout="split"`` orders the columns as the CPU kernel reads them (sin channels, then cos channels): the
+        last layer's weight rows are permuted, not the output copied."""
         x = self.inputs(codes)
         u = x.shape[0]
         if u < _MIN_ROWS:  # as in event_features: the same BLAS kernel for any number of rows
             x = torch.cat([x, x.new_zeros(_MIN_ROWS - u, x.shape[1])])
-        return self.mlp(x)[:u]
+        if layout == "natural":
+            return self.mlp(x)[:u]
+        last = self.mlp[-1]
+        perm = kernels.split_pairs(torch.arange(self.out_features, device=x.device))
+        return torch.nn.functional.linear(self.mlp[:-1](x), last.weight[perm], last.bias[perm])[:u]
+
+    def _weights_key(self) -> tuple:
+        return (self.scale.device, *((p.data_ptr(), p._version) for p in self.mlp.parameters()))
 
     def table(self, layout: str = "natural") -> torch.Tensor:
         """The whole table ``[num_codes, C]``, kept until a weight changes (call it to build it ahead of time).
 
         ``layout="split"`` gives its columns as the CPU kernel reads them (sin channels, then cos channels)."""
-        key = (self.scale.device, *((p.data_ptr(), p._version) for p in self.mlp.parameters()))
+        key = self._weights_key()
         if self._table is None or self._table[0] != key:
-            with torch.no_grad():
-                table = torch.cat([self.rows(c) for c in torch.arange(self.num_codes, device=self.scale.device)
-                                   .split(8192)])
-            self._table = (key, {"natural": table})
+            self._table = (key, {})
         cache = self._table[1]
         if layout not in cache:
-            cache[layout] = kernels.split_pairs(cache["natural"]).contiguous()
+            with torch.no_grad():
+                cache[layout] = torch.cat([self.rows(c, layout) for c in
+                                           torch.arange(self.num_codes, device=self.scale.device).split(8192)])
         return cache[layout]
 
-    def _lookup(self, codes: torch.Tensor, layout: str) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(table, rows)`` with ``table[rows[e]]`` the pre-activation of event ``e`` (no autograd)."""
-        if self.num_codes * self.out_features * 4 <= self.table_bytes:
+    def _lookup(self, codes: torch.Tensor, layout: str, training: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(table, rows)`` with ``table[rows[e]]`` the pre-activation of event ``e`` (no autograd).
+
+        The whole table when it fits ``table_bytes`` and is kept (inference) or worth building (more codes in use
+        than not); else the rows of the codes this batch uses (in training the weights change every step)."""
+        fits = self.num_codes * self.out_features * 4 <= self.table_bytes
+        kept = self._table is not None and self._table[0] == self._weights_key() and layout in self._table[1]
+        if fits and (kept or not training):
             return self.table(layout), codes
         unique, inverse = torch.unique(codes, return_inverse=True)
+        if fits and unique.numel() * 4 > self.num_codes * 3:  # most codes in use: the whole table costs as much
+            return self.table(layout), codes
         with torch.no_grad():
-            rows = self.rows(unique)
-        if layout == "split":
-            rows = kernels.split_pairs(rows).contiguous()
-        return rows, inverse
+            return self.rows(unique, layout), inverse
 
     def _table_contexts(self, values, offsets, window, training: bool) -> torch.Tensor:
         n, c = offsets.numel() - 1, self.out_features
         if values.device.type != "cpu":
             codes = self.codes(values)
             t_norm = normalised_time(values, offsets, window.to(torch.float64))
-            table, rows = self._lookup(codes, "natural")
+            table, rows = self._lookup(codes, "natural", training)
             return self._table_contexts_torch(table, rows, codes, offsets, t_norm, training)
         k = kernels
         offsets = offsets.to(torch.int64)
         codes, t_norm, bad = k.prepare(values, offsets, window, self.sensor_size, self.use_polarity)
         if bad:
             self.codes(values)  # raises, naming what is wrong
-        table, rows = self._lookup(codes, "split")
+        table, rows = self._lookup(codes, "split", training)
         out = values.new_zeros(n, c)
         freq = self.time_code.frequency
         if not training:

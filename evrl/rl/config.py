@@ -133,6 +133,9 @@ class EVAEConfig:
     control_hz: float = 200.0
     threshold: float = 0.2
     use_polarity: bool = True           # BRP-full (x, y, p) or BRP-xy (x, y)
+    use_time: bool = True               # add the sinusoidal time code (the paper's code ran BRP-xy without: tc=False)
+    context_norm: bool = True           # batch-normalise the pooled context before the head (EventVAEConfig)
+    recon_loss: str | None = None       # huber | mse | bce; None: huber for signed targets, bce for unsigned ones
     widths: list[int] = field(default_factory=lambda: [64, 128, 1024])  # event context network (the paper's code)
     latent_dim: int = 8
     steps: int = 20000                  # optimiser steps
@@ -150,6 +153,10 @@ class EVAEConfig:
             _positive(f"evae.{name}", getattr(self, name))
         if not self.courses:
             raise ValueError("evae.courses must name at least one course, got [].")
+        if self.recon_loss not in (None, "huber", "mse", "bce"):
+            raise ValueError(f"evae.recon_loss must be huber, mse, bce or null, got {self.recon_loss!r}.")
+        if self.recon_loss == "bce" and self.use_polarity:
+            raise ValueError("evae.recon_loss=bce needs targets in [0, 1]: use it with evae.use_polarity=false.")
 
 
 @dataclass
@@ -341,14 +348,23 @@ def as_dict(cfg) -> dict:
     return OmegaConf.to_container(OmegaConf.structured(cfg), resolve=True, enum_to_str=True)
 
 
+# Keys added after checkpoints were written, with the value every run before them had in effect (not a newer
+# default): a checkpoint that lacks them is read with these, exactly what it was trained with.
+IMPLIED_BEFORE_KEY = {"evae.use_time": True, "evae.context_norm": True, "evae.recon_loss": None}
+
+
 def from_dict(schema: type[T], data: dict, overrides: dict | None = None) -> T:
     """Rebuild a saved config; ``overrides`` (dotted key -> value) replace saved values, type-checked.
 
     A key the schema has and the saved config lacks (the checkpoint predates it) is refused, naming it,
-    unless ``overrides`` give it: a run never silently takes a newer default it was not trained with.
+    unless ``overrides`` give it or it is in :data:`IMPLIED_BEFORE_KEY` (a key whose value before it existed is
+    known): a run never silently takes a newer default it was not trained with.
     """
     overrides = overrides or {}
     saved = _leaf_keys(data)
+    implied = {k: v for k, v in IMPLIED_BEFORE_KEY.items() if k not in saved and k not in overrides
+               and k in _leaf_keys(as_dict(schema()))}
+    overrides = {**implied, **overrides}
     missing = sorted(k for k in _leaf_keys(as_dict(schema())) if k not in saved and k not in overrides)
     if missing:
         raise ValueError(f"the saved config has no value for {missing} (it predates these keys); pass them "

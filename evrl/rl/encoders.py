@@ -39,6 +39,9 @@ def check_encoder_fits(evae: dict, env: EnvConfig, rep: Representation, allow: t
     if config.get("use_polarity") != rep.use_polarity:
         raise ValueError(f"the eVAE ({evae.get('source', 'embedded')}) has use_polarity={config.get('use_polarity')}, "
                          f"but representation {rep.name!r} needs use_polarity={rep.use_polarity}.")
+    if rep.use_time is not None and bool(config.get("use_time", True)) != rep.use_time:
+        raise ValueError(f"the eVAE ({evae.get('source', 'embedded')}) has use_time={config.get('use_time', True)}, "
+                         f"but representation {rep.name!r} needs use_time={rep.use_time} (set evae.use_time).")
     trained = config.get("extra", {})
     for key in CAMERA_KEYS:
         if key in allow or key not in trained:

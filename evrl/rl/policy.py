@@ -38,6 +38,6 @@ def load_policy(path: str | pathlib.Path, lane: str = "heldout", seed: int = 10_
     factory = EnvFactory(cfg.env, cfg.representation, ckpt["evae"], ckpt["obs_norm"], cfg.ppo.reward_scale,
                          allow_mismatch)
     env = factory.make(lane, seed=seed, num_envs=num_envs or cfg.env.num_envs)
-    actor, critic = rep.make_models(cfg.representation, env.observation_spec["observation"].shape[-1], env.action_spec)
+    actor, critic = rep.make_models(cfg.representation, env.observation_spec, env.action_spec)
     make_loss(cfg.ppo, actor, critic).load_state_dict(ckpt["loss_module"])  # the loss module shares the weights
     return actor, env, cfg

@@ -38,12 +38,19 @@ class Representation:
         use_polarity: the eVAE's inputs: ``True`` (x, y, p), ``False`` (x, y), ``None`` (no eVAE).
         evae_weights: ``"pretrained"`` (given, or pretrained and cached) or ``"random"`` (a frozen, untrained eVAE of
             the same shape: the control that shows what pretraining contributes).
+        use_time: the eVAE's time code: ``True``, ``False`` (the paper code's BRP-xy) or ``None`` (either).
     """
 
     name: str
     description: str
     use_polarity: bool | None = None
     evae_weights: str = "pretrained"
+    use_time: bool | None = True
+
+    @property
+    def normalise(self) -> bool:
+        """Whether ``"observation"`` gets an ``ObservationNorm`` from a random flight (vectors; not images)."""
+        return True
 
     @property
     def uses_events(self) -> bool:
@@ -76,18 +83,23 @@ class Representation:
             transforms.append(CatTensors(in_keys=["latent_stack", "lateral"], out_key="observation"))
         return transforms
 
-    def make_models(self, cfg: RepresentationConfig, obs_dim: int, action_spec) -> tuple[ProbabilisticActor,
-                                                                                          ValueOperator]:
-        """Policy (categorical over the actions) and value MLPs, ``cfg.hidden`` tanh layers each."""
+    def make_models(self, cfg: RepresentationConfig, observation_spec, action_spec) -> tuple[ProbabilisticActor,
+                                                                                              ValueOperator]:
+        """Policy (categorical over the actions) and value MLPs on ``"observation"``, ``cfg.hidden`` tanh layers."""
+        obs_dim = observation_spec["observation"].shape[-1]
         policy_net = MLP(in_features=obs_dim, out_features=action_spec.space.n, num_cells=list(cfg.hidden),
                          activation_class=nn.Tanh)
-        actor = ProbabilisticActor(
-            TensorDictModule(policy_net, in_keys=["observation"], out_keys=["logits"]),
-            in_keys=["logits"], spec=action_spec, distribution_class=torch.distributions.Categorical,
-            return_log_prob=True,
-        )
         value_net = MLP(in_features=obs_dim, out_features=1, num_cells=list(cfg.hidden), activation_class=nn.Tanh)
-        return actor, ValueOperator(value_net, in_keys=["observation"])
+        return _actor_critic(policy_net, value_net, ["observation"], action_spec)
+
+
+def _actor_critic(policy_net: nn.Module, value_net: nn.Module, in_keys: list[str], action_spec):
+    actor = ProbabilisticActor(
+        TensorDictModule(policy_net, in_keys=in_keys, out_keys=["logits"]),
+        in_keys=["logits"], spec=action_spec, distribution_class=torch.distributions.Categorical,
+        return_log_prob=True,
+    )
+    return actor, ValueOperator(value_net, in_keys=in_keys)
 
 
 @dataclass(frozen=True)
@@ -106,6 +118,55 @@ class Blind(Representation):
         return [ExcludeTransform("pixels"), CatTensors(in_keys=["lateral"], out_key="observation", del_keys=False)]
 
 
+@dataclass(frozen=True)
+class ImageRepresentation(Representation):
+    """Images into a CNN trained end to end by PPO (the paper's baselines): ``source="events"``, each control
+    period's :class:`~evrl.transforms.EventsToFrame` image of ``frame_mode`` (EIP), or ``source="rgb"``, the
+    camera's frames in [0, 1] (RGB); the ``frame_stack`` latest stacked on the channel axis (``CatFrames``,
+    ``dim=-3``) as ``"observation"`` ``[C, H, W]``; the lateral offset, when observed, enters after the CNN.
+    Networks: :class:`~evrl.modules.cnn.ImageActorCriticNet` (NatureCNN, as Stable-Baselines3's ``CnnPolicy``),
+    one for the policy and one for the value (SB3 shares the CNN between them by default). No ObservationNorm:
+    event images lie in [-1, 1], frames in [0, 1]."""
+
+    source: str = "events"
+    frame_mode: str = "polarity"
+
+    @property
+    def uses_events(self) -> bool:
+        return self.source == "events"
+
+    @property
+    def needs_evae(self) -> bool:
+        return False
+
+    @property
+    def normalise(self) -> bool:
+        return False
+
+    def observation_transforms(self, cfg: RepresentationConfig, evae: dict | None) -> list[Transform]:
+        from torchrl.envs import ToTensorImage
+
+        from evrl.transforms import EventsToFrame
+
+        if self.source == "events":
+            first = [EventsToFrame(self.frame_mode, out_keys=["frame"])]
+            drop = ["events", "pixels", "frame"]
+        else:
+            first = [ToTensorImage(in_keys=["pixels"], out_keys=["frame"])]
+            drop = ["pixels", "frame"]
+        return [*first, CatFrames(N=cfg.frame_stack, dim=-3, in_keys=["frame"], out_keys=["observation"]),
+                ExcludeTransform(*drop)]
+
+    def make_models(self, cfg: RepresentationConfig, observation_spec, action_spec):
+        from evrl.modules.cnn import ImageActorCriticNet
+
+        c, h, w = observation_spec["observation"].shape[-3:]
+        extra = observation_spec["lateral"].shape[-1] if cfg.lateral_obs else 0
+        in_keys = ["observation", "lateral"] if cfg.lateral_obs else ["observation"]
+        nets = [ImageActorCriticNet(c, (h, w), n, extra, cfg.hidden) for n in (action_spec.space.n, 1)]
+        return _actor_critic(*nets, in_keys, action_spec)
+
+
 REPRESENTATIONS: dict[str, Representation] = {}
 
 
@@ -122,5 +183,11 @@ register(Representation("xy", "BRP-xy: eVAE latents of (x, y, t) events (no pola
                         False))
 register(Representation("random_evae", "random eVAE: BRP-full's inputs through a frozen untrained eVAE (a control)", True,
                         evae_weights="random"))
-register(Blind("none", "blind: the lateral offset alone, no camera (a control)"))
+register(Representation("xy_notime", "BRP-xy (paper code): eVAE latents of (x, y) events without the time code, the "
+                        "latest three stacked", False, use_time=False))
+register(Blind("none", "blind: the lateral offset alone, no camera (a control)", use_time=None))
+register(ImageRepresentation("eip", "EIP: a CNN on the latest three event images (signed polarity), trained end to end",
+                             use_time=None, source="events", frame_mode="polarity"))
+register(ImageRepresentation("rgb", "RGB: a CNN on the latest three camera frames, trained end to end", use_time=None,
+                             source="rgb"))
 

@@ -1,0 +1,4 @@
+# @package _global_
+# RGB: a NatureCNN on the latest three camera frames (64x64, in [0, 1]), trained end to end by PPO (no events)
+representation:
+  name: rgb
