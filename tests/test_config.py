@@ -52,7 +52,7 @@ def test_wrong_types_and_unknown_keys_fail_at_composition(arg, key):
 @pytest.mark.parametrize("arg, match", [("ppo.reward_scale=0", "ppo.reward_scale"), ("ppo.target_kl=0", "target_kl"),
                                         ("eval.eval_episodes=501", "eval.eval_episodes"),
                                         ("env.dead_pixels=1.5", "env.dead_pixels"),
-                                        ("representation.name=eip", "representation.name"),
+                                        ("representation.name=dvs_cnn", "representation.name"),
                                         ("threads=two", "threads must be 'auto' or a positive integer"),
                                         ("threads=0", "threads")])
 def test_ranges_are_checked_before_any_work(arg, match):
@@ -99,3 +99,19 @@ def test_resume_refuses_an_evae_checkpoint(tmp_path):
     args = [f"resume={tmp_path / 'evae.pt'}"]
     with pytest.raises(ValueError, match="is an 'evae' checkpoint; expected a 'ppo' checkpoint"):
         resolve_ppo_config(composed(*args), args)
+
+
+def test_keys_newer_than_a_checkpoint_take_the_value_it_was_trained_with():
+    """evae.use_time / context_norm / recon_loss came after the first checkpoints; every run before had the time
+    code, the context norm and the automatic loss, so a saved config without them is read with exactly those."""
+    from evrl.rl.config import PPOBRPConfig, as_dict, from_dict
+
+    old = as_dict(PPOBRPConfig())
+    for key in ("use_time", "context_norm", "recon_loss"):
+        del old["evae"][key]
+    cfg = from_dict(PPOBRPConfig, old)
+    assert (cfg.evae.use_time, cfg.evae.context_norm, cfg.evae.recon_loss) == (True, True, None)
+    assert from_dict(PPOBRPConfig, old, {"evae.use_time": False}).evae.use_time is False
+    del old["ppo"]["lr"]  # a key without a known earlier value is still refused
+    with pytest.raises(ValueError, match="ppo.lr"):
+        from_dict(PPOBRPConfig, old)

@@ -59,6 +59,8 @@ def test_env_factory_refuses_an_env_the_evae_was_not_trained_for():
         EnvFactory(EnvConfig(), RepresentationConfig(name="xy"), _payload())
     with pytest.raises(ValueError, match="needs an eVAE"):
         EnvFactory(EnvConfig(), RepresentationConfig(), None)
+    with pytest.raises(ValueError, match="has use_time=True, but representation 'xy_notime' needs use_time=False"):
+        EnvFactory(EnvConfig(), RepresentationConfig(name="xy_notime"), _payload(use_polarity=False))
     # a sweep changes the rate on purpose
     EnvFactory(EnvConfig(control_hz=100.0), RepresentationConfig(), _payload(), allow_mismatch=("control_hz",))
 
@@ -133,3 +135,24 @@ def test_the_blind_control_needs_no_events_and_sees_the_lateral_offset():
     env.close()
     with pytest.raises(ValueError, match="lateral_obs must be true"):
         EnvFactory(EnvConfig(), RepresentationConfig(name="none", lateral_obs=False), None).make()
+
+
+@pytest.mark.parametrize("name, channels, simulates", [("eip", 3, True), ("rgb", 9, False)])
+def test_image_representations_stack_frames_for_a_cnn(name, channels, simulates):
+    rep = REPRESENTATIONS[name]
+    assert not rep.needs_evae and not rep.normalise and rep.uses_events == simulates
+    cfg = RepresentationConfig(name=name)
+    env = EnvFactory(EnvConfig(), cfg).make("heldout", seed=0)
+    check_env_specs(env)
+    td = env.reset()
+    obs = td["observation"]
+    assert obs.shape == (channels, 64, 64) and "pixels" not in td.keys() and "events" not in td.keys()
+    lo, hi = (-1.0, 1.0) if simulates else (0.0, 1.0)  # signed event images; frames in [0, 1]
+    assert lo <= float(obs.min()) and float(obs.max()) <= hi
+    if not simulates:  # the first frame fills the stack at reset: the three stacked frames are equal
+        assert torch.equal(obs[:3], obs[6:])
+    actor, critic = rep.make_models(cfg, env.observation_spec, env.action_spec)
+    out = env.rollout(4, actor)
+    assert out["next", "observation"].shape == (4, channels, 64, 64)
+    assert critic(out)["state_value"].shape == (4, 1)
+    env.close()

@@ -1,0 +1,34 @@
+"""NatureCNN / ImageActorCriticNet: SB3 CnnPolicy's layer sizes worked out by hand, the extra input, bad shapes."""
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from evrl.modules.cnn import ImageActorCriticNet, NatureCNN
+
+
+def test_nature_cnn_layers_are_sb3s():
+    cnn = NatureCNN(3, (64, 64))
+    convs = [m for m in cnn.modules() if isinstance(m, nn.Conv2d)]
+    assert [(c.in_channels, c.out_channels, c.kernel_size, c.stride) for c in convs] == [
+        (3, 32, (8, 8), (4, 4)), (32, 64, (4, 4), (2, 2)), (64, 64, (3, 3), (1, 1))]
+    # 64 -> (64 - 8) / 4 + 1 = 15 -> (15 - 4) / 2 + 1 = 6 -> (6 - 3) + 1 = 4: 64 x 4 x 4 = 1024 features into 512
+    linear = [m for m in cnn.modules() if isinstance(m, nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in linear] == [(1024, 512)]
+    assert cnn(torch.rand(2, 5, 3, 64, 64)).shape == (2, 5, 512)  # any batch shape
+
+
+def test_extra_vector_enters_after_the_cnn():
+    torch.manual_seed(0)
+    net = ImageActorCriticNet(9, (64, 64), out_features=3, extra_features=1, hidden=(16,))
+    img = torch.rand(4, 9, 64, 64)
+    a, b = net(img, torch.zeros(4, 1)), net(img, torch.ones(4, 1))
+    assert a.shape == (4, 3) and not torch.allclose(a, b)
+    with pytest.raises(ValueError, match="extra must be"):
+        net(img)
+
+
+def test_too_small_images_are_refused():
+    with pytest.raises(ValueError, match="at least 36 x 36"):
+        NatureCNN(1, (32, 32))
