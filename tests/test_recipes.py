@@ -245,11 +245,12 @@ def test_the_blind_control_trains_on_the_lateral_offset_alone(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name, channels, events", [("eip", 3, True), ("rgb", 9, False)])
+@pytest.mark.parametrize("name, channels, events", [("eip", 3, True)])
 def test_image_baselines_train_a_cnn_end_to_end(tmp_path, name, channels, events):
-    """EIP (event images) and RGB (frames): a NatureCNN trained by the same PPO loop; no eVAE, no ObservationNorm."""
+    """EIP (event images): a NatureCNN trained by the same PPO loop; no eVAE, no ObservationNorm. (RGB shares all
+    of it but the image source, which tests/test_rl.py rolls out with its networks: one recipe run is enough.)"""
     out = tmp_path / name
-    run_recipe("ppo_brp", *PPO_TINY, f"representation={name}", "ppo.total_frames=128", "eval.final_eval_episodes=2",
+    run_recipe("ppo_brp", *PPO_TINY, f"representation={name}", "ppo.total_frames=128", "eval.final_eval_episodes=1",
                "logger.wandb_mode=disabled", f"out={out}", f"evae_cache={tmp_path / 'cache'}", "threads=1")
     summary = json.loads((out / "summary.json").read_text())
     ckpt = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
