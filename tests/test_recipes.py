@@ -76,7 +76,7 @@ def test_train_evae_resume_continues_the_run(evae_run, tmp_path):
 
 PPO_TINY = ["preset=quick", "ppo.total_frames=256", "ppo.frames_per_batch=128", "ppo.minibatch_size=64",
             "ppo.epochs=2", "eval.eval_every=2", "eval.eval_episodes=1", "eval.final_eval_episodes=3", "env.num_envs=2",
-            "representation.obs_norm_steps=64", "logger.progress=false", "logger.wandb_mode=offline"]
+            "representation.obs_norm_steps=64", "logger.progress=false", "logger.wandb_mode=offline", "threads=1"]
 
 
 @pytest.fixture(scope="module")
@@ -152,12 +152,15 @@ def test_ppo_brp_resume_continues_with_the_saved_config(ppo_run, tmp_path):
     first = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
     # resume= continues the run as it started (its out, rollout size, envs); arguments override key by key; a
     # target_kl no update can keep (the first minibatch meets the collecting policy, KL 0; the second, one gradient
-    # step later, stops the rollout) runs 1 of 2 steps per epoch
+    # step later, stops the rollout) runs 1 of 2 steps per epoch (the KL is taken in float64: the collector's batch
+    # and a minibatch round the policy's matmul differently, and float32 turned that into ~1e-9 of KL); threads is
+    # overridden like any other key
     run_recipe("ppo_brp", f"resume={out / 'checkpoints' / 'last.pt'}", "ppo.total_frames=384", "ppo.target_kl=1e-12",
-               "logger.wandb_mode=disabled")
+               "logger.wandb_mode=disabled", "threads=1")
     ckpt = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
     assert ckpt["frames"] == 384 and ckpt["history"]["eval_frames"] == [0, 256, 384]
     assert ckpt["config"]["env"]["num_envs"] == 2 and ckpt["config"]["ppo"]["frames_per_batch"] == 128
+    assert ckpt["config"]["threads"] == "1"
     scalars = out / "csv" / "ppo_brp" / "scalars"
     assert _csv(scalars / "epochs_run.csv")[-1] == (384, 0.5)
     # the schedules continue from the frames before each rollout: 256 of the resumed run's 384

@@ -156,3 +156,24 @@ def test_image_representations_stack_frames_for_a_cnn(name, channels, simulates)
     assert out["next", "observation"].shape == (4, channels, 64, 64)
     assert critic(out)["state_value"].shape == (4, 1)
     env.close()
+
+
+def test_policy_kl_is_zero_for_log_probs_one_rounding_apart():
+    """The KL stop's estimator: float32 log-probs that differ by one rounding (what a collector's batch and a
+    minibatch give) must not read as a KL a tiny target_kl stops on; a real policy change must."""
+    from types import SimpleNamespace
+
+    from tensordict import TensorDict
+
+    from evrl.rl.ppo import policy_kl
+
+    logits = torch.randn(64, 3, generator=torch.Generator().manual_seed(0))
+    action = torch.randint(3, (64,), generator=torch.Generator().manual_seed(1))
+    log_p = torch.distributions.Categorical(logits=logits).log_prob(action)
+    keys = SimpleNamespace(action="action", sample_log_prob="sample_log_prob")
+    actor = SimpleNamespace(get_dist=lambda td: torch.distributions.Categorical(logits=td["logits"]))
+    rounded = log_p + torch.where(torch.arange(64) % 2 == 0, 1, -1) * log_p.abs() * 2 ** -23  # one ulp either way
+    batch = TensorDict(logits=logits, action=action, sample_log_prob=rounded, batch_size=[64])
+    assert 0 <= policy_kl(actor, batch, keys) < 1e-12
+    batch["sample_log_prob"] = log_p - 0.01  # a policy that moved
+    assert policy_kl(actor, batch, keys) > 1e-5

@@ -45,8 +45,10 @@ def policy_kl(actor, batch, keys) -> float:
     r = pi_new(a) / pi_old(a): unbiased and never negative (the k1 estimator, -mean(log r), can be). ``keys``: the
     loss module's ``tensor_keys``, so the action and its log-prob are read where the loss reads them."""
     with torch.no_grad():
-        log_r = actor.get_dist(batch).log_prob(batch[keys.action]) - batch[keys.sample_log_prob]
-        return float((log_r.exp() - 1 - log_r).mean())
+        log_r = (actor.get_dist(batch).log_prob(batch[keys.action]) - batch[keys.sample_log_prob]).double()
+        # in float64 with expm1: in float32, exp(x) - 1 - x cancels to ~1e-8 noise for log-prob differences of
+        # one rounding (the collector's batch and a minibatch round the policy's matmul differently)
+        return float((torch.expm1(log_r) - log_r).mean())
 
 
 def schedule_decay(frames: int, total_frames: int) -> float:

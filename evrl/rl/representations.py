@@ -95,11 +95,11 @@ class Representation:
 
 def _actor_critic(policy_net: nn.Module, value_net: nn.Module, in_keys: list[str], action_spec):
     actor = ProbabilisticActor(
-        TensorDictModule(policy_net, in_keys=in_keys, out_keys=["logits"]),
+        TensorDictModule(policy_net, in_keys=list(in_keys), out_keys=["logits"]),
         in_keys=["logits"], spec=action_spec, distribution_class=torch.distributions.Categorical,
         return_log_prob=True,
     )
-    return actor, ValueOperator(value_net, in_keys=in_keys)
+    return actor, ValueOperator(value_net, in_keys=list(in_keys))  # lists of their own: TorchRL may edit them
 
 
 @dataclass(frozen=True)
