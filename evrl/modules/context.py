@@ -66,10 +66,9 @@ class EventContextNetwork(nn.Module):
     - ``"table"``: an event's input is discrete (``W x H [x 2]`` values), so the last layer's pre-activations are
       a table ``A[code]`` computed once per weight update (kept while the weights are unchanged: in inference,
       once) and gathered per event; on the CPU a fused kernel (:mod:`evrl.modules.context_kernels`) adds the
-      time code and takes the max in one pass. In training the max's winners are found that way, and only
-      the winners' table rows are recomputed with autograd, so gradients reach the MLP exactly as in the dense
-      pass (ties, which have probability 0 for distinct events, give all gradient to the first event instead of
-      sharing it). A sensor whose table would exceed ``table_bytes`` computes the rows of the codes a batch uses.
+      time code and takes the max in one pass. In training the max's winners are found that way, and the
+      gradient reaches the MLP through the winners alone, as in the dense pass (an exact tie, of probability 0
+      for distinct events, gives all gradient to one event instead of sharing it). A sensor whose table would exceed ``table_bytes`` computes the rows of the codes a batch uses.
       The table path needs integer pixel coordinates inside the sensor and polarities of +-1 (else a
       ``ValueError`` says which events are not); ``"dense"`` takes any real coordinates.
 
@@ -305,7 +304,7 @@ class EventContextNetwork(nn.Module):
         if not training:
             return out
         arg = torch.full_like(out, -1, dtype=torch.int64)
-        for s, feats in reversed(kept):  # the first event in table order wins ties, as in the CPU kernel
+        for s, feats in kept:  # an event attaining the max (exact ties, of probability 0: any one of them)
             hit = (feats == out[seg[s:s + feats.shape[0]]]) & (feats > 0)
             e, ch = torch.nonzero(hit, as_tuple=True)
             arg[seg[s + e], ch] = s + e
@@ -315,18 +314,17 @@ class EventContextNetwork(nn.Module):
         """Differentiable contexts: ``out`` ``[N, C]`` (the max, computed without autograd) with the gradient
         of the winning event ``arg`` ``[N, C]`` of each (window, channel) (``-1``: none beat 0, no gradient).
 
-        The winners' entries are recomputed with autograd (the first two layers on the winners' codes, then one
-        dot product per winner with its channel's weights: ``N x C`` of them, never a ``[U, C]`` matmul) and enter
-        as ``row - row.detach()``: zero in the forward pass (the values stay exactly the no-grad ones), the
-        identity for the gradient."""
+        Autograd runs the first two layers on the winners' codes; :class:`_WinnerEntries` adds the zero-valued
+        entries ``hidden[u] . weight[c] + bias[c]`` (one per winner) whose backward is a sparse scatter or two
+        matmuls through a ``[U, C]`` gradient, whichever is cheaper. The values stay exactly the no-grad ones."""
         valid = arg >= 0
         win, channel = arg[valid], torch.nonzero(valid, as_tuple=True)[1]
         unique, inverse = torch.unique(codes[win], return_inverse=True)
         last = self.mlp[-1]
         hidden = self.mlp[:-1](self.inputs(unique))
-        row = _WinnerEntries.apply(hidden, last.weight, last.bias, inverse, channel)
+        row = _WinnerEntries.apply(hidden, last.weight, last.bias, inverse, channel)  # zeros, with a gradient
         flat = torch.nonzero(valid.reshape(-1)).squeeze(1)
-        return out.reshape(-1).index_put((flat,), out.reshape(-1)[flat] + (row - row.detach())).reshape(out.shape)
+        return out.reshape(-1).index_put((flat,), out.reshape(-1)[flat] + row).reshape(out.shape)
 
     def forward_padded(self, xytp: torch.Tensor, count: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
         """Contexts ``[B, C]`` of padded events ``[B, N, 4]`` with valid counts ``[B]`` and windows ``[B, 2]``."""
