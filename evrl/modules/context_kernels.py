@@ -23,6 +23,8 @@ import numpy as np
 import torch
 from numba import njit, prange
 
+from evrl._numba_pool import size_numba_pool
+
 _F = np.float32
 # 'reassoc' is left out on purpose: it would let LLVM fold the three-part reduction back into one product.
 _FASTMATH = {"nnan", "ninf", "nsz", "contract", "arcp"}
@@ -187,22 +189,13 @@ def _blocks(num_windows: int, half: int) -> int:
     return max(1, min(half // 16, -(-2 * threads // max(num_windows, 1))))
 
 def _launch(run, serial: bool, num_windows: int, half: int) -> None:
-    """``run(blocks)`` with numba's pool sized as torch's intra-op pool (``threads=1`` runs side by side stay on
-    one core each) and ``blocks`` from :func:`_blocks` (1 when ``serial``). Numba's OpenMP layer resets the
-    process's OpenMP thread count when it starts (to all cores; the first ``numba.get_num_threads`` starts it),
-    which is torch's pool too: torch's count is put back."""
+    """``run(blocks)``: serially (one block), or on numba's pool sized as torch's (:func:`size_numba_pool`) with
+    ``blocks`` from :func:`_blocks`."""
     if serial:
         run(1)
         return
-    n = torch.get_num_threads()
-    try:
-        want = max(1, min(n, numba.config.NUMBA_NUM_THREADS))
-        if numba.get_num_threads() != want:
-            numba.set_num_threads(want)
-        run(_blocks(num_windows, half))
-    finally:
-        if torch.get_num_threads() != n:
-            torch.set_num_threads(n)
+    size_numba_pool()
+    run(_blocks(num_windows, half))
 
 
 def _serial(work: int) -> bool:

@@ -15,6 +15,8 @@ import time
 
 import torch
 
+from evrl._numba_pool import size_numba_pool
+
 log = logging.getLogger(__name__)
 
 
@@ -80,9 +82,7 @@ def choose_threads(threads: int | str = "auto") -> int:
 def set_threads(threads: int | str = "auto") -> int:
     """Set torch's (and numba's) intra-op threads from :func:`choose_threads`; returns the count."""
     n = choose_threads(threads)
-    import numba
-
-    numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))  # first: starting numba's OpenMP pool
-    torch.set_num_threads(n)  # resets the process's OpenMP thread count, torch's too
+    torch.set_num_threads(n)
+    size_numba_pool()
     log.info("intra-op threads: %d (asked %r, %d cores allowed)", n, threads, allowed_cores())
     return n

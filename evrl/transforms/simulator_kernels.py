@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from numba import njit, prange
 
+from evrl._numba_pool import size_numba_pool
 from evrl.transforms._common import _FRAC_BITS
 
 _SCALE = float(2 ** _FRAC_BITS)
@@ -102,17 +103,10 @@ _KERNELS[False] = tuple(njit(cache=True, error_model="numpy")(k.py_func) for k i
 
 
 def _launch(parallel: bool):
-    """The kernels to run, with numba's pool sized as torch's (and torch's count kept: see context_kernels)."""
+    """The kernels to run; the parallel ones on numba's pool sized as torch's (:func:`size_numba_pool`)."""
     if not parallel:
         return _KERNELS[False]
-    import numba
-
-    n = torch.get_num_threads()
-    want = max(1, min(n, numba.config.NUMBA_NUM_THREADS))
-    if numba.get_num_threads() != want:
-        numba.set_num_threads(want)
-    if torch.get_num_threads() != n:
-        torch.set_num_threads(n)
+    size_numba_pool()
     return _KERNELS[True]
 
 
