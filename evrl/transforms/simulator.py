@@ -310,9 +310,9 @@ class EventSimulator(Transform):
         s = self._sensor
         leak = (self.leak_rate_hz * dt.float()) if self.leak_rate_hz > 0 else torch.zeros(n_env)
         values, offsets = simulator_kernels.step(
-            log_i.contiguous(), state.last_log, state.ref, s["c_on"].reshape(-1).contiguous(),
-            s["c_off"].reshape(-1).contiguous(), leak.contiguous(), _LEVEL_TOL, t0.contiguous(), dt.contiguous(), width,
-            self.max_events_per_step * n_env)
+            log_i.contiguous(), state.last_log, state.ref, *(s[k].reshape(-1).contiguous() for k in
+                                                             ("c_on", "c_off", "inv_c_on", "neg_inv_c_off")),
+            leak.contiguous(), _LEVEL_TOL, t0.contiguous(), dt.contiguous(), width, self.max_events_per_step * n_env)
         if offsets is None:
             raise self._over_budget(values, n_env)
         state.t = t1.clone()

@@ -111,19 +111,18 @@ def _launch(parallel: bool):
 
 
 def step(log_i: torch.Tensor, last_log: torch.Tensor, ref: torch.Tensor, c_on: torch.Tensor, c_off: torch.Tensor,
-         leak: torch.Tensor, tol: float, t0: torch.Tensor, dt: torch.Tensor, width: int, budget: int):
+         inv_c_on: torch.Tensor, neg_inv_c_off: torch.Tensor, leak: torch.Tensor, tol: float, t0: torch.Tensor,
+         dt: torch.Tensor, width: int, budget: int):
     """One simulator step for ``N`` envs (``log_i``, ``last_log``, ``ref`` ``[N, P]`` float32, updated in place;
-    thresholds ``[P]``; ``leak`` ``[N]`` (leak rate x dt, 0: none); ``t0``, ``dt`` ``[N]`` float64).
+    thresholds ``[P]`` and their ``1 / c_on``, ``-1 / c_off`` (the sensor's, computed once); ``leak`` ``[N]`` (leak rate x dt, 0: none); ``t0``, ``dt`` ``[N]`` float64).
 
     Returns ``(values [E, 4], offsets [N + 1])``, or ``(number of events, None)`` without touching the state when
     the step would emit more than ``budget`` events (the caller raises)."""
     n_env, n_pix = log_i.shape
     count, fill, decode = _launch(n_env * n_pix >= PARALLEL_PIXELS and n_env > 1 and torch.get_num_threads() > 1)
     counts = np.empty((n_env, n_pix), np.int64)
-    inv_on = (1.0 / c_on).numpy()
-    neg_inv_off = (-1.0 / c_off).numpy()
-    per_env = count(log_i.numpy(), ref.numpy(), c_on.numpy(), inv_on, neg_inv_off, leak.numpy(), np.float32(tol),
-                     counts)
+    per_env = count(log_i.numpy(), ref.numpy(), c_on.numpy(), inv_c_on.numpy(), neg_inv_c_off.numpy(), leak.numpy(),
+                    np.float32(tol), counts)
     total = int(per_env.sum())
     if total > budget:
         return total, None
