@@ -109,3 +109,27 @@ def curves(series: Mapping[str, Series | Mapping[str, Series]], path: str | path
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def probe_bars(probes: dict[str, dict], path: str | pathlib.Path, title: str = "") -> None:
+    """Held-out R² of each label, one group of bars per label and one bar per (encoder, probe kind):
+    ``probes`` maps an encoder's name to :func:`evrl.rl.evae_quality.latent_probe`'s result."""
+    import numpy as np
+
+    plt = _plt()
+    names = list(next(iter(probes.values()))["linear"])
+    bars = [(enc, kind) for enc in probes for kind in ("linear", "mlp") if probes[enc].get(kind)]
+    fig, ax = plt.subplots(figsize=(1.2 + 1.6 * len(names), 3.6))
+    width = 0.8 / max(len(bars), 1)
+    for i, (enc, kind) in enumerate(bars):
+        r2 = [probes[enc][kind].get(n, float("nan")) for n in names]
+        ax.bar(np.arange(len(names)) + (i - (len(bars) - 1) / 2) * width, r2, width, label=f"{enc} ({kind})")
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_xticks(np.arange(len(names)), names)
+    ax.set_ylabel("held-out R²")
+    ax.set_ylim(min(-0.2, ax.get_ylim()[0]), 1.0)
+    ax.legend(fontsize=7)
+    ax.set_title(title or "latent probe: what the 8-d latent encodes", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -4,12 +4,14 @@
     python recipes/ppo_brp.py preset=quick                 # minutes: a small end-to-end run of every component
     python recipes/ppo_brp.py preset=paper                 # the paper code's PPO settings (docs/presets.md)
     python recipes/ppo_brp.py representation=xy seed=1     # BRP-xy
+    python recipes/ppo_brp.py representation=eivae         # the baselines: eip, rgb, eivae (and controls none, random_evae)
     python recipes/ppo_brp.py representation.evae=PATH     # a pretrained eVAE
     python recipes/ppo_brp.py resume=outputs/ppo_brp/checkpoints/last.pt   # continue a stopped run, its config
     python recipes/ppo_brp.py --help                       # every key (typed in evrl/rl/config.py)
 
-Method: (1) a frozen eVAE encoder (given, or pretrained on flights of the training courses and cached by its
-config's hash) maps each control step's events to an 8-d latent; (2) the drone flies the training lanes, an
+Method: (1) a frozen eVAE encoder (given; the one shipped in evrl/assets when it fits the camera and
+representation, ``evae_source=auto``; or pretrained on flights of the training courses and cached by its config's
+hash, ``evae_source=pretrain``) maps each control step's events to an 8-d latent; (2) the drone flies the training lanes, an
 EventSimulator turns its camera frames into events, the encoder into latents, torchrl's CatFrames stacks the three
 latest, joined by the drone's offset in its lane (the lane walls are invisible geofences) and standardised by
 ObservationNorm (statistics from a random-policy flight); ``env.num_envs`` courses step together; (3) PPO (TorchRL's
@@ -38,15 +40,17 @@ from evrl.rl import (
     EnvFactory,
     PPOTrainer,
     as_dict,
+    choose_evae,
+    encoder_payload,
     evae_payload,
     evaluate,
-    pretrained_evae,
+    pretrained_eivae,
     random_evae,
     resolve_ppo_config,
     start_run,
     untrained_baseline,
 )
-from evrl.rl.config import register_configs
+from evrl.rl.config import register_configs, value
 
 register_configs()
 
@@ -59,12 +63,15 @@ def main(composed: DictConfig) -> dict:
 
     # 1. representation: the frozen eVAE (the run's, when resumed; untrained for the random_evae control; none for
     # the blind one), embedded in every checkpoint
-    if resume or not rep.needs_evae:
+    if resume or not rep.encoder_kind:
         evae = resume["evae"] if resume else None
+    elif rep.encoder_kind == "eivae":  # the image-VAE baseline: pretrained on the same flights' event images
+        evae = encoder_payload(pretrained_eivae(cfg.eivae, cfg.evae_cache, cfg.evae_logger), "eivae")
     elif rep.evae_weights == "random":
         evae = random_evae(cfg.evae)
     else:
-        path = cfg.representation.evae or pretrained_evae(cfg.evae, cfg.evae_cache, cfg.evae_logger)
+        path = cfg.representation.evae or choose_evae(cfg.evae, value(cfg.evae_source), cfg.evae_cache,
+                                                      cfg.evae_logger)
         evae = evae_payload(path)
     torch.manual_seed(cfg.seed)  # what follows draws the same numbers whether the eVAE was pretrained or cached
 

@@ -234,3 +234,27 @@ def test_absolute_clock_keeps_microseconds(tmp_path):
         us = seg.double() * 1e6
         assert (us - us.round()).abs().max() < 0.01 and seg.unique().numel() > seg.numel() // 2  # not collapsed
         assert float(seg.max()) <= float(batch["event_window"][i, 1]) + 1e-9 and float(seg.min()) >= 0
+
+
+def test_per_step_labels_append_reopen_and_are_checked(tmp_path):
+    values, offsets, window = _steps(6, 5)
+    ds = EventDataset.create(tmp_path / "d", sensor_size=(16, 12), label_names=["a", "b"])
+    labels = torch.arange(12.0).reshape(6, 2)
+    labels[2, 1] = float("nan")  # "no obstacle in view" is a label value, kept as is
+    ds.append(values, offsets, window, episode=0, labels=labels)
+    ds.append(values[:5], offsets[:2], window[:1], episode=1, labels=torch.tensor([[-1.0, -2.0]]))
+    again = EventDataset(tmp_path / "d")
+    stored = again.tensordict()[1]["labels"]
+    assert again.label_names == ["a", "b"] and stored.shape == (7, 2)
+    assert torch.allclose(stored[:6], labels, equal_nan=True)
+    assert stored[6].tolist() == [-1.0, -2.0]
+    with pytest.raises(ValueError, match=r"labels must be \[6, 2\]"):
+        ds.append(values, offsets, window, episode=2)
+    with pytest.raises(ValueError, match=r"labels must be \[6, 2\].*got \(6, 3\)"):
+        ds.append(values, offsets, window, episode=2, labels=torch.zeros(6, 3))
+    plain = EventDataset.create(tmp_path / "p", sensor_size=(16, 12))
+    with pytest.raises(ValueError, match="no label_names"):
+        plain.append(values, offsets, window, episode=0, labels=labels)
+    assert plain.label_names == [] and "labels" not in plain.tensordict()[1].keys()
+    with pytest.raises(ValueError, match="distinct"):
+        EventDataset.create(tmp_path / "q", sensor_size=(16, 12), label_names=["a", "a"])

@@ -297,3 +297,18 @@ def test_get_state_and_set_state_continue_an_episode_exactly():
     assert a.reset()[0]["pixels"].tobytes() == b.reset()[0]["pixels"].tobytes()  # the RNG went on alike
     a.close()
     b.close()
+
+
+def test_nearest_obstacle_is_the_closest_centre_in_the_field_of_view():
+    # poles at (10, 3): bearing atan(3/10) left; (6, -8): 53 deg right, outside the 45 deg half field of view;
+    # (-3, 0): behind
+    env = DroneObstacleEnv(course="empty", course_kwargs={"extra_obstacles": ((10.0, 3.0, 0.3), (6.0, -8.0, 0.3),
+                                                                               (-3.0, 0.0, 0.3))}, **SMALL)
+    env.reset(seed=0, options={"start": (0.0, 0.0)})
+    distance, bearing = env.nearest_obstacle()
+    assert distance == pytest.approx(math.hypot(10, 3)) and bearing == pytest.approx(math.atan2(3, 10))
+    env.reset(seed=0, options={"start": (11.0, 0.0)})  # every pole behind: none in view
+    assert all(math.isnan(v) for v in env.nearest_obstacle())
+    env = DroneObstacleEnv(course="empty", **SMALL)
+    env.reset(seed=0)
+    assert all(math.isnan(v) for v in env.nearest_obstacle())

@@ -191,7 +191,7 @@ def test_ppo_brp_refuses_a_bad_key_at_once(tmp_path, arg, key):
 
 def test_recipes_list_their_config_with_help():
     text = run_recipe("ppo_brp", "--help").stdout
-    for line in ("preset: none, paper, quick", "representation: eip, full, none, random_evae, rgb, xy, xy_notime", "total_frames: 500000", "lr_schedule:"):
+    for line in ("preset: none, paper, quick", "representation: eip, eivae, full, none, random_evae, rgb, xy, xy_notime", "total_frames: 500000", "lr_schedule:"):
         assert line in text, line
 
 
@@ -276,3 +276,21 @@ def test_faithful_brp_xy_pretrains_an_evae_without_time_code(tmp_path):
     ckpt = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
     assert ckpt["evae"]["config"]["use_time"] is False and ckpt["evae"]["config"]["use_polarity"] is False
     assert json.loads((out / "summary.json").read_text())["representation"] == "xy_notime"
+
+
+@pytest.mark.slow
+def test_eivae_pretrains_an_image_vae_and_trains_on_its_frozen_latents(tmp_path):
+    out, cache = tmp_path / "eivae", tmp_path / "cache"
+    run_recipe("ppo_brp", *PPO_TINY, "representation=eivae", "evae.collect_steps=300", "eivae.steps=20",
+               "eivae.batch_size=4", "eivae.channels=[4,8,8,8]", "eivae.courses=[poles]", "eivae.kl_warmup_steps=5",
+               "eivae.kl_anneal_steps=5", "ppo.total_frames=128", "eval.final_eval_episodes=1",
+               "logger.wandb_mode=disabled", f"out={out}", f"evae_cache={cache}", "threads=1")
+    ckpt = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
+    assert ckpt["evae"]["kind"] == "eivae" and list(ckpt["evae"]["config"]["channels"]) == [4, 8, 8, 8]
+    (run,) = cache.glob("eivae-*")
+    assert (run / "eivae.pt").is_file() and (run / "reconstructions.png").stat().st_size > 5000
+    assert torch.load(run / "eivae.pt", weights_only=False)["step"] == 20
+    actor, env, cfg = load_policy(out / "checkpoints" / "last.pt", num_envs=1)
+    td = env.reset()
+    assert td["observation"].shape == (3 * 8 + 1,) and actor(td)["action"].shape == ()
+    env.close()

@@ -177,3 +177,33 @@ def test_policy_kl_is_zero_for_log_probs_one_rounding_apart():
     assert 0 <= policy_kl(actor, batch, keys) < 1e-12
     batch["sample_log_prob"] = log_p - 0.01  # a policy that moved
     assert policy_kl(actor, batch, keys) > 1e-5
+
+
+def test_eivae_representation_encodes_event_images_with_the_frozen_image_vae():
+    from evrl.modules.image_vae import EventImageVAE
+    from evrl.rl.encoders import check_encoder_fits
+
+    rep = REPRESENTATIONS["eivae"]
+    assert rep.encoder_kind == "eivae" and not rep.needs_evae and rep.normalise and rep.uses_events
+    torch.manual_seed(0)
+    vae = EventImageVAE(sensor_size=(64, 64), channels=(4, 8, 8, 8), extra={"threshold": 0.2, "control_hz": 200.0})
+    payload = {**vae.payload(), "sha256": "x", "source": "test"}
+    cfg = RepresentationConfig(name="eivae")
+    with pytest.raises(ValueError, match="needs a frozen eivae"):
+        EnvFactory(EnvConfig(), cfg)
+    with pytest.raises(ValueError, match="threshold"):
+        check_encoder_fits(payload, EnvConfig(threshold=0.3), rep)
+    check_env_specs(EnvFactory(EnvConfig(), cfg, payload).make("heldout", seed=0))
+    env = EnvFactory(EnvConfig(), cfg, payload).make("heldout", seed=0)
+    torch.manual_seed(1)  # the random actions: the same flight as the EIP env's below
+    out = env.rollout(5)
+    assert out["next", "observation"].shape == (5, 3 * 8 + 1)
+    # the newest latent is the image VAE's mean of that step's event image, computed here independently
+    sim_env = EnvFactory(EnvConfig(), RepresentationConfig(name="eip")).make("heldout", seed=0)
+    torch.manual_seed(1)
+    frames = sim_env.rollout(5)["next", "observation"][:, -1:]  # EIP's newest polarity image of each step
+    sim_env.close()
+    with torch.no_grad():
+        mu, _ = vae.encode(frames)
+    assert torch.allclose(out["next", "observation"][:, 16:24], mu, atol=1e-5)
+    env.close()

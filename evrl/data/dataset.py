@@ -16,11 +16,14 @@ from evrl.checkpoints import atomic_write_bytes
 EVENT_COLUMNS = {"x": np.int16, "y": np.int16, "t": np.int64, "p": np.int8}
 STEP_COLUMNS = {"episode": np.int64, "window": np.int64}  # window: (t_start, t_end) in microseconds
 STEP_WIDTH = {"episode": 1, "window": 2}  # values per step of each step column
+LABEL_DTYPE = np.float32  # the optional "labels" step column: one float per name in meta["label_names"]
 
 
 class EventDataset:
     """Events of many steps on disk: flat ``x, y`` (int16), ``t`` (int64 us since episode start), ``p`` (int8)
-    plus per-step ``offsets`` (int64 ``[S + 1]``), ``episode`` id and ``window`` (us).
+    plus per-step ``offsets`` (int64 ``[S + 1]``), ``episode`` id and ``window`` (us), and optionally per-step
+    ``labels`` (float32, one column per name of ``label_names``: what the env knew at that step, e.g. the
+    nearest obstacle's bearing, for probing what a representation encodes).
 
     Each column is a raw little-endian file appended to as steps arrive; ``meta.json`` records the sizes
     after every append, so a reader (or a crashed writer) reopens exactly the steps written so far. An append
@@ -68,22 +71,33 @@ class EventDataset:
         sizes = {n: e * np.dtype(d).itemsize for n, d in EVENT_COLUMNS.items()}
         sizes.update({n: s * STEP_WIDTH[n] * np.dtype(d).itemsize for n, d in STEP_COLUMNS.items()})
         sizes["offsets"] = (s + 1) * np.dtype(np.int64).itemsize
+        if self.label_names:
+            sizes["labels"] = s * len(self.label_names) * np.dtype(LABEL_DTYPE).itemsize
         return sizes
+
+    @property
+    def label_names(self) -> list[str]:
+        """The names of the per-step ``labels`` columns ([] when the dataset has none)."""
+        return list(self.meta.get("label_names", []))
 
     @classmethod
     def create(cls, path: str | pathlib.Path, sensor_size: tuple[int, int], overwrite: bool = False,
-               **metadata) -> EventDataset:
-        """A new, empty dataset at ``path`` (``overwrite`` to replace an existing one)."""
+               label_names: tuple[str, ...] | list[str] = (), **metadata) -> EventDataset:
+        """A new, empty dataset at ``path`` (``overwrite`` to replace an existing one); ``label_names`` names the
+        per-step float labels every :meth:`append` must then give."""
         path = pathlib.Path(path)
+        label_names = [str(n) for n in label_names]
+        if len(set(label_names)) != len(label_names):
+            raise ValueError(f"label_names must be distinct, got {label_names}.")
         if (path / "meta.json").exists() and not overwrite:
             raise FileExistsError(f"an event dataset already exists at {path}; pass overwrite=True to replace it.")
         path.mkdir(parents=True, exist_ok=True)
-        for name in [*EVENT_COLUMNS, *STEP_COLUMNS, "offsets"]:
+        for name in [*EVENT_COLUMNS, *STEP_COLUMNS, "offsets", *(["labels"] if label_names else [])]:
             (path / f"{name}.bin").write_bytes(b"")
         with open(path / "offsets.bin", "ab") as f:
             f.write(np.zeros(1, dtype=np.int64).tobytes())
         meta = {"sensor_size": [int(s) for s in sensor_size], "num_events": 0, "num_steps": 0, "num_episodes": 0,
-                "metadata": metadata}
+                "metadata": metadata, **({"label_names": label_names} if label_names else {})}
         atomic_write_bytes(json.dumps(meta, indent=1).encode(), path / "meta.json")
         return cls(path)
 
@@ -103,9 +117,10 @@ class EventDataset:
         return sum(f.stat().st_size for f in self.path.iterdir())
 
     def append(self, values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor, episode: int | torch.Tensor,
-               origin_us: int = 0):
-        """Append the steps of a CSR table: ``offsets`` ``[S + 1]``, ``window`` ``[S, 2]`` (seconds), and the
-        episode id of each step (one int for all, or ``[S]``). Event times are stored in int64 microseconds:
+               origin_us: int = 0, labels: torch.Tensor | None = None):
+        """Append the steps of a CSR table: ``offsets`` ``[S + 1]``, ``window`` ``[S, 2]`` (seconds), the
+        episode id of each step (one int for all, or ``[S]``) and, when the dataset has ``label_names``, their
+        ``labels`` ``[S, len(label_names)]``. Event times are stored in int64 microseconds:
         ``origin_us`` plus the (rounded) times and windows given, which are seconds since ``origin_us`` (a recording
         on an absolute clock: ``events.from_numpy(rec, origin_us=t0)``, then ``append(..., origin_us=t0)``)."""
         if isinstance(origin_us, bool) or not isinstance(origin_us, (int, np.integer)):
@@ -114,6 +129,12 @@ class EventDataset:
         s = offsets.numel() - 1
         if window.shape != (s, 2):
             raise ValueError(f"window must be [{s}, 2] (t_start, t_end in seconds), got {tuple(window.shape)}.")
+        k = len(self.label_names)
+        if k and (labels is None or tuple(labels.shape) != (s, k)):
+            got = None if labels is None else tuple(labels.shape)
+            raise ValueError(f"labels must be [{s}, {k}] (one per step and name of {self.label_names}), got {got}.")
+        if not k and labels is not None:
+            raise ValueError("labels were given but this dataset has no label_names; create it with label_names.")
         w, h = self.sensor_size
         v = values.detach().cpu().double().numpy()
         ev._check_table(v, "values")  # finite, integer pixels, polarity +-1, t within int64 microseconds
@@ -127,6 +148,8 @@ class EventDataset:
         data = {**{n: cols[n].astype(d).tobytes() for n, d in EVENT_COLUMNS.items()},
                 **{n: steps[n].astype(d).tobytes() for n, d in STEP_COLUMNS.items()},
                 "offsets": (offsets[1:].cpu().numpy().astype(np.int64) + self.num_events).tobytes()}
+        if k:
+            data["labels"] = labels.detach().cpu().numpy().astype(LABEL_DTYPE).tobytes()
         # write each column at its committed end (over whatever a killed append left there), make it durable,
         # then commit the append by replacing meta.json
         for name, size in self._committed_bytes().items():
@@ -145,7 +168,7 @@ class EventDataset:
 
     def tensordict(self) -> tuple[TensorDict, TensorDict]:
         """Memory-mapped views: ``(events [E], steps [S])`` TensorDicts (``steps`` holds ``offsets[:-1]``,
-        ``count``, ``episode`` and ``window``)."""
+        ``count``, ``episode``, ``window`` and, when the dataset has them, ``labels``)."""
         if self._cache is None:
             e, s = self.num_events, len(self)
 
@@ -159,6 +182,8 @@ class EventDataset:
             offsets = col("offsets", np.int64, (s + 1,))
             steps = TensorDict({"episode": col("episode", np.int64, (s,)), "window": col("window", np.int64, (s, 2)),
                                 "start": offsets[:-1], "count": offsets.diff()}, batch_size=[s])
+            if self.label_names:
+                steps["labels"] = col("labels", LABEL_DTYPE, (s, len(self.label_names)))
             self._cache = {"events": events, "steps": steps, "offsets": offsets}
         return self._cache["events"], self._cache["steps"]
 

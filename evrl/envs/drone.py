@@ -121,6 +121,7 @@ class DroneObstacleEnv(gym.Env):
         self.width, self.height = int(w), int(h)
         self.render_mode, self.render_size = render_mode, int(render_size)
         self.view_distance = float(view_distance)
+        self.fovy = float(fovy)
         self.max_steps = max_steps or int(math.ceil(3 * self.course_spec.length / self.step_length))
 
         spec, self.layout = build_course(self.course_spec, (self.width, self.height), fovy,
@@ -262,6 +263,21 @@ class DroneObstacleEnv(gym.Env):
         self.model.geom_pos[self._ob_ids] = state["geom_pos"]
         self.np_random.bit_generator.state = state["np_random"]
         self._forward()
+
+    def nearest_obstacle(self) -> tuple[float, float]:
+        """``(distance m, bearing rad)`` of the nearest obstacle part the camera can see: its centre ahead, within
+        the horizontal field of view and ``view_distance``; bearing positive to the left (the camera looks along
+        +x). ``(nan, nan)`` when none is in view. What a representation must encode to steer (its probe's label).
+        """
+        rel = self.layout.obstacle_xy - self._pos[:2]
+        distance = np.hypot(rel[:, 0], rel[:, 1])
+        bearing = np.arctan2(rel[:, 1], rel[:, 0])
+        half_fov = math.atan(math.tan(math.radians(self.fovy) / 2) * self.width / self.height)
+        seen = (rel[:, 0] > 0) & (np.abs(bearing) <= half_fov) & (distance <= self.view_distance)
+        if not seen.any():
+            return math.nan, math.nan
+        i = int(np.flatnonzero(seen)[np.argmin(distance[seen])])
+        return float(distance[i]), float(bearing[i])
 
     def heading(self, action) -> float:
         """The heading angle (rad, positive = left) of an action."""

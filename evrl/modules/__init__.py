@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from evrl.modules.context import EventContextNetwork, StreamingContext
 from evrl.modules.evae import EventVAE, EventVAEConfig
+from evrl.modules.image_vae import EventImageVAE, EventImageVAEConfig
 from evrl.modules.temporal import TemporalEmbedding
 
-__all__ = ["EventContextNetwork", "EventVAE", "EventVAEConfig", "StreamingContext", "TemporalEmbedding"]
+__all__ = ["EventContextNetwork", "EventImageVAE", "EventImageVAEConfig", "EventVAE", "EventVAEConfig", "StreamingContext", "TemporalEmbedding"]

@@ -16,6 +16,30 @@ from evrl.modules.context import EventContextNetwork
 RECON_LOSSES = ("huber", "mse", "bce")
 
 
+def reconstruction_loss(recon: torch.Tensor, target: torch.Tensor, kind: str, event_weight: float = 1.0) -> torch.Tensor:
+    """The per-pixel ``kind`` loss (huber, mse, bce), its mean weighted ``event_weight`` at pixels where the
+    target is nonzero (an event) and 1 elsewhere."""
+    if recon.shape != target.shape:
+        raise ValueError(f"recon {tuple(recon.shape)} and target {tuple(target.shape)} must have one shape.")
+    if kind == "huber":
+        per_pixel = F.smooth_l1_loss(recon, target, reduction="none")
+    elif kind == "mse":
+        per_pixel = F.mse_loss(recon, target, reduction="none")
+    elif kind == "bce":
+        per_pixel = F.binary_cross_entropy(recon.clamp(1e-6, 1 - 1e-6), target, reduction="none")
+    else:
+        raise ValueError(f"kind must be one of {RECON_LOSSES}, got {kind!r}.")
+    if event_weight == 1.0:
+        return per_pixel.mean()
+    weight = 1.0 + (event_weight - 1.0) * (target != 0).to(per_pixel.dtype)
+    return (weight * per_pixel).sum() / weight.sum()
+
+
+def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
+    """KL(N(mu, exp(logvar)) || N(0, I)), summed over the latent, averaged over the batch."""
+    return (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(-1)).mean()
+
+
 @dataclass
 class EventVAEConfig:
     """Everything needed to rebuild an :class:`EventVAE` (stored in every checkpoint).
@@ -40,6 +64,9 @@ class EventVAEConfig:
             sigmoid trained with Huber saturates to the all-zero image (its gradient vanishes), BCE does not.
         target_mode: the :class:`~evrl.transforms.EventsToFrame` mode of the decoder's target
             (default: ``"time_weighted"`` with polarity, ``"recency"`` without).
+        event_weight: the reconstruction loss's weight of the pixels that had an event, the others weighing 1
+            (the loss is the weighted mean). A control period lights a few percent of the pixels, so at 1 the
+            all-blank image is already a low loss; a larger weight makes missing an event cost more.
         kl_warmup_steps, kl_anneal_steps, kl_max_weight: the KL weight is 0 for ``kl_warmup_steps`` steps,
             then rises linearly to ``kl_max_weight`` over ``kl_anneal_steps`` steps (the paper's code: 1000
             steps at 0, then up to 1e-5).
@@ -58,6 +85,7 @@ class EventVAEConfig:
     kl_warmup_steps: int = 1000
     kl_anneal_steps: int = 4000
     kl_max_weight: float = 1e-5
+    event_weight: float = 1.0
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -74,6 +102,16 @@ class EventVAEConfig:
             self.target_mode = "time_weighted" if self.use_polarity else "recency"
         if self.latent_dim < 1:
             raise ValueError(f"latent_dim must be positive, got {self.latent_dim}.")
+        if not self.event_weight > 0:
+            raise ValueError(f"event_weight must be positive, got {self.event_weight}.")
+        from evrl.transforms.frames import MODES
+
+        if self.target_mode not in MODES or self.target_mode in ("count", "time_surface", "voxel_grid"):
+            raise ValueError(f"target_mode must be a one-channel EventsToFrame mode (polarity, time_weighted, "
+                             f"recency), got {self.target_mode!r}.")
+        if not self.use_polarity and self.target_mode in ("polarity", "time_weighted"):
+            raise ValueError(f"target_mode={self.target_mode!r} is signed: it needs use_polarity=True (the decoder "
+                             f"of an eVAE without polarity ends in a sigmoid).")
 
     @classmethod
     def from_dict(cls, config: dict) -> EventVAEConfig:
@@ -148,16 +186,8 @@ class EventVAE(nn.Module):
     def loss(self, recon: torch.Tensor, target: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor,
              kl_weight: float) -> dict[str, torch.Tensor]:
         """Reconstruction (mean per pixel) + ``kl_weight`` times the KL to N(0, I) (mean over windows)."""
-        if recon.shape != target.shape:
-            raise ValueError(f"recon {tuple(recon.shape)} and target {tuple(target.shape)} must have one shape.")
-        kind = self.config.recon_loss
-        if kind == "huber":
-            rec = F.smooth_l1_loss(recon, target)
-        elif kind == "mse":
-            rec = F.mse_loss(recon, target)
-        else:
-            rec = F.binary_cross_entropy(recon.clamp(1e-6, 1 - 1e-6), target)
-        kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(-1)).mean()
+        rec = reconstruction_loss(recon, target, self.config.recon_loss, self.config.event_weight)
+        kl = kl_divergence(mu, logvar)
         return {"loss": rec + kl_weight * kl, "recon": rec, "kl": kl}
 
     # ------------------------------------------------------------------ TensorDict interfaces

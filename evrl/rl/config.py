@@ -75,6 +75,12 @@ class Lane(str, enum.Enum):
     train = "train"
 
 
+class EVAESource(str, enum.Enum):
+    auto = "auto"          # the shipped eVAE when one fits the run (evrl.rl.shipped_evae), else pretrain
+    shipped = "shipped"    # the shipped eVAE; an error when none fits
+    pretrain = "pretrain"  # pretrain with the run's evae keys (cached by their hash)
+
+
 class WandbMode(str, enum.Enum):
     offline = "offline"
     online = "online"
@@ -136,6 +142,8 @@ class EVAEConfig:
     use_time: bool = True               # add the sinusoidal time code (the paper's code ran BRP-xy without: tc=False)
     context_norm: bool = True           # batch-normalise the pooled context before the head (EventVAEConfig)
     recon_loss: str | None = None       # huber | mse | bce; None: huber for signed targets, bce for unsigned ones
+    target_mode: str | None = None      # the decoder's target (EventsToFrame mode); None: time_weighted / recency
+    event_weight: float = 1.0           # loss weight of pixels that had an event (the others: 1); sparse targets
     widths: list[int] = field(default_factory=lambda: [64, 128, 1024])  # event context network (the paper's code)
     latent_dim: int = 8
     steps: int = 20000                  # optimiser steps
@@ -149,7 +157,7 @@ class EVAEConfig:
     seed: int = 0
 
     def __post_init__(self):
-        for name in ("collect_steps", "latent_dim", "steps", "batch_size", "events_per_window", "lr"):
+        for name in ("collect_steps", "latent_dim", "steps", "batch_size", "events_per_window", "lr", "event_weight"):
             _positive(f"evae.{name}", getattr(self, name))
         if not self.courses:
             raise ValueError("evae.courses must name at least one course, got [].")
@@ -157,6 +165,36 @@ class EVAEConfig:
             raise ValueError(f"evae.recon_loss must be huber, mse, bce or null, got {self.recon_loss!r}.")
         if self.recon_loss == "bce" and self.use_polarity:
             raise ValueError("evae.recon_loss=bce needs targets in [0, 1]: use it with evae.use_polarity=false.")
+
+
+@dataclass
+class EIVAEConfig:
+    """The EIVAE baseline's pretraining: a convolutional VAE on each control period's event image (the same
+    flights as the eVAE's: the same collection keys and seed give the same events)."""
+
+    data: str | None = None             # an EventDataset directory; None: collect one
+    collect_steps: int = 30000
+    courses: list[Course] = field(default_factory=lambda: [Course.poles, Course.cones, Course.gates])
+    control_hz: float = 200.0
+    threshold: float = 0.2
+    frame_mode: str = "polarity"        # the event image it encodes (EIP's input): polarity | time_weighted | recency
+    channels: list[int] = field(default_factory=lambda: [16, 32, 64, 128])  # 4x4 stride-2 convolutions
+    latent_dim: int = 8
+    recon_loss: str = "huber"
+    event_weight: float = 1.0           # loss weight of pixels that had an event (the others: 1)
+    steps: int = 3000
+    batch_size: int = 64                # windows (control periods) per batch
+    lr: float = 1e-3
+    kl_warmup_steps: int = 1000
+    kl_anneal_steps: int = 4000
+    kl_max_weight: float = 1e-5
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("collect_steps", "latent_dim", "steps", "batch_size", "lr", "event_weight"):
+            _positive(f"eivae.{name}", getattr(self, name))
+        if not self.courses:
+            raise ValueError("eivae.courses must name at least one course, got [].")
 
 
 @dataclass
@@ -257,6 +295,8 @@ class PPOBRPConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     representation: RepresentationConfig = field(default_factory=RepresentationConfig)
     evae: EVAEConfig = field(default_factory=EVAEConfig)  # the pretraining when representation.evae is None
+    evae_source: EVAESource = EVAESource.auto  # when representation.evae is None: shipped eVAE or pretraining
+    eivae: EIVAEConfig = field(default_factory=EIVAEConfig)  # representation eivae's pretraining (cached by hash)
     evae_cache: str = "outputs/evae_cache"  # pretrained eVAEs, one directory per config hash (evae-{hash}/evae.pt)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
@@ -302,6 +342,26 @@ class EvaluateConfig:
 
 
 @dataclass
+class EvaluateEVAEConfig:
+    """``recipes/evaluate_evae.py``: what an eVAE learnt, on labelled held-out windows (evrl.rl.evae_quality)."""
+
+    checkpoint: str | None = None       # an eVAE checkpoint (train_evae.py's checkpoints/last.pt, a cached evae.pt)
+    data: str | None = None             # a labelled held-out EventDataset; None: outputs/evae_heldout/<camera, seed>
+    collect_steps: int = 6000           # held-out env steps to collect when data is not there (split over courses)
+    courses: list[Course] = field(default_factory=lambda: [Course.poles, Course.cones, Course.gates])
+    collect_seed: int = 1000            # the held-out flights' seed (pretraining collects from seed 0 up)
+    seed: int = 0                       # the probe's episode split, its MLP and the random eVAE's weights
+    mlp_probe: bool = True              # also probe with a small MLP (beside the linear probe)
+    threads: str = "auto"              # intra-op threads: auto (the idle cores, evrl.rl.threads) or a count
+    out: str | None = None              # where the JSON and figures go; None: {checkpoint's run}/quality
+    progress: bool = True
+
+    def __post_init__(self):
+        _positive("collect_steps", self.collect_steps)
+        _threads("threads", self.threads)
+
+
+@dataclass
 class CompareRunsConfig:
     """``recipes/compare_runs.py``: curves and a table of several runs."""
 
@@ -334,7 +394,8 @@ def register_configs() -> None:
     cs.store(name="evrl_hydra", package="_global_", node={
         "hydra": {"run": {"dir": "."}, "output_subdir": None, "job": {"chdir": False}}})
     for name, node in (("ppo_brp_schema", PPOBRPConfig), ("train_evae_schema", TrainEVAEConfig),
-                       ("evaluate_schema", EvaluateConfig), ("compare_runs_schema", CompareRunsConfig)):
+                       ("evaluate_schema", EvaluateConfig), ("compare_runs_schema", CompareRunsConfig),
+                       ("evaluate_evae_schema", EvaluateEVAEConfig)):
         cs.store(name=name, node=node)
 
 
@@ -350,7 +411,9 @@ def as_dict(cfg) -> dict:
 
 # Keys added after checkpoints were written, with the value every run before them had in effect (not a newer
 # default): a checkpoint that lacks them is read with these, exactly what it was trained with.
-IMPLIED_BEFORE_KEY = {"evae.use_time": True, "evae.context_norm": True, "evae.recon_loss": None}
+IMPLIED_BEFORE_KEY = {"evae.use_time": True, "evae.context_norm": True, "evae.recon_loss": None,
+                      "evae.target_mode": None, "evae.event_weight": 1.0, "evae_source": "pretrain",
+                      **{f"eivae.{k}": v for k, v in dataclasses.asdict(EIVAEConfig()).items()}}
 
 
 def from_dict(schema: type[T], data: dict, overrides: dict | None = None) -> T:

@@ -13,7 +13,7 @@ import logging
 import pathlib
 
 from evrl.checkpoints import atomic_write_bytes, file_sha256, load_checkpoint
-from evrl.rl.config import EnvConfig, EVAEConfig, LoggerConfig, config_hash
+from evrl.rl.config import EIVAEConfig, EnvConfig, EVAEConfig, LoggerConfig, config_hash
 from evrl.rl.representations import Representation
 
 log = logging.getLogger(__name__)
@@ -60,23 +60,60 @@ def pretrained_evae(cfg: EVAEConfig, cache: str | pathlib.Path, logger: LoggerCo
     """
     from evrl.rl.evae_training import train_evae
 
-    run = pathlib.Path(cache) / f"evae-{config_hash(cfg)}"
-    final = run / "evae.pt"
+    return _pretrained(cfg, cache, logger, "evae", train_evae)
+
+
+def pretrained_eivae(cfg: EIVAEConfig, cache: str | pathlib.Path, logger: LoggerConfig) -> pathlib.Path:
+    """The cached EIVAE of ``cfg`` (``{cache}/eivae-{hash}/eivae.pt``), pretrained first, as :func:`pretrained_evae`."""
+    from evrl.rl.eivae_training import train_eivae
+
+    return _pretrained(cfg, cache, logger, "eivae", train_eivae)
+
+
+def _pretrained(cfg, cache, logger, kind: str, train) -> pathlib.Path:
+    run = pathlib.Path(cache) / f"{kind}-{config_hash(cfg)}"
+    final = run / f"{kind}.pt"
     if final.is_file():
-        log.info("using the cached eVAE %s", final)
+        log.info("using the cached %s %s", kind, final)
         return final
     last = run / "checkpoints" / "last.pt"
     resume = None
     if last.is_file():
-        done = load_checkpoint(last, "evae")
+        done = load_checkpoint(last, kind)
         resume = last if int(done["step"]) < cfg.steps else None
-        if resume is None:  # finished, but evae.pt was not yet written
+        if resume is None:  # finished, but the final file was not yet written
             _publish(last, final)
             return final
-    log.info("pretraining the eVAE (%d steps) into %s", cfg.steps, run)
-    train_evae(cfg, run, logger, resume=resume)
+    log.info("pretraining the %s (%d steps) into %s", kind, cfg.steps, run)
+    train(cfg, run, logger, resume=resume)
     _publish(last, final)
     return final
+
+
+def encoder_payload(path: str | pathlib.Path, kind: str) -> dict:
+    """A frozen encoder checkpoint's payload as policy checkpoints embed it: :func:`evae_payload` (``"evae"``) or
+    the EIVAE's (``"eivae"``: its ``kind``, config and weights, the file's SHA-256 and path)."""
+    if kind == "evae":
+        return evae_payload(path)
+    ckpt = load_checkpoint(path, kind)
+    return {"kind": kind, "config": ckpt["config"], "state_dict": ckpt["state_dict"], "sha256": file_sha256(path),
+            "source": str(path)}
+
+
+def choose_evae(cfg: EVAEConfig, source: str, cache: str | pathlib.Path, logger: LoggerConfig,
+                camera_size: int = 64) -> pathlib.Path:
+    """The eVAE file of a run given no ``representation.evae``: ``source="auto"`` the shipped eVAE that fits
+    (:func:`~evrl.rl.shipped_evae.find_shipped_evae`), else the :func:`pretrained_evae` of ``cfg``;
+    ``"shipped"`` the shipped one or an error saying what differs; ``"pretrain"`` always the pretraining."""
+    from evrl.rl.shipped_evae import find_shipped_evae
+
+    if source not in ("auto", "shipped", "pretrain"):
+        raise ValueError(f"evae_source must be auto, shipped or pretrain, got {source!r}.")
+    if source != "pretrain":
+        path = find_shipped_evae(cfg, camera_size, require=source == "shipped")
+        if path is not None:
+            return path
+    return pretrained_evae(cfg, cache, logger)
 
 
 def _publish(last: pathlib.Path, final: pathlib.Path) -> None:

@@ -41,7 +41,8 @@ class EnvFactory:
     Args:
         env: the course and camera.
         representation: what the policy observes (:data:`~evrl.rl.representations.REPRESENTATIONS`).
-        evae: the frozen eVAE's payload (:func:`~evrl.rl.encoders.evae_payload`) when the representation needs one.
+        evae: the frozen encoder's payload (:func:`~evrl.rl.encoders.encoder_payload`: the eVAE's, or the EIVAE's
+            for representation ``eivae``) when the representation needs one.
         obs_norm: ``(loc, scale)`` of the observation (:meth:`observation_stats`); None: not normalised.
         reward_scale: PPO sees ``reward * reward_scale``; ``"episode_reward"`` stays unscaled.
         allow_mismatch: camera keys that may differ from the eVAE's training (see
@@ -57,9 +58,10 @@ class EnvFactory:
 
     def __post_init__(self):
         self.rep = REPRESENTATIONS[self.representation.name]
-        if self.rep.needs_evae:
+        if self.rep.encoder_kind:
             if self.evae is None:
-                raise ValueError(f"representation {self.rep.name!r} needs an eVAE; got evae=None.")
+                raise ValueError(f"representation {self.rep.name!r} needs a frozen {self.rep.encoder_kind}; got "
+                                 f"evae=None.")
             check_encoder_fits(self.evae, self.env, self.rep, self.allow_mismatch)
 
     def base(self, lane: str, fresh_layouts: bool) -> EnvBase:

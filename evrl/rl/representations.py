@@ -66,6 +66,11 @@ class Representation:
     def needs_evae(self) -> bool:
         return self.use_polarity is not None
 
+    @property
+    def encoder_kind(self) -> str | None:
+        """The frozen pretrained encoder it sees through: ``"evae"``, ``"eivae"`` or None."""
+        return "evae" if self.needs_evae else None
+
     def observation_transforms(self, cfg: RepresentationConfig, evae: dict | None) -> list[Transform]:
         """events -> frozen eVAE latent -> the ``frame_stack`` latest latents [+ lateral] as ``"observation"``.
 
@@ -167,6 +172,43 @@ class ImageRepresentation(Representation):
         return _actor_critic(*nets, in_keys, action_spec)
 
 
+@dataclass(frozen=True)
+class ImageVAERepresentation(Representation):
+    """The EIVAE baseline: each control period's event image (``frame_mode``) through a frozen, pretrained
+    convolutional VAE (:class:`~evrl.modules.image_vae.EventImageVAE`) to its 8-d latent mean, the ``frame_stack``
+    latest stacked [+ the lateral offset] into the same MLP policy as BRP's."""
+
+    frame_mode: str = "polarity"
+
+    @property
+    def needs_evae(self) -> bool:
+        return False
+
+    @property
+    def encoder_kind(self) -> str | None:
+        return "eivae"
+
+    def observation_transforms(self, cfg: RepresentationConfig, evae: dict | None) -> list[Transform]:
+        from evrl.modules.image_vae import EventImageVAE
+        from evrl.transforms import EventEncoder, EventsToFrame
+
+        if evae is None or evae.get("kind") != "eivae":
+            raise ValueError(f"representation {self.name!r} needs an EIVAE payload (kind 'eivae'), got "
+                             f"{None if evae is None else evae.get('kind', 'an eVAE')}.")
+        vae = EventImageVAE.from_payload(evae)
+        if vae.config.frame_mode != self.frame_mode:
+            raise ValueError(f"the EIVAE encodes {vae.config.frame_mode!r} images, representation {self.name!r} "
+                             f"makes {self.frame_mode!r} ones.")
+        stack_key = "latent_stack" if cfg.lateral_obs else "observation"
+        transforms = [EventsToFrame(self.frame_mode, out_keys=["frame"]),
+                      EventEncoder(vae.encoder_module(("frame",), ("latent",)), vae.config.latent_dim),
+                      CatFrames(N=cfg.frame_stack, dim=-1, in_keys=["latent"], out_keys=[stack_key]),
+                      ExcludeTransform("events", "pixels", "frame", "latent")]
+        if cfg.lateral_obs:
+            transforms.append(CatTensors(in_keys=["latent_stack", "lateral"], out_key="observation"))
+        return transforms
+
+
 REPRESENTATIONS: dict[str, Representation] = {}
 
 
@@ -188,6 +230,8 @@ register(Representation("xy_notime", "BRP-xy (paper code): eVAE latents of (x, y
 register(Blind("none", "blind: the lateral offset alone, no camera (a control)", use_time=None))
 register(ImageRepresentation("eip", "EIP: a CNN on the latest three event images (signed polarity), trained end to end",
                              use_time=None, source="events", frame_mode="polarity"))
+register(ImageVAERepresentation("eivae", "EIVAE: latents of a convolutional VAE on event images (signed polarity), "
+                                "the latest three stacked", use_time=None, frame_mode="polarity"))
 register(ImageRepresentation("rgb", "RGB: a CNN on the latest three camera frames, trained end to end", use_time=None,
                              source="rgb"))
 

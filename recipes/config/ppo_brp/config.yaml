@@ -4,7 +4,7 @@ defaults:
   - ppo_brp_schema
   - evrl_hydra              # run directory = out, log to the terminal (evrl/rl/config.py)
   - _self_
-  - representation: full    # full (BRP-full) | xy (BRP-xy, time-coded) | xy_notime (BRP-xy as the paper code) | eip | rgb | random_evae, none (controls)
+  - representation: full    # full (BRP-full) | xy (BRP-xy, time-coded) | xy_notime (BRP-xy as the paper code) | eip | rgb | eivae | random_evae, none (controls)
   - preset: none            # none (today's defaults) | quick (a few minutes) | paper (the paper code's PPO settings)
   - override hydra/job_logging: stdout
 
@@ -15,6 +15,12 @@ evae:
   steps: 3000
   batch_size: 64
   window: step
+  control_hz: ${env.control_hz}
+  threshold: ${env.threshold}
+  seed: ${seed}
+# representation=eivae's pretraining: the same flights (collection keys and seed), each control period's event image
+eivae:
+  collect_steps: ${evae.collect_steps}
   control_hz: ${env.control_hz}
   threshold: ${env.threshold}
   seed: ${seed}

@@ -25,3 +25,8 @@ evae:
 evae_logger:
   log_every: 20
   checkpoint_every: 100
+eivae:
+  steps: 300
+  batch_size: 32
+  kl_warmup_steps: 100
+  kl_anneal_steps: 100

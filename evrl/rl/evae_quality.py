@@ -1,0 +1,285 @@
+"""What an eVAE has learnt, measured on held-out windows: reconstruction against the best constant image, where
+the events are, and a latent probe of what the env knows and a policy needs.
+
+* :func:`reconstruction_metrics`: the reconstruction's mean squared error over that of the best constant predictor,
+  the mean target image of the same windows (``recon_ratio``; below 1 the eVAE learnt something about each window,
+  1 is a blank mean image), and how well the reconstruction places the pixels that had an event: the AUROC of
+  ``|reconstruction|`` as a score for "this pixel had an event" (0.5: chance) and ``iou_at_k``, the IoU of the
+  ``k`` highest-scoring pixels with the ``k`` pixels that had an event (a threshold-free IoU).
+* :func:`latent_probe`: regressions from a latent to per-step labels (the lane offset, the nearest visible
+  obstacle's distance and bearing; :data:`evrl.data.collect.LABEL_NAMES`), fit on some episodes and scored by R²
+  on the others, linear (least squares) and a small MLP; :func:`evaluate_evae` runs both on an eVAE and on a
+  random untrained eVAE of the same shape, the control that says what pretraining added.
+
+Examples:
+    >>> import torch
+    >>> target = torch.zeros(2, 1, 4, 4); target[0, 0, 1, 1] = 1.0; target[1, 0, 2, 2] = 1.0
+    >>> m = reconstruction_metrics(target, target)          # a perfect reconstruction
+    >>> m["recon_ratio"], m["auroc"], m["iou_at_k"]
+    (0.0, 1.0, 1.0)
+    >>> m = reconstruction_metrics(target.mean(0, keepdim=True).expand(2, 1, 4, 4), target)  # the mean image
+    >>> m["recon_ratio"]
+    1.0
+    >>> x = torch.linspace(-1, 1, 40)[:, None]
+    >>> r2 = latent_probe(x, torch.cat([3 * x + 1, x.sin()], 1), torch.arange(40) % 4, ["line", "sine"])
+    >>> round(r2["linear"]["line"], 6)
+    1.0
+"""
+from __future__ import annotations
+
+import logging
+import math
+import pathlib
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from evrl import events as ev
+
+log = logging.getLogger(__name__)
+
+
+def reconstruction_metrics(recon: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+    """Reconstructions against targets, both ``[N, C, H, W]``; see the module docstring for each number.
+
+    ``recon_ratio`` divides by the error of the mean target image of these same ``N`` windows (the best constant
+    predictor of them), so it is strict: a constant learnt on other data scores >= 1. ``auroc`` is NaN when every
+    pixel (or none) had an event; ``iou_at_k`` averages the windows that have at least one event pixel.
+    """
+    if recon.shape != target.shape or recon.dim() != 4:
+        raise ValueError(f"recon and target must be [N, C, H, W] of one shape, got {tuple(recon.shape)} and "
+                         f"{tuple(target.shape)}.")
+    recon, target = recon.double(), target.double()
+    mse = float((recon - target).pow(2).mean())
+    baseline = float((target - target.mean(0, keepdim=True)).pow(2).mean())
+    hit = target.flatten(1) != 0
+    score = recon.flatten(1).abs()
+    return {"recon_mse": mse, "mean_image_mse": baseline,
+            "recon_ratio": mse / baseline if baseline > 0 else math.nan,
+            "auroc": auroc(score.reshape(-1), hit.reshape(-1)), "iou_at_k": iou_at_k(score, hit),
+            "event_pixel_fraction": float(hit.double().mean()), "windows": int(target.shape[0])}
+
+
+def auroc(score: torch.Tensor, label: torch.Tensor) -> float:
+    """The area under the ROC curve of ``score`` for boolean ``label``: the probability that a random positive
+    scores above a random negative, ties counting half (the Mann-Whitney U statistic, from average ranks)."""
+    score, label = score.reshape(-1), label.reshape(-1).bool()
+    n_pos = int(label.sum())
+    n_neg = label.numel() - n_pos
+    if n_pos == 0 or n_neg == 0:
+        return math.nan
+    ordered, order = torch.sort(score)
+    _, counts = torch.unique_consecutive(ordered, return_counts=True)
+    # the average rank (1-based) of each run of equal scores: ties share the mean of the ranks they span
+    ends = counts.cumsum(0).double()
+    rank = torch.repeat_interleave(ends - (counts.double() - 1) / 2, counts)
+    u = float(rank[label[order]].sum()) - n_pos * (n_pos + 1) / 2
+    return u / (n_pos * n_neg)
+
+
+def iou_at_k(score: torch.Tensor, hit: torch.Tensor) -> float:
+    """Per row of ``score`` ``[N, P]``: the IoU of its ``k`` top-scoring pixels with the ``k`` pixels of ``hit``,
+    ``k`` being the row's number of hits (ties broken by position); the mean over rows with ``k > 0``."""
+    k = hit.sum(1)
+    rows = k > 0
+    if not bool(rows.any()):
+        return math.nan
+    order = torch.sort(score[rows], dim=1, descending=True, stable=True).indices
+    rank = torch.empty_like(order).scatter_(1, order, torch.arange(order.shape[1]).expand_as(order))
+    top = rank < k[rows, None]
+    inter = (top & hit[rows]).sum(1).double()
+    return float((inter / (2 * k[rows].double() - inter)).mean())
+
+
+def r2_score(pred: torch.Tensor, y: torch.Tensor) -> float:
+    """1 - SS_res / SS_tot, the total about ``y``'s own mean (negative: worse than predicting that mean)."""
+    ss_tot = float((y - y.mean()).pow(2).sum())
+    return 1.0 - float((pred - y).pow(2).sum()) / ss_tot if ss_tot > 0 else math.nan
+
+
+def _split(groups: torch.Tensor, test_fraction: float, seed: int) -> torch.Tensor:
+    """A boolean test mask that takes whole groups (episodes): windows of one flight never straddle the split."""
+    ids = torch.unique(groups)
+    if ids.numel() < 2:
+        raise ValueError(f"the probe needs windows from at least 2 episodes to hold some out, got {ids.numel()}.")
+    perm = ids[torch.randperm(ids.numel(), generator=torch.Generator().manual_seed(seed))]
+    n_test = min(max(1, round(test_fraction * ids.numel())), ids.numel() - 1)
+    return torch.isin(groups, perm[:n_test])
+
+
+def _fit_linear(x: torch.Tensor, y: torch.Tensor, x_test: torch.Tensor) -> torch.Tensor:
+    a = torch.cat([x, torch.ones(x.shape[0], 1, dtype=x.dtype)], 1)
+    coef = torch.linalg.lstsq(a, y[:, None], driver="gelsd").solution
+    return (torch.cat([x_test, torch.ones(x_test.shape[0], 1, dtype=x.dtype)], 1) @ coef).squeeze(1)
+
+
+def _fit_mlp(x: torch.Tensor, y: torch.Tensor, fit: torch.Tensor, seed: int, hidden: int = 64, steps: int = 800,
+             weight_decay: float = 1e-4) -> torch.Tensor:
+    """One small MLP (two tanh layers) from ``x`` to every column of ``y`` at once, fit on the rows ``fit`` with the
+    NaN labels masked out of the loss; its predictions for every row."""
+    x, y = x.float(), y.float()
+    known = ~torch.isnan(y) & fit[:, None]
+    target = torch.nan_to_num(y)
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        net = nn.Sequential(nn.Linear(x.shape[1], hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(),
+                            nn.Linear(hidden, y.shape[1]))
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3, weight_decay=weight_decay)
+    with torch.enable_grad():
+        for _ in range(steps):  # full batch: a few thousand windows of a few numbers
+            err = (net(x[fit]) - target[fit]).pow(2) * known[fit]
+            loss = err.sum() / known.sum().clamp(min=1)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    with torch.no_grad():
+        return net(x).double()
+
+
+def latent_probe(latents: torch.Tensor, labels: torch.Tensor, groups: torch.Tensor, names: Sequence[str],
+                 test_fraction: float = 0.3, seed: int = 0, mlp: bool = True) -> dict[str, dict[str, float]]:
+    """R² on held-out groups of regressions from ``latents`` ``[S, D]`` to each label column of ``labels``
+    ``[S, K]`` (named ``names``): ``{"linear": {name: r2}, "mlp": {...}, "windows": {name: (fit, test)}}``.
+
+    ``groups`` ``[S]`` (episode ids) decides the split: a fraction ``test_fraction`` of the groups, drawn from
+    ``seed``, is held out. Windows whose label is NaN (no obstacle in view) are left out of that label's probe
+    and counted. Inputs and labels are standardised on the fitting windows.
+    """
+    if latents.dim() != 2 or labels.dim() != 2 or labels.shape[0] != latents.shape[0] \
+            or groups.shape != (latents.shape[0],) or labels.shape[1] != len(names):
+        raise ValueError(f"latents [S, D], labels [S, K={len(names)}] and groups [S] must agree, got "
+                         f"{tuple(latents.shape)}, {tuple(labels.shape)} and {tuple(groups.shape)}.")
+    test = _split(groups, test_fraction, seed)
+    x = latents.double()
+    mu, sd = x[~test].mean(0), x[~test].std(0).clamp(min=1e-12)
+    x = (x - mu) / sd
+    out: dict[str, dict] = {"linear": {}, "mlp": {}, "windows": {}}
+    y = labels.double()
+    ok = ~torch.isnan(y)
+    fit_rows = ok & ~test[:, None]
+    ym = torch.stack([y[fit_rows[:, k], k].mean() if fit_rows[:, k].any() else y.new_tensor(0.0)
+                      for k in range(y.shape[1])])
+    ys = torch.stack([y[fit_rows[:, k], k].std() if int(fit_rows[:, k].sum()) > 1 else y.new_tensor(1.0)
+                      for k in range(y.shape[1])]).clamp(min=1e-12)
+    yz = (y - ym) / ys
+    pred_mlp = _fit_mlp(x, yz, ~test, seed) if mlp else None
+    for k, name in enumerate(names):
+        fit, held = fit_rows[:, k], ok[:, k] & test
+        out["windows"][name] = (int(fit.sum()), int(held.sum()))
+        if int(fit.sum()) < x.shape[1] + 2 or int(held.sum()) < 2:
+            out["linear"][name] = out["mlp"][name] = math.nan
+            continue
+        out["linear"][name] = r2_score(_fit_linear(x[fit], yz[fit, k], x[held]), yz[held, k])
+        if mlp:
+            out["mlp"][name] = r2_score(pred_mlp[held, k], yz[held, k])
+    return out
+
+
+@torch.no_grad()
+def encode_steps(model, ds, index: torch.Tensor | None = None, chunk: int = 1024):
+    """``(mu [S, D], reconstruction [S, 1, H, W], target [S, 1, H, W])`` of the dataset's steps (one control period
+    each, as a policy's encoder sees them), targets of the eVAE's own ``target_mode``."""
+    from evrl.transforms.frames import event_frame
+
+    index = torch.arange(len(ds)) if index is None else torch.as_tensor(index)
+    w, h = ds.sensor_size
+    was_training = model.training
+    model.eval()
+    mus, recons, targets = [], [], []
+    for part in index.split(chunk):
+        values, offsets, window = ds.steps(part, relative=True)
+        mu, _ = model.encode(values, offsets, window)
+        mus.append(mu)
+        recons.append(model.decode(mu))
+        targets.append(event_frame(values, offsets, window.float(), w, h, model.config.target_mode))
+    model.train(was_training)
+    return torch.cat(mus), torch.cat(recons), torch.cat(targets)
+
+
+def course_of_steps(ds) -> list[str]:
+    """The course of each step of a :func:`~evrl.data.collect.collect_events` dataset (its metadata's
+    ``course_steps``, or the even split that collection makes when an older dataset lacks them)."""
+    meta = ds.meta.get("metadata", {})
+    courses = meta.get("courses")
+    if not courses:
+        raise ValueError(f"{ds.path} records no courses in its metadata: it was not written by collect_events.")
+    counts = meta.get("course_steps")
+    if counts is None:
+        n = len(ds)
+        counts = [n // len(courses) + (i < n % len(courses)) for i in range(len(courses))]
+    if sum(counts) != len(ds):
+        raise ValueError(f"{ds.path}: course_steps {counts} do not add up to its {len(ds)} steps.")
+    return [c for c, k in zip(courses, counts) for _ in range(k)]
+
+
+def evaluate_evae(model, ds, random_model=None, seed: int = 0, mlp: bool = True) -> dict:
+    """Every number of this module for ``model`` on the labelled held-out dataset ``ds`` (per course and overall),
+    and the latent probe of ``random_model`` (an untrained eVAE of the same shape) beside it."""
+    if not ds.label_names:
+        raise ValueError(f"{ds.path} has no labels: collect held-out data with collect_events(labels=True).")
+    _, steps = ds.tensordict()
+    labels, episodes = steps["labels"].clone(), steps["episode"].clone()
+    course = course_of_steps(ds)
+    mu, recon, target = encode_steps(model, ds)
+    result = {"reconstruction": {"all": reconstruction_metrics(recon, target)}, "probe": {}}
+    for c in dict.fromkeys(course):
+        rows = torch.tensor([k == c for k in course])
+        result["reconstruction"][c] = reconstruction_metrics(recon[rows], target[rows])
+    result["probe"]["evae"] = latent_probe(mu, labels, episodes, ds.label_names, seed=seed, mlp=mlp)
+    if random_model is not None:
+        mu_r, _, _ = encode_steps(random_model, ds)
+        result["probe"]["random_evae"] = latent_probe(mu_r, labels, episodes, ds.label_names, seed=seed, mlp=mlp)
+        result["latent_std"] = {"evae": mu.std(0).tolist(), "random_evae": mu_r.std(0).tolist()}
+    result["label_names"] = ds.label_names
+    result["events_per_window"] = float(ev.counts_to_offsets(steps["count"])[-1]) / max(len(ds), 1)
+    return result
+
+
+def heldout_dataset(path: str | pathlib.Path | None, steps: int, courses: Sequence[str], control_hz: float,
+                    threshold: float, seed: int, progress: bool = True):
+    """The labelled held-out :class:`~evrl.data.EventDataset` at ``path``, collected first when it is not there:
+    the held-out lane with its obstacles placed afresh every episode, flights seeded from ``seed`` (so neither
+    the windows nor the layouts are any a pretraining saw). ``path=None`` names it by camera and seed under
+    ``outputs/evae_heldout``. An existing dataset whose camera differs is refused."""
+    from evrl.data import EventDataset
+    from evrl.data.collect import collect_events
+
+    courses = [str(c) for c in courses]
+    path = pathlib.Path(path or f"outputs/evae_heldout/{'-'.join(courses)}_{control_hz:g}hz_c{threshold:g}"
+                                f"_seed{seed}_{steps}")
+    if not (path / "meta.json").exists():
+        collect_events(path, steps, courses=courses, control_hz=control_hz, threshold=threshold, seed=seed,
+                       lane="heldout", labels=True, randomize_layout=True, progress=progress, overwrite=True)
+    ds = EventDataset(path)
+    meta = ds.meta.get("metadata", {})
+    for key, want in (("control_hz", control_hz), ("threshold", threshold)):
+        if key in meta and float(meta[key]) != float(want):
+            raise ValueError(f"{path} was collected with {key}={meta[key]}, but the eVAE was trained with {want}: "
+                             f"collect held-out data for this camera (another data path).")
+    return ds
+
+
+def write_quality_figures(model, ds, result: dict, out: str | pathlib.Path, per_course: int = 8) -> dict:
+    """Held-out reconstructions of each course (``per_course`` windows spread over its steps) and the probe's
+    bars; returns the paths."""
+    from evrl.plots import probe_bars, reconstruction_grid
+
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    course = course_of_steps(ds)
+    _, steps = ds.tensordict()
+    figs = {}
+    for c in dict.fromkeys(course):
+        rows = torch.tensor([k == c for k in course]).nonzero().squeeze(1)
+        busy = rows[steps["count"][rows] > 0]  # an empty window shows nothing either way
+        pick = busy[torch.linspace(0, busy.numel() - 1, per_course).round().long()] if busy.numel() else rows[:0]
+        _, recon, target = encode_steps(model, ds, pick)
+        m = result["reconstruction"][c]
+        figs[f"reconstructions_{c}"] = out / f"reconstructions_{c}.png"
+        reconstruction_grid(target, recon, figs[f"reconstructions_{c}"], model.signed,
+                            f"held-out {c}: target vs reconstruction (recon/mean-image error "
+                            f"{m['recon_ratio']:.2f}, AUROC {m['auroc']:.2f})")
+    figs["probe"] = out / "probe.png"
+    probe_bars(result["probe"], figs["probe"])
+    return figs

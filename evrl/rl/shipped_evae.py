@@ -1,0 +1,101 @@
+"""The eVAEs that ship with evrl (``evrl/assets``): a fresh clone trains a policy without pretraining first.
+
+Each :class:`ShippedEVAE` names its file, the SHA-256 it must have (checked on every load: a damaged or replaced
+file is refused), the command that produced it and where its quality is reported. :func:`find_shipped_evae`
+picks the one that fits a run: same inputs (polarity, time code), the same architecture and the same camera
+(threshold, control rate, sensor size) as the pretraining the run would otherwise do. How it was trained
+(steps, windows, loss) may differ from the run's ``evae`` keys; that is the point of shipping a better one.
+
+Examples:
+    >>> from evrl.rl.config import EVAEConfig
+    >>> [s.name for s in SHIPPED_EVAES][:1]
+    ['evae_full_200hz']
+    >>> find_shipped_evae(EVAEConfig(threshold=0.35), camera_size=64) is None   # no shipped eVAE for that camera
+    True
+"""
+from __future__ import annotations
+
+import logging
+import pathlib
+from dataclasses import dataclass
+
+from evrl.checkpoints import file_sha256, load_checkpoint
+from evrl.rl.config import EVAEConfig
+
+log = logging.getLogger(__name__)
+
+ASSETS = pathlib.Path(__file__).resolve().parents[1] / "assets"
+# what must agree between a run's would-be pretraining (its EVAEConfig) and a shipped eVAE's for one to replace
+# the other: the inputs, the architecture and the camera
+MATCH_KEYS = ("use_polarity", "use_time", "widths", "latent_dim", "threshold", "control_hz")
+
+
+@dataclass(frozen=True)
+class ShippedEVAE:
+    """One eVAE file in ``evrl/assets``: its name, file, SHA-256, the command that made it and its report."""
+
+    name: str
+    file: str
+    sha256: str
+    command: str
+    report: str = "docs/results/evae.md"
+    root: pathlib.Path = ASSETS
+
+    @property
+    def path(self) -> pathlib.Path:
+        return pathlib.Path(self.root) / self.file
+
+    def verified_path(self) -> pathlib.Path:
+        """The file's path once its SHA-256 is the one recorded here (``ValueError`` naming both otherwise)."""
+        if not self.path.is_file():
+            raise FileNotFoundError(f"the shipped eVAE {self.name!r} is missing: {self.path} (a partial checkout?).")
+        digest = file_sha256(self.path)
+        if digest != self.sha256:
+            raise ValueError(f"the shipped eVAE {self.path} has SHA-256 {digest}, expected {self.sha256}: the file "
+                             f"is damaged or was replaced; restore it with git (git checkout -- {self.path.name}).")
+        return self.path
+
+    def train_config(self) -> dict:
+        """The :class:`~evrl.rl.config.EVAEConfig` it was pretrained with (as saved in its checkpoint)."""
+        return load_checkpoint(self.verified_path(), "evae")["train_config"]
+
+
+SHIPPED_EVAES: tuple[ShippedEVAE, ...] = (
+    ShippedEVAE(
+        name="evae_full_200hz",
+        file="evae_full_200hz.pt",
+        sha256="0" * 64,
+        command="python recipes/train_evae.py evae.window=step evae.batch_size=64 out=outputs/evae_full_200hz",
+    ),
+)
+
+
+def _mismatch(shipped: dict, cfg: EVAEConfig, camera_size: int, sensor_size) -> list[str]:
+    wanted = {"use_polarity": cfg.use_polarity, "use_time": cfg.use_time, "widths": list(cfg.widths),
+              "latent_dim": cfg.latent_dim, "threshold": float(cfg.threshold), "control_hz": float(cfg.control_hz)}
+    got = {k: (list(shipped[k]) if k == "widths" else float(shipped[k]) if k in ("threshold", "control_hz")
+               else shipped[k]) for k in MATCH_KEYS}
+    diff = [f"{k}: shipped {got[k]!r}, run {wanted[k]!r}" for k in MATCH_KEYS if got[k] != wanted[k]]
+    if tuple(sensor_size) != (camera_size, camera_size):
+        diff.append(f"sensor: shipped {tuple(sensor_size)}, run {(camera_size, camera_size)}")
+    return diff
+
+
+def find_shipped_evae(cfg: EVAEConfig, camera_size: int = 64, require: bool = False,
+                      shipped_evaes: tuple[ShippedEVAE, ...] = SHIPPED_EVAES) -> pathlib.Path | None:
+    """The verified path of the shipped eVAE that fits a run whose pretraining would be ``cfg`` on a
+    ``camera_size`` square camera, or None (``require=True``: a ``ValueError`` listing what differs)."""
+    reasons = []
+    for shipped in shipped_evaes:
+        if not shipped.path.is_file() and not require:
+            continue
+        ckpt = load_checkpoint(shipped.verified_path(), "evae")
+        diff = _mismatch(ckpt["train_config"], cfg, camera_size, ckpt["config"]["sensor_size"])
+        if not diff:
+            log.info("using the shipped eVAE %s (%s)", shipped.name, shipped.path)
+            return shipped.path
+        reasons.append(f"{shipped.name} ({'; '.join(diff)})")
+    if require:
+        raise ValueError("evae_source=shipped, but no shipped eVAE fits this run: " + (" | ".join(reasons) or
+                         "none is shipped") + ". Use evae_source=auto or pretrain to pretrain one.")
+    return None

@@ -1,0 +1,125 @@
+"""evae_quality: the reconstruction metrics against brute force, the probe on known functions, the labelled
+held-out collection, and the whole evaluation of a tiny eVAE."""
+from __future__ import annotations
+
+import itertools
+import math
+
+import pytest
+import torch
+
+from evrl.data import EventDataset
+from evrl.data.collect import LABEL_NAMES, collect_events
+from evrl.modules import EventVAE, EventVAEConfig
+from evrl.rl.evae_quality import (auroc, course_of_steps, evaluate_evae, iou_at_k, latent_probe,
+                                  reconstruction_metrics, r2_score)
+
+
+def _brute_auroc(score, label):
+    pos = [s for s, l in zip(score.tolist(), label.tolist()) if l]
+    neg = [s for s, l in zip(score.tolist(), label.tolist()) if not l]
+    wins = sum(1.0 if p > n else 0.5 if p == n else 0.0 for p, n in itertools.product(pos, neg))
+    return wins / (len(pos) * len(neg))
+
+
+def test_auroc_equals_the_pairwise_count_with_ties():
+    g = torch.Generator().manual_seed(0)
+    score = torch.randint(0, 6, (300,), generator=g).float()  # many ties
+    label = torch.rand(300, generator=g) < 0.3 + 0.1 * score / 6
+    assert auroc(score, label) == pytest.approx(_brute_auroc(score, label), abs=1e-12)
+    assert auroc(torch.tensor([0.1, 0.9]), torch.tensor([False, True])) == 1.0
+    assert auroc(torch.tensor([0.9, 0.1]), torch.tensor([False, True])) == 0.0
+    assert math.isnan(auroc(torch.rand(5), torch.zeros(5, dtype=torch.bool)))
+
+
+def test_iou_at_k_by_hand():
+    score = torch.tensor([[0.9, 0.8, 0.1, 0.0], [0.0, 0.0, 0.0, 0.0], [0.2, 0.9, 0.8, 0.1]])
+    hit = torch.tensor([[True, False, True, False], [False] * 4, [False, True, True, False]])
+    # row 0: top-2 = {0, 1}, hits {0, 2}: IoU 1/3; row 1 has no hit (left out); row 2: top-2 = hits: 1
+    assert iou_at_k(score, hit) == pytest.approx((1 / 3 + 1) / 2)
+
+
+def test_reconstruction_metrics_of_a_known_error():
+    target = torch.zeros(2, 1, 2, 2)
+    target[0, 0, 0, 0] = 1.0
+    recon = target.clone()
+    recon[1, 0, 1, 1] = 0.5  # one wrong pixel of 8: mse 0.25 / 8
+    m = reconstruction_metrics(recon, target)
+    # the mean image is 0.5 at (0, 0): both windows miss it by 0.5 there, mse 2 * 0.25 / 8
+    assert m["recon_mse"] == pytest.approx(0.25 / 8) and m["mean_image_mse"] == pytest.approx(0.5 / 8)
+    assert m["recon_ratio"] == pytest.approx(0.5) and m["event_pixel_fraction"] == pytest.approx(1 / 8)
+    assert m["iou_at_k"] == 1.0 and m["auroc"] == pytest.approx(_brute_auroc(recon.abs().reshape(-1),
+                                                                               target.reshape(-1) != 0))
+    with pytest.raises(ValueError, match="one shape"):
+        reconstruction_metrics(recon, target[:1])
+
+
+def test_probe_recovers_what_the_latent_holds_and_not_what_it_lacks():
+    g = torch.Generator().manual_seed(1)
+    z = torch.randn(600, 4, generator=g)
+    groups = torch.arange(600) // 20  # 30 "episodes"
+    labels = torch.stack([2 * z[:, 0] - z[:, 1],              # linear in z
+                          torch.sin(2 * z[:, 2]),               # not linear, smooth
+                          torch.randn(600, generator=g)], 1)    # unrelated
+    labels[::7, 1] = float("nan")
+    r = latent_probe(z, labels, groups, ["lin", "sin", "noise"], seed=0)
+    assert r["linear"]["lin"] == pytest.approx(1.0, abs=1e-9)
+    assert r["mlp"]["sin"] > 0.9 > r["linear"]["sin"]
+    assert r["linear"]["noise"] < 0.05 and r["mlp"]["noise"] < 0.1
+    fit, held = r["windows"]["sin"]
+    assert fit + held == 600 - len(range(0, 600, 7)) and r["windows"]["lin"][0] + r["windows"]["lin"][1] == 600
+    assert held > 0 and r["windows"]["lin"][1] % 20 == 0  # whole episodes held out
+    with pytest.raises(ValueError, match="at least 2 episodes"):
+        latent_probe(z, labels, torch.zeros(600, dtype=torch.long), ["a", "b", "c"])
+    assert r2_score(torch.ones(3), torch.ones(3)) != r2_score(torch.ones(3), torch.ones(3))  # NaN: no variance
+
+
+def test_event_weight_weighs_the_event_pixels_of_the_loss():
+    vae = EventVAE(EventVAEConfig(sensor_size=(4, 4), widths=(8, 8, 8), event_weight=5.0))
+    target = torch.zeros(1, 1, 4, 4)
+    target[0, 0, 0, 0] = 1.0
+    recon = torch.full((1, 1, 4, 4), 0.5)
+    # huber (beta 1) = x^2 / 2 per pixel: event pixel 0.125 weight 5, 15 others 0.125 weight 1
+    loss = vae.loss(recon, target, torch.zeros(1, 8), torch.zeros(1, 8), 0.0)["recon"]
+    assert float(loss) == pytest.approx(0.125)
+    recon[0, 0, 0, 0] = 1.0  # the event pixel right: only the others' error, 15 * 0.125 / (5 + 15)
+    loss = vae.loss(recon, target, torch.zeros(1, 8), torch.zeros(1, 8), 0.0)["recon"]
+    assert float(loss) == pytest.approx(15 * 0.125 / 20)
+    with pytest.raises(ValueError, match="event_weight"):
+        EventVAEConfig(event_weight=0.0)
+    with pytest.raises(ValueError, match="target_mode"):
+        EventVAEConfig(target_mode="count")
+
+
+@pytest.fixture(scope="module")
+def heldout(tmp_path_factory):
+    path = tmp_path_factory.mktemp("heldout") / "d"
+    collect_events(path, 160, courses=("poles", "cones"), camera_size=16, seed=3, lane="heldout", labels=True,
+                   randomize_layout=True, chunk_steps=50, progress=False)
+    return EventDataset(path)
+
+
+def test_a_labelled_collection_records_what_the_env_knew(heldout):
+    ds = heldout
+    labels = ds.tensordict()[1]["labels"]
+    assert ds.label_names == list(LABEL_NAMES) and labels.shape == (160, 3)
+    assert course_of_steps(ds) == ["poles"] * 80 + ["cones"] * 80
+    lateral, distance, bearing = labels.unbind(1)
+    assert bool((lateral.abs() <= 1.0).all())  # lane offset in half-widths: the walls end an episode
+    seen = ~torch.isnan(distance)
+    assert bool(seen.any()) and torch.equal(seen, ~torch.isnan(bearing))
+    assert bool((distance[seen] > 0).all() and (distance[seen] <= 60.0).all())
+    assert bool((bearing[seen].abs() <= math.pi / 4 + 1e-6).all())
+
+
+def test_evaluate_evae_reports_every_course_and_the_random_control(heldout):
+    torch.manual_seed(0)
+    cfg = EventVAEConfig(sensor_size=(16, 16), widths=(8, 16, 32))
+    result = evaluate_evae(EventVAE(cfg), heldout, EventVAE(cfg), seed=0, mlp=False)
+    assert set(result["reconstruction"]) == {"all", "poles", "cones"}
+    assert result["reconstruction"]["poles"]["windows"] == 80
+    assert set(result["probe"]) == {"evae", "random_evae"}
+    assert set(result["probe"]["evae"]["linear"]) == set(LABEL_NAMES)
+    unlabelled = EventDataset.create(heldout.path.parent / "plain", sensor_size=(16, 16))
+    with pytest.raises(ValueError, match="no labels"):
+        evaluate_evae(EventVAE(cfg), unlabelled)
