@@ -294,3 +294,67 @@ def test_eivae_pretrains_an_image_vae_and_trains_on_its_frozen_latents(tmp_path)
     td = env.reset()
     assert td["observation"].shape == (3 * 8 + 1,) and actor(td)["action"].shape == ()
     env.close()
+
+
+@pytest.mark.slow
+def test_robustness_overrides_reach_the_env(ppo_run):
+    """Each override of a robustness condition changes the env the policy flies in, measured on the env."""
+    from evrl.transforms import BackgroundActivity, EventSimulator, PixelDropout
+
+    ckpt = ppo_run[0] / "checkpoints" / "last.pt"
+
+    def env_of(allow=(), **overrides):
+        return load_policy(ckpt, "heldout", seed=0, num_envs=1, env_overrides=overrides, allow_mismatch=allow)[1]
+
+    # dead pixels: the pixels that fire over a flight never include the episode's dead ones (30% of 64 x 64)
+    env = env_of(dead_pixels=0.3)
+    drop = next(t for t in env.transform if isinstance(t, PixelDropout))
+    fired = []
+    call = drop._call
+    drop._call = lambda td: fired.append(call(td)) or fired[-1]  # a spy on the real transform's output
+    env.rollout(30, break_when_any_done=False)
+    dead = drop.dead.reshape(-1)
+    assert int(dead.sum()) == round(0.3 * 64 * 64)
+    from evrl import events as ev
+
+    tables = [ev.unpack_from(td, "events")[0] for td in fired]
+    for v in tables:
+        assert not bool(dead[(v[:, 1] * 64 + v[:, 0]).long()].any())
+    assert sum(v.shape[0] for v in tables) > 0
+    env.close()
+    # control rate: the step length is speed / rate; threshold, course, variant, noise reach their parts
+    env = env_of(("control_hz",), control_hz=400.0)
+    from torchrl.envs.utils import step_mdp
+
+    td, distance = env.reset(), []
+    for _ in range(3):  # straight ahead
+        td = env.step(td.set("action", torch.tensor(0)))
+        distance.append(float(td["next", "distance"]))
+        td = step_mdp(td)
+    assert distance == pytest.approx([20.0 / 400.0 * k for k in (1, 2, 3)], abs=1e-6)
+    env.close()
+    env = env_of(("threshold",), threshold=0.35, course="cones", variant="texture_shape", background_rate_hz=5.0)
+    assert next(t for t in env.transform if isinstance(t, EventSimulator)).threshold_on == 0.35
+    assert next(t for t in env.transform if isinstance(t, BackgroundActivity)).rate_hz == 5.0
+    spec = env.base_env.gym_env.course_spec
+    assert (spec.course, spec.variant) == ("cones", "texture_shape")
+    env.close()
+    with pytest.raises(ValueError, match="threshold"):  # not allowed: the eVAE was trained at 0.2
+        env_of(threshold=0.35)
+
+
+@pytest.mark.slow
+def test_robustness_recipe_writes_the_figure_and_resumes_from_its_cache(ppo_run, tmp_path):
+    run = ppo_run[0]
+    args = ["figure=4e", f"runs=[{run}]", "checkpoint=last.pt", "episodes=2", "num_envs=2", "threads=1",
+            f"cache={tmp_path / 'cache'}", f"out={tmp_path / 'docs'}", "progress=false"]
+    run_recipe("robustness", *args)
+    cached = sorted((tmp_path / "cache").rglob("*.json"))
+    assert len(cached) == 6 and (tmp_path / "docs" / "fig4e.png").stat().st_size > 10_000
+    text = (tmp_path / "docs" / "fig4e.md").read_text()
+    assert "dead_pixels=0.5" in text and "| full |" in text
+    stamps = [p.stat().st_mtime_ns for p in cached]
+    t0 = time.perf_counter()
+    run_recipe("robustness", *args)  # everything cached: nothing is flown again
+    assert [p.stat().st_mtime_ns for p in cached] == stamps and time.perf_counter() - t0 < 60
+    assert "robustness" in run_recipe("robustness", "--help").stdout

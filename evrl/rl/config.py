@@ -362,6 +362,35 @@ class EvaluateEVAEConfig:
 
 
 @dataclass
+class RobustnessConfig:
+    """``recipes/robustness.py``: one of the paper's robustness figures (evrl.rl.robustness.FIGURES) for some runs."""
+
+    figure: str = "4e"                  # 4b (control rate) | 4c (unseen obstacles) | 4d (threshold) | 4e | 4f
+    runs: list[str] = field(default_factory=list)  # ppo_brp.py run directories (or multirun job directories)
+    checkpoint: str = "best.pt"         # which checkpoint of each run: best.pt (the delivered policy) or last.pt
+    episodes: int = 40                  # per run and condition, on the held-out lane with fresh layouts
+    seed: int = 30_000                  # start positions and layouts (none the validation or the test used)
+    num_envs: int = 8                   # episodes flown side by side
+    cache: str = "outputs/robustness_cache"  # one JSON per (checkpoint SHA-256, condition): a sweep resumes
+    out: str = "docs/results"           # fig{figure}.png and fig{figure}.md go here
+    threads: str = "auto"              # intra-op threads: auto (the idle cores, evrl.rl.threads) or a count
+    progress: bool = True
+
+    def __post_init__(self):
+        from evrl.rl.robustness import FIGURES
+
+        if self.figure not in FIGURES:
+            raise ValueError(f"figure must be one of {sorted(FIGURES)}, got {self.figure!r}.")
+        if not self.runs:
+            raise ValueError("runs must list ppo_brp.py run directories, e.g. runs=[outputs/a,outputs/b]; got [].")
+        if self.checkpoint not in ("best.pt", "last.pt"):
+            raise ValueError(f"checkpoint must be best.pt or last.pt, got {self.checkpoint!r}.")
+        _positive("episodes", self.episodes)
+        _positive("num_envs", self.num_envs)
+        _threads("threads", self.threads)
+
+
+@dataclass
 class CompareRunsConfig:
     """``recipes/compare_runs.py``: curves and a table of several runs."""
 
@@ -395,7 +424,7 @@ def register_configs() -> None:
         "hydra": {"run": {"dir": "."}, "output_subdir": None, "job": {"chdir": False}}})
     for name, node in (("ppo_brp_schema", PPOBRPConfig), ("train_evae_schema", TrainEVAEConfig),
                        ("evaluate_schema", EvaluateConfig), ("compare_runs_schema", CompareRunsConfig),
-                       ("evaluate_evae_schema", EvaluateEVAEConfig)):
+                       ("evaluate_evae_schema", EvaluateEVAEConfig), ("robustness_schema", RobustnessConfig)):
         cs.store(name=name, node=node)
 
 

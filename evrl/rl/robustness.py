@@ -1,0 +1,223 @@
+"""Robustness sweeps (the paper's Fig. 4b-4f): fly trained policies under changed env conditions, cached per
+(checkpoint, condition), and draw each figure with its intervals.
+
+A :class:`Condition` is a set of ``env.*`` overrides (``control_hz``, ``course``, ``variant``, ``threshold``,
+``dead_pixels``, ``background_rate_hz``) and the camera keys it changes on purpose (an eVAE trained at 200 Hz
+and threshold 0.2 is evaluated at others: :func:`~evrl.rl.encoders.check_encoder_fits` must allow them).
+:func:`evaluate_condition` flies one policy under one condition (the held-out lane, a fresh layout every
+episode, ``num_envs`` episodes side by side) and caches the result as JSON, written atomically, under the
+checkpoint's SHA-256 and the condition's key: an interrupted sweep resumes where it stopped, and a changed
+checkpoint is never read from an old result. :data:`FIGURES` names the paper's five sweeps.
+
+Examples:
+    >>> [c.key for c in FIGURES["4e"].conditions][:2]
+    ['dead_pixels=0', 'dead_pixels=0.1']
+    >>> FIGURES["4b"].conditions[0].allow
+    ('control_hz',)
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import pathlib
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from evrl.checkpoints import atomic_write_bytes, file_sha256
+from evrl.rl.evaluation import wilson_interval
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Condition:
+    """``env`` overrides (``env.*`` keys of :class:`~evrl.rl.config.EnvConfig` without the prefix) and the camera
+    keys (``threshold``, ``control_hz``) that may differ from the encoder's training."""
+
+    env: dict
+    allow: tuple[str, ...] = ()
+
+    @property
+    def key(self) -> str:
+        """A canonical, file-safe name: ``k=v`` pairs sorted by key (``"course=cones,control_hz=45"``)."""
+        return ",".join(f"{k}={_fmt(v)}" for k, v in sorted(self.env.items())) or "as_trained"
+
+
+def _fmt(v) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+@dataclass(frozen=True)
+class Figure:
+    """One sweep: the conditions, the value on its x axis, and what the paper claims of it."""
+
+    name: str
+    title: str
+    axis: str                 # the env key on the x axis ("variant": categorical)
+    conditions: tuple[Condition, ...]
+    claim: str
+    group: str | None = None  # an env key whose values get panels of their own (4b: the course)
+    xlabel: str = ""
+
+
+def _sweep(key: str, values: Sequence, allow: tuple[str, ...] = (), extra: dict | None = None) -> tuple:
+    return tuple(Condition({**(extra or {}), key: v}, allow) for v in values)
+
+
+FIGURES: dict[str, Figure] = {f.name: f for f in (
+    Figure("4b", "control rate", "control_hz",
+           _sweep("control_hz", [45.0, 100.0, 200.0, 300.0, 400.0], ("control_hz",), {"course": "poles"})
+           + _sweep("control_hz", [45.0, 100.0, 200.0, 300.0, 400.0], ("control_hz",), {"course": "cones"}),
+           "BRP keeps its success at 400 Hz where EIP falls off", group="course", xlabel="control rate (Hz)"),
+    Figure("4c", "generalisation to unseen obstacles", "variant",
+           _sweep("variant", ["train", "texture", "shape", "texture_shape"]),
+           "BRPs beat EIP on unseen textures and shapes", xlabel="obstacle variant"),
+    Figure("4d", "event threshold", "threshold", _sweep("threshold", [0.1, 0.15, 0.2, 0.3, 0.4, 0.5], ("threshold",)),
+           "BRP holds up around the trained threshold (0.2)", xlabel="contrast threshold (log intensity)"),
+    Figure("4e", "dead pixels", "dead_pixels", _sweep("dead_pixels", [0.0, 0.1, 0.2, 0.3, 0.4, 0.5]),
+           "BRP is robust to 50% dead pixels", xlabel="fraction of dead pixels (one mask per episode)"),
+    Figure("4f", "background activity", "background_rate_hz",
+           _sweep("background_rate_hz", [0.0, 1.0, 5.0, 10.0, 20.0, 50.0]),
+           "BRP-full is more sensitive to noise than BRP-xy", xlabel="background activity (events / pixel / s)"),
+)}
+
+
+def evaluate_condition(checkpoint: str | pathlib.Path, condition: Condition, episodes: int, seed: int,
+                       num_envs: int, cache: str | pathlib.Path, policy: str = "greedy") -> dict:
+    """Success (with its Wilson 95% interval) and distance (mean +- SE) of ``checkpoint``'s policy over
+    ``episodes`` held-out episodes (a fresh layout each) under ``condition``; read from ``cache`` when it was
+    flown before (same checkpoint bytes, condition, episodes, seed and policy), written there otherwise."""
+    from evrl.rl.evaluation import evaluate
+    from evrl.rl.policy import load_policy
+
+    checkpoint = pathlib.Path(checkpoint)
+    digest = file_sha256(checkpoint)
+    path = pathlib.Path(cache) / digest[:16] / f"{condition.key}__n{episodes}_s{seed}_{policy}.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    t0 = time.perf_counter()
+    actor, env, cfg = load_policy(checkpoint, "heldout", seed=seed, num_envs=min(num_envs, episodes),
+                                  env_overrides={"heldout_layouts": "fresh", **condition.env},
+                                  allow_mismatch=condition.allow)
+    try:
+        result = evaluate(env, actor, episodes, seed, policy=policy)
+    finally:
+        env.close()
+    result.update(condition=condition.env, key=condition.key, checkpoint=str(checkpoint), checkpoint_sha256=digest,
+                  representation=cfg.representation.name, train_seed=cfg.seed, seed=seed, policy=policy,
+                  wall_s=time.perf_counter() - t0)
+    atomic_write_bytes(json.dumps(result, indent=1).encode(), path)
+    return result
+
+
+def run_sweep(figure: Figure, checkpoints: Sequence[str | pathlib.Path], episodes: int, seed: int, num_envs: int,
+              cache: str | pathlib.Path, progress: bool = True) -> list[dict]:
+    """Every (checkpoint, condition) of ``figure``, cached ones read back; a tqdm bar counts them."""
+    from tqdm.auto import tqdm
+
+    jobs = [(c, cond) for c in checkpoints for cond in figure.conditions]
+    rows = []
+    for ckpt, cond in tqdm(jobs, desc=f"fig {figure.name}", unit="condition", disable=not progress):
+        rows.append(evaluate_condition(ckpt, cond, episodes, seed, num_envs, cache))
+    return rows
+
+
+@dataclass
+class SeriesPoint:
+    """One representation at one condition: the seeds' success rates and distances, pooled."""
+
+    successes: list[int] = field(default_factory=list)
+    episodes: list[int] = field(default_factory=list)
+    distances: list[float] = field(default_factory=list)
+    distance_se: list[float] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        rates = [k / n for k, n in zip(self.successes, self.episodes)]
+        k, n = sum(self.successes), sum(self.episodes)
+        low, high = wilson_interval(k, n)
+        s = len(rates)
+        mean_d = sum(self.distances) / s
+        se_d = (math.sqrt(sum((d - mean_d) ** 2 for d in self.distances) / (s - 1) / s) if s > 1
+                else self.distance_se[0])
+        return {"seeds": s, "success": sum(rates) / s, "success_ci95": [low, high], "distance": mean_d,
+                "distance_se": se_d}
+
+
+def aggregate(rows: Sequence[dict], figure: Figure) -> dict[tuple[str, str | None], dict]:
+    """``{(representation, group value): {condition value: SeriesPoint.summary()}}``: the mean success across
+    seeds with the Wilson 95% interval of all their episodes pooled, and the mean distance with the standard
+    error across seeds (across episodes when there is one seed)."""
+    points: dict = {}
+    for r in rows:
+        series = (r["representation"], r["condition"].get(figure.group) if figure.group else None)
+        p = points.setdefault(series, {}).setdefault(r["condition"][figure.axis], SeriesPoint())
+        p.successes.append(round(r["success_rate"] * r["episodes"]))
+        p.episodes.append(r["episodes"])
+        p.distances.append(r["mean_distance"])
+        p.distance_se.append(r["mean_distance_se"])
+    return {s: {x: p.summary() for x, p in xs.items()} for s, xs in points.items()}
+
+
+def write_figure(rows: Sequence[dict], figure: Figure, png: str | pathlib.Path, md: str | pathlib.Path,
+                 command: str = "") -> dict:
+    """The figure (success rate with its interval, and distance, against the condition; one line per
+    representation, panels per group) and its markdown table (per representation and seed, and aggregated)."""
+    from evrl.plots import _plt
+
+    agg = aggregate(rows, figure)
+    plt = _plt()
+    groups = sorted({g for _, g in agg}, key=str)
+    fig, axes = plt.subplots(2, len(groups), figsize=(4.6 * len(groups), 6.4), squeeze=False, sharex="col")
+    order = [c.env[figure.axis] for c in figure.conditions]
+    xs_all = list(dict.fromkeys(order))
+    categorical = not all(isinstance(x, (int, float)) for x in xs_all)
+    for j, g in enumerate(groups):
+        for (rep, gg), pts in sorted(agg.items(), key=lambda kv: kv[0][0]):
+            if gg != g:
+                continue
+            xs = [x for x in xs_all if x in pts]
+            pos = [xs_all.index(x) for x in xs] if categorical else xs
+            s = [pts[x]["success"] for x in xs]
+            lo = [pts[x]["success"] - pts[x]["success_ci95"][0] for x in xs]
+            hi = [pts[x]["success_ci95"][1] - pts[x]["success"] for x in xs]
+            axes[0, j].errorbar(pos, s, yerr=[lo, hi], marker="o", capsize=3, label=rep)
+            axes[1, j].errorbar(pos, [pts[x]["distance"] for x in xs], yerr=[pts[x]["distance_se"] for x in xs],
+                                marker="o", capsize=3, label=rep)
+        axes[0, j].set_ylim(-0.03, 1.03)
+        axes[0, j].set_ylabel("success rate (95% Wilson)")
+        axes[1, j].set_ylabel("distance (m, +- SE)")
+        axes[1, j].set_xlabel(figure.xlabel or figure.axis)
+        axes[0, j].set_title(f"{figure.group}={g}" if figure.group else figure.title, fontsize=10)
+        if categorical:
+            axes[1, j].set_xticks(range(len(xs_all)), [str(x) for x in xs_all])
+        axes[0, j].legend(fontsize=8)
+    fig.suptitle(f"Fig. {figure.name}: {figure.title}", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+    lines = [f"# Fig. {figure.name}: {figure.title}", "", f"![fig{figure.name}]({pathlib.Path(png).name})", "",
+             f"The paper's claim: {figure.claim}.", "",
+             f"Regenerate: `{command}`" if command else "", "",
+             "## Per representation (mean across seeds; success: Wilson 95% interval of the pooled episodes; "
+             "distance: standard error across seeds)", "",
+             f"| representation | {figure.group or ''} | {figure.axis} | seeds | success | 95% CI | distance (m) |",
+             "|---|---|---|---|---|---|---|"]
+    for (rep, g), pts in sorted(agg.items(), key=lambda kv: (kv[0][0], str(kv[0][1]))):
+        for x in xs_all:
+            if x in pts:
+                p = pts[x]
+                lines.append(f"| {rep} | {'' if g is None else g} | {x} | {p['seeds']} | {p['success']:.2f} | "
+                             f"{p['success_ci95'][0]:.2f}-{p['success_ci95'][1]:.2f} | {p['distance']:.1f} +- "
+                             f"{p['distance_se']:.1f} |")
+    lines += ["", "## Per run", "", "| representation | train seed | condition | episodes | success | 95% CI | "
+              "distance (m) | wall (s) |", "|---|---|---|---|---|---|---|---|"]
+    for r in sorted(rows, key=lambda r: (r["representation"], r["train_seed"], r["key"])):
+        lo, hi = r["success_ci95"]
+        lines.append(f"| {r['representation']} | {r['train_seed']} | {r['key']} | {r['episodes']} | "
+                     f"{r['success_rate']:.2f} | {lo:.2f}-{hi:.2f} | {r['mean_distance']:.1f} +- "
+                     f"{r['mean_distance_se']:.1f} | {r['wall_s']:.0f} |")
+    atomic_write_bytes(("\n".join(lines) + "\n").encode(), md)
+    return {"png": str(png), "md": str(md), "series": {f"{k[0]}|{k[1]}": v for k, v in agg.items()}}

@@ -1,0 +1,58 @@
+"""The paper's robustness experiments (Fig. 4b-4f): trained policies flown under changed conditions.
+
+    python recipes/robustness.py figure=4e runs=[outputs/brp_s0,outputs/brp_s1,outputs/eip_s0]   # dead pixels
+    python recipes/robustness.py figure=4b runs=[...] episodes=40      # control rate 45-400 Hz, poles and cones
+    python recipes/robustness.py figure=4c runs=[...] episodes=20      # unseen textures and shapes
+    python recipes/robustness.py figure=4d runs=[...]                  # event threshold 0.1-0.5
+    python recipes/robustness.py figure=4f runs=[...]                  # background activity
+
+Method: (1) each run's delivered policy (``checkpoints/best.pt``) is rebuilt from its checkpoint alone; (2) for
+every condition of the figure (``evrl.rl.robustness.FIGURES``: env overrides such as ``dead_pixels=0.3``; the
+camera keys a condition changes on purpose are allowed to differ from the encoder's training) it flies
+``episodes`` episodes on the held-out lane, a fresh layout each, from ``seed``; each result is cached under the
+checkpoint's SHA-256, so an interrupted sweep resumes; (3) per representation, the mean success across its seeds
+with the Wilson 95% interval of the pooled episodes, and the distance with its standard error, are drawn against
+the condition into ``{out}/fig{figure}.png``, with the tables in ``{out}/fig{figure}.md``.
+"""
+from __future__ import annotations
+
+import os
+import pathlib
+import sys
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before torchrl / mujoco are imported
+
+import hydra
+from omegaconf import DictConfig
+
+from evrl.rl.config import register_configs, to_config
+from evrl.rl.robustness import FIGURES, run_sweep, write_figure
+from evrl.rl.threads import set_threads
+
+register_configs()
+
+
+@hydra.main(version_base="1.3", config_path="config/robustness", config_name="config")
+def main(composed: DictConfig) -> dict:
+    cfg = to_config(composed)
+    set_threads(cfg.threads)
+    figure = FIGURES[cfg.figure]
+    checkpoints = []
+    for run in cfg.runs:
+        path = pathlib.Path(run) / "checkpoints" / cfg.checkpoint
+        if not path.is_file():
+            raise FileNotFoundError(f"runs: {run!r} has no checkpoints/{cfg.checkpoint}; expected a ppo_brp.py run "
+                                    f"directory.")
+        checkpoints.append(path)
+    rows = run_sweep(figure, checkpoints, cfg.episodes, cfg.seed, cfg.num_envs, cfg.cache, cfg.progress)
+    out = pathlib.Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    command = "python recipes/robustness.py " + " ".join(sys.argv[1:])
+    result = write_figure(rows, figure, out / f"fig{cfg.figure}.png", out / f"fig{cfg.figure}.md", command)
+    print(f"Fig. {cfg.figure} ({figure.title}): {len(rows)} evaluations of {len(checkpoints)} run(s); "
+          f"{result['png']}, {result['md']}")
+    return result
+
+
+if __name__ == "__main__":
+    main()

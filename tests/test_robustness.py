@@ -1,0 +1,47 @@
+"""evrl.rl.robustness: condition keys, the figures' conditions, the aggregation arithmetic and the figure files.
+(Flying real policies under every override: tests/test_recipes.py::test_robustness_*.)"""
+from __future__ import annotations
+
+import pytest
+
+from evrl.rl.config import EnvConfig
+from evrl.rl.evaluation import wilson_interval
+from evrl.rl.robustness import FIGURES, Condition, aggregate, write_figure
+
+
+def test_every_figure_condition_is_a_valid_env_config():
+    for fig in FIGURES.values():
+        assert len({c.key for c in fig.conditions}) == len(fig.conditions), fig.name
+        for c in fig.conditions:
+            EnvConfig(**c.env)  # type and range checks of every override
+            assert fig.axis in c.env and (fig.group is None or fig.group in c.env)
+    assert {c.env["control_hz"] for c in FIGURES["4b"].conditions} >= {45.0, 100.0, 200.0, 300.0, 400.0}
+    assert max(c.env["dead_pixels"] for c in FIGURES["4e"].conditions) == 0.5
+    assert Condition({"threshold": 0.3, "course": "cones"}).key == "course=cones,threshold=0.3"
+
+
+def _row(rep, seed, x, k, n, d, se=1.0):
+    return {"representation": rep, "train_seed": seed, "condition": {"dead_pixels": x}, "key": f"dead_pixels={x}",
+            "success_rate": k / n, "episodes": n, "success_ci95": list(wilson_interval(k, n)), "mean_distance": d,
+            "mean_distance_se": se, "wall_s": 1.0}
+
+
+def test_aggregate_pools_episodes_for_the_interval_and_seeds_for_the_distance_error():
+    rows = [_row("full", 0, 0.0, 30, 40, 90.0), _row("full", 1, 0.0, 20, 40, 70.0), _row("full", 2, 0.0, 40, 40, 80.0),
+            _row("eip", 0, 0.0, 10, 40, 50.0, se=4.0)]
+    agg = aggregate(rows, FIGURES["4e"])
+    full = agg[("full", None)][0.0]
+    assert full["seeds"] == 3 and full["success"] == pytest.approx(0.75)
+    assert full["success_ci95"] == pytest.approx(list(wilson_interval(90, 120)))
+    assert full["distance"] == pytest.approx(80.0) and full["distance_se"] == pytest.approx(10.0 / 3 ** 0.5)
+    assert agg[("eip", None)][0.0]["distance_se"] == 4.0  # one seed: the episodes' standard error
+
+
+def test_write_figure_writes_the_png_and_both_tables(tmp_path):
+    rows = [_row(rep, s, x, k, 10, 50.0 + k) for rep in ("full", "eip") for s in (0, 1)
+            for x, k in ((0.0, 9), (0.3, 6), (0.5, 3))]
+    res = write_figure(rows, FIGURES["4e"], tmp_path / "f.png", tmp_path / "f.md", "python recipes/robustness.py")
+    text = (tmp_path / "f.md").read_text()
+    assert (tmp_path / "f.png").stat().st_size > 10_000 and "| full |  | 0.3 | 2 | 0.60 |" in text
+    assert text.count("| eip | 1 |") == 3 and "python recipes/robustness.py" in text
+    assert set(res["series"]) == {"full|None", "eip|None"}
