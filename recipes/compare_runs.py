@@ -13,44 +13,17 @@ beside the figure.
 """
 from __future__ import annotations
 
-import json
 import pathlib
 
 import hydra
-import numpy as np
 from omegaconf import DictConfig
 
 from evrl.checkpoints import atomic_write_bytes
 from evrl.plots import curves
-from evrl.rl import load_ppo_checkpoint, untrained_baseline
+from evrl.rl.comparison import load_run, running_mean
 from evrl.rl.config import register_configs, to_config
-from evrl.rl.evaluation import result_name
 
 register_configs()
-
-
-def load_run(run: str | pathlib.Path) -> dict:
-    """A run's config, history and (when present) its summary and unseen-layout evaluations."""
-    run = pathlib.Path(run)
-    ckpt_path = run / "checkpoints" / "last.pt"
-    if not ckpt_path.is_file():
-        raise FileNotFoundError(f"runs: {str(run)!r} has no checkpoints/last.pt; expected a ppo_brp.py run directory.")
-    ckpt = load_ppo_checkpoint(ckpt_path)
-    read = (lambda p: json.loads(p.read_text()) if p.is_file() else None)
-    summary = read(run / "summary.json") or {"untrained": untrained_baseline(ckpt["history"])}
-    delivered = summary.get("checkpoint", "last.pt")  # the unseen-layout evaluations of the policy the run delivered
-    return {"dir": run, "config": ckpt["config"], "frames": int(ckpt["frames"]), "history": ckpt["history"],
-            "summary": summary, "eval_train": read(run / result_name("train", "fresh", delivered)),
-            "eval_fresh": read(run / result_name("heldout", "fresh", delivered))}
-
-
-def _running_mean(x, y, n: int) -> tuple[list, list]:
-    """``y`` averaged over windows of ``n`` consecutive points, at each window's last ``x``."""
-    y = np.asarray(y, dtype=np.float64)
-    n = min(n, len(y))  # a short run: one window over all of it
-    if n == 0:
-        return [], []
-    return list(x[n - 1:]), np.convolve(y, np.ones(n) / n, mode="valid").tolist()
 
 
 def _rate(v: float) -> str:
@@ -114,7 +87,7 @@ def main(composed: DictConfig) -> dict:
     first = loaded[0]["config"]
     smooth = cfg.smooth
     curves({f"training episode return (mean of {smooth} rollouts)" if smooth > 1 else "training episode return":
-            {k: _running_mean(r["history"]["frames"], r["history"]["train_return"], smooth) for k, r in runs.items()},
+            {k: running_mean(r["history"]["frames"], r["history"]["train_return"], smooth) for k, r in runs.items()},
             "periodic success rate": {k: (r["history"]["eval_frames"], r["history"]["success"])
                                       for k, r in runs.items()},
             "periodic mean distance (m)": {k: (r["history"]["eval_frames"], r["history"]["distance"])

@@ -391,6 +391,21 @@ class RobustnessConfig:
 
 
 @dataclass
+class CompareRepresentationsConfig:
+    """``recipes/compare_representations.py``: the representations figure (Fig. 4a) and table of many runs."""
+
+    runs: list[str] = field(default_factory=list)  # ppo_brp.py run directories, any representations and seeds
+    out: str = "docs/results/fig4a"     # {out}.png and {out}.md
+    title: str | None = None
+    smooth: int = 10                    # the training-return panel's running mean, in rollouts
+
+    def __post_init__(self):
+        if not self.runs:
+            raise ValueError("runs must list ppo_brp.py run directories, e.g. runs=[outputs/a,outputs/b]; got [].")
+        _positive("smooth", self.smooth)
+
+
+@dataclass
 class CompareRunsConfig:
     """``recipes/compare_runs.py``: curves and a table of several runs."""
 
@@ -424,7 +439,8 @@ def register_configs() -> None:
         "hydra": {"run": {"dir": "."}, "output_subdir": None, "job": {"chdir": False}}})
     for name, node in (("ppo_brp_schema", PPOBRPConfig), ("train_evae_schema", TrainEVAEConfig),
                        ("evaluate_schema", EvaluateConfig), ("compare_runs_schema", CompareRunsConfig),
-                       ("evaluate_evae_schema", EvaluateEVAEConfig), ("robustness_schema", RobustnessConfig)):
+                       ("evaluate_evae_schema", EvaluateEVAEConfig), ("robustness_schema", RobustnessConfig),
+                       ("compare_representations_schema", CompareRepresentationsConfig)):
         cs.store(name=name, node=node)
 
 

@@ -8,8 +8,9 @@ the events are, and a latent probe of what the env knows and a policy needs.
   ``k`` highest-scoring pixels with the ``k`` pixels that had an event (a threshold-free IoU).
 * :func:`latent_probe`: regressions from a latent to per-step labels (the lane offset, the nearest visible
   obstacle's distance and bearing; :data:`evrl.data.collect.LABEL_NAMES`), fit on some episodes and scored by R²
-  on the others, linear (least squares) and a small MLP; :func:`evaluate_evae` runs both on an eVAE and on a
-  random untrained eVAE of the same shape, the control that says what pretraining added.
+  on the others, linear (least squares) and a small MLP; :func:`evaluate_evae` runs both on an eVAE, on a
+  random untrained eVAE of the same shape (the control that says what pretraining added) and on the raw event
+  counts of an 8x8 grid (:func:`event_count_grid`: what the events tell a probe without any learning).
 
 Examples:
     >>> import torch
@@ -197,6 +198,24 @@ def encode_steps(model, ds, index: torch.Tensor | None = None, chunk: int = 1024
     return torch.cat(mus), torch.cat(recons), torch.cat(targets)
 
 
+@torch.no_grad()
+def event_count_grid(ds, cells: int = 8, chunk: int = 1024) -> torch.Tensor:
+    """A reference input for the probe: each step's events counted on a ``cells x cells`` grid, ``log1p`` of the
+    counts, ``[S, cells**2]`` (64 numbers for 8x8): what a probe reads from the raw event image without any
+    learning, so the latent's R² can be read against it."""
+    from evrl.transforms.frames import event_frame
+
+    w, h = ds.sensor_size
+    if w % cells or h % cells:
+        raise ValueError(f"cells={cells} must divide the sensor size {ds.sensor_size}.")
+    out = []
+    for part in torch.arange(len(ds)).split(chunk):
+        values, offsets, window = ds.steps(part, relative=True)
+        img = event_frame(values, offsets, window.float(), w, h, "count").sum(1, keepdim=True)
+        out.append(torch.log1p(torch.nn.functional.avg_pool2d(img, (h // cells, w // cells)) * (h * w) / cells ** 2))
+    return torch.cat(out).flatten(1)
+
+
 def course_of_steps(ds) -> list[str]:
     """The course of each step of a :func:`~evrl.data.collect.collect_events` dataset (its metadata's
     ``course_steps``, or the even split that collection makes when an older dataset lacks them)."""
@@ -231,6 +250,8 @@ def evaluate_evae(model, ds, random_model=None, seed: int = 0, mlp: bool = True)
         mu_r, _, _ = encode_steps(random_model, ds)
         result["probe"]["random_evae"] = latent_probe(mu_r, labels, episodes, ds.label_names, seed=seed, mlp=mlp)
         result["latent_std"] = {"evae": mu.std(0).tolist(), "random_evae": mu_r.std(0).tolist()}
+    grid = event_count_grid(ds, cells=8)
+    result["probe"]["event_image_8x8"] = latent_probe(grid, labels, episodes, ds.label_names, seed=seed, mlp=mlp)
     result["label_names"] = ds.label_names
     result["events_per_window"] = float(ev.counts_to_offsets(steps["count"])[-1]) / max(len(ds), 1)
     return result

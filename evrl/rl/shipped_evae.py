@@ -64,10 +64,30 @@ SHIPPED_EVAES: tuple[ShippedEVAE, ...] = (
     ShippedEVAE(
         name="evae_full_200hz",
         file="evae_full_200hz.pt",
-        sha256="0" * 64,
-        command="python recipes/train_evae.py evae.window=step evae.batch_size=64 out=outputs/evae_full_200hz",
+        sha256="987cf35c5736c79e5b24bbcde7b82be50208700b4cc5e70432c57c1883753d75",
+        # what ppo_brp.py seed=0 pretrains by default (then exported weights-only with export_evae)
+        command="python recipes/train_evae.py evae.collect_steps=30000 evae.steps=3000 evae.batch_size=64 "
+                "evae.window=step evae.seed=0 threads=1 out=outputs/evae_full_200hz",
     ),
 )
+
+
+def export_evae(src: str | pathlib.Path, dst: str | pathlib.Path, **extra) -> str:
+    """Write the weights-only copy of a finished eVAE pretraining ``src`` (its ``checkpoints/last.pt``) to ``dst``
+    (atomically): config, weights, step and the training config, without the optimiser and RNG states a resume
+    needs. ``extra`` entries (the command that made it...) are added. Returns the new file's SHA-256, the value
+    its :class:`ShippedEVAE` records."""
+    from evrl.checkpoints import atomic_save
+    from evrl.rl.config import IMPLIED_BEFORE_KEY
+
+    ckpt = load_checkpoint(src, "evae")
+    train = dict(ckpt["train_config"])
+    for key, v in IMPLIED_BEFORE_KEY.items():  # a config saved before a key existed: the value it trained with
+        if key.startswith("evae."):
+            train.setdefault(key[len("evae."):], v)
+    atomic_save({"kind": "evae", "format": ckpt.get("format", 1), "config": ckpt["config"],
+                 "state_dict": ckpt["state_dict"], "step": ckpt["step"], "train_config": train, **extra}, dst)
+    return file_sha256(dst)
 
 
 def _mismatch(shipped: dict, cfg: EVAEConfig, camera_size: int, sensor_size) -> list[str]:

@@ -1,0 +1,141 @@
+"""Runs compared: a run directory's config, history and results (:func:`load_run`), and the representations
+figure and table (the paper's Fig. 4a): seeds of each representation averaged, with standard-error bands.
+
+Examples:
+    >>> import numpy as np
+    >>> grid, mean, se = mean_band([([0, 10], [0.0, 1.0]), ([0, 10], [1.0, 1.0])], points=3)
+    >>> grid.tolist(), mean.tolist(), [round(float(v), 3) for v in se]
+    ([0.0, 5.0, 10.0], [0.5, 0.75, 1.0], [0.5, 0.25, 0.0])
+"""
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+from collections.abc import Sequence
+
+import numpy as np
+
+from evrl.rl.evaluation import result_name
+
+
+def load_run(run: str | pathlib.Path) -> dict:
+    """A ``ppo_brp.py`` run's config, history and (when present) its summary and unseen-layout evaluations."""
+    from evrl.rl.runs import load_ppo_checkpoint, untrained_baseline
+
+    run = pathlib.Path(run)
+    ckpt_path = run / "checkpoints" / "last.pt"
+    if not ckpt_path.is_file():
+        raise FileNotFoundError(f"runs: {str(run)!r} has no checkpoints/last.pt; expected a ppo_brp.py run directory.")
+    ckpt = load_ppo_checkpoint(ckpt_path)
+    read = (lambda p: json.loads(p.read_text()) if p.is_file() else None)
+    summary = read(run / "summary.json") or {"untrained": untrained_baseline(ckpt["history"])}
+    delivered = summary.get("checkpoint", "last.pt")  # the unseen-layout evaluations of the policy the run delivered
+    return {"dir": run, "config": ckpt["config"], "frames": int(ckpt["frames"]), "history": ckpt["history"],
+            "summary": summary, "eval_train": read(run / result_name("train", "fresh", delivered)),
+            "eval_fresh": read(run / result_name("heldout", "fresh", delivered))}
+
+
+def running_mean(x: Sequence, y: Sequence, n: int) -> tuple[list, list]:
+    """``y`` averaged over windows of ``n`` consecutive points, at each window's last ``x``."""
+    y = np.asarray(y, dtype=np.float64)
+    n = min(n, len(y))  # a short run: one window over all of it
+    if n == 0:
+        return [], []
+    return list(x[n - 1:]), np.convolve(y, np.ones(n) / n, mode="valid").tolist()
+
+
+def mean_band(curves: Sequence[tuple[Sequence, Sequence]], points: int = 60):
+    """Curves ``(x, y)`` of several seeds on one grid (``points`` steps over the span they all cover, linear
+    interpolation): ``(grid, mean, standard error)``; the error is NaN with one curve."""
+    curves = [(np.asarray(x, float), np.asarray(y, float)) for x, y in curves if len(x)]
+    if not curves:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    lo, hi = max(x[0] for x, _ in curves), min(x[-1] for x, _ in curves)
+    grid = np.linspace(lo, hi, points) if hi > lo else np.array([lo])
+    ys = np.stack([np.interp(grid, x, y) for x, y in curves])
+    se = ys.std(0, ddof=1) / math.sqrt(len(ys)) if len(ys) > 1 else np.full(len(grid), np.nan)
+    return grid, ys.mean(0), se
+
+
+def group_by_representation(runs: Sequence[dict]) -> dict[str, list[dict]]:
+    """Loaded runs keyed by their ``representation.name``, each group sorted by seed."""
+    groups: dict[str, list[dict]] = {}
+    for r in runs:
+        groups.setdefault(r["config"]["representation"]["name"], []).append(r)
+    return {k: sorted(v, key=lambda r: r["config"]["seed"]) for k, v in groups.items()}
+
+
+def representations_figure(groups: dict[str, list[dict]], path: str | pathlib.Path, smooth: int = 10,
+                           title: str = "") -> None:
+    """Training return and validation success against env steps: per representation the mean across seeds with
+    a standard-error band, shared axes."""
+    from evrl.plots import _plt
+    from evrl.rl.representations import REPRESENTATIONS
+
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharex=True)
+    for name, runs in groups.items():
+        label = f"{REPRESENTATIONS[name].label if name in REPRESENTATIONS else name} ({len(runs)} seed" \
+                f"{'s' if len(runs) > 1 else ''})"
+        panels = ([running_mean(r["history"]["frames"], r["history"]["train_return"], smooth) for r in runs],
+                  [(r["history"]["eval_frames"], r["history"]["success"]) for r in runs])
+        for ax, series in zip(axes, panels):
+            grid, mean, se = mean_band(series)
+            if not grid.size:
+                continue
+            line, = ax.plot(grid, mean, label=label)
+            if len(runs) > 1:
+                ax.fill_between(grid, mean - se, mean + se, color=line.get_color(), alpha=0.2)
+    axes[0].set_ylabel(f"training episode return (mean of {smooth} rollouts)")
+    axes[1].set_ylabel("validation success rate")
+    axes[1].set_ylim(-0.03, 1.03)
+    for ax in axes:
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=8)
+    fig.suptitle(title or "representations: mean across seeds +- standard error", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _cell(value, fmt: str) -> str:
+    return "-" if value is None else format(value, fmt)
+
+
+def _mean_se(values: Sequence[float]) -> str:
+    v = [x for x in values if x is not None]
+    if not v:
+        return "-"
+    m = sum(v) / len(v)
+    if len(v) == 1:
+        return f"{m:.2f}"
+    se = math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1) / len(v))
+    return f"{m:.2f} +- {se:.2f}"
+
+
+def representations_table(groups: dict[str, list[dict]]) -> str:
+    """Markdown: per representation and seed, then per representation (mean +- standard error across seeds)."""
+    def get(d, k):
+        return None if d is None else d.get(k)
+
+    lines = ["| representation | seed | env steps | test success (95% CI) | fresh layouts success | test distance (m) | "
+             "selected at step | wall (min) | env steps/s |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, runs in groups.items():
+        for r in runs:
+            s = r["summary"]
+            ci = s.get("final_success_ci95")
+            test = "-" if ci is None else f"{s['final_success_rate']:.2f} ({ci[0]:.2f}-{ci[1]:.2f})"
+            lines.append(" | ".join([
+                f"| {name}", str(r["config"]["seed"]), f"{r['frames']:,}", test,
+                _cell(get(r["eval_fresh"], "success_rate"), ".2f"), _cell(s.get("final_mean_distance"), ".1f"),
+                str(s.get("selected_frames", "-")), _cell(s.get("wall_s") and s["wall_s"] / 60, ".0f"),
+                _cell(s.get("env_steps_per_s"), ".0f")]) + " |")
+    lines += ["", "| representation | seeds | test success | fresh layouts success | test distance (m) |",
+              "|---|---|---|---|---|"]
+    for name, runs in groups.items():
+        lines.append(f"| {name} | {len(runs)} | {_mean_se([r['summary'].get('final_success_rate') for r in runs])} | "
+                     f"{_mean_se([get(r['eval_fresh'], 'success_rate') for r in runs])} | "
+                     f"{_mean_se([r['summary'].get('final_mean_distance') for r in runs])} |")
+    return "\n".join(lines)

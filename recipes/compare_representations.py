@@ -1,0 +1,42 @@
+"""The paper's Fig. 4a: representations compared, the seeds of each averaged, from the run directories.
+
+    python recipes/compare_representations.py "runs=[outputs/fig4a/full_s0,outputs/fig4a/full_s1,outputs/fig4a/eip_s0]"
+    python recipes/compare_representations.py "runs=[...]" out=docs/results/fig4a
+
+Method: (1) each run directory gives its config (the representation and seed), history (training returns, the
+periodic validations) and, once finished, its summary (the held-out test of the delivered policy with its 95%
+interval, the selected step, wall time, env steps/s) and ``evaluate_brp.py layouts=fresh`` result where present;
+(2) runs are grouped by representation; per group, the training return and the validation success are put on
+one grid of env steps and drawn as the mean across seeds with a standard-error band, on shared axes
+(``{out}.png``); (3) the table, per representation and seed and then mean +- standard error per representation,
+is printed and written to ``{out}.md``.
+"""
+from __future__ import annotations
+
+import pathlib
+
+import hydra
+from omegaconf import DictConfig
+
+from evrl.checkpoints import atomic_write_bytes
+from evrl.rl.comparison import group_by_representation, load_run, representations_figure, representations_table
+from evrl.rl.config import register_configs, to_config
+
+register_configs()
+
+
+@hydra.main(version_base="1.3", config_path="config/compare_representations", config_name="config")
+def main(composed: DictConfig) -> dict:
+    cfg = to_config(composed)
+    groups = group_by_representation([load_run(r) for r in cfg.runs])
+    out = pathlib.Path(cfg.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    representations_figure(groups, out.with_suffix(".png"), cfg.smooth, cfg.title or "")
+    text = representations_table(groups)
+    atomic_write_bytes((text + "\n").encode(), out.with_suffix(".md"))
+    print(text)
+    return {"table": text, "figure": out.with_suffix(".png"), "groups": {k: len(v) for k, v in groups.items()}}
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,64 @@
+"""The shipped eVAE: its file verifies, fits the default run, and a damaged or unfitting file is refused."""
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from evrl.modules import EventVAE
+from evrl.rl.config import EVAEConfig, LoggerConfig
+from evrl.rl.encoders import choose_evae
+from evrl.rl.shipped_evae import SHIPPED_EVAES, export_evae, find_shipped_evae
+
+
+def test_the_shipped_file_verifies_loads_and_fits_the_default_run():
+    (shipped,) = [s for s in SHIPPED_EVAES if s.name == "evae_full_200hz"]
+    path = shipped.verified_path()
+    assert path.stat().st_size < 10 * 2**20  # weights only: a few MB
+    vae = EventVAE.load(path)
+    assert vae.config.use_polarity and vae.config.use_time and vae.config.sensor_size == (64, 64)
+    assert vae.config.extra == {"threshold": 0.2, "control_hz": 200.0}
+    assert find_shipped_evae(EVAEConfig()) == path  # the default ppo_brp pretraining's inputs, camera and shape
+    assert find_shipped_evae(EVAEConfig(seed=3, steps=10)) == path  # how it trains is not what must match
+
+
+@pytest.mark.parametrize("change", [{"threshold": 0.3}, {"control_hz": 100.0}, {"use_polarity": False},
+                                    {"use_time": False}, {"widths": [16, 32, 64]}])
+def test_a_run_with_another_camera_or_shape_does_not_get_it(change):
+    cfg = EVAEConfig(**change)
+    assert find_shipped_evae(cfg) is None
+    with pytest.raises(ValueError, match=f"{next(iter(change))}: shipped"):
+        find_shipped_evae(cfg, require=True)
+    assert find_shipped_evae(EVAEConfig(), camera_size=32) is None
+
+
+def test_a_damaged_file_is_refused_naming_both_hashes(tmp_path):
+    (shipped,) = SHIPPED_EVAES[:1]
+    broken = tmp_path / shipped.file
+    data = bytearray(shipped.path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    broken.write_bytes(bytes(data))
+    copy = dataclasses.replace(shipped, root=tmp_path)
+    with pytest.raises(ValueError, match=f"expected {shipped.sha256}"):
+        copy.verified_path()
+    with pytest.raises(ValueError, match="SHA-256"):
+        find_shipped_evae(EVAEConfig(), shipped_evaes=(copy,))
+
+
+def test_export_keeps_the_weights_and_drops_the_resume_state(tmp_path):
+    vae = EventVAE(sensor_size=(16, 16), widths=(4, 8, 8))
+    vae.save(tmp_path / "last.pt", step=7, optimizer={"big": torch.zeros(1000)}, train_config={"seed": 0})
+    sha = export_evae(tmp_path / "last.pt", tmp_path / "out.pt", command="x")
+    out = torch.load(tmp_path / "out.pt", weights_only=False)
+    assert "optimizer" not in out and out["command"] == "x" and out["step"] == 7 and len(sha) == 64
+    assert out["train_config"]["event_weight"] == 1.0  # keys newer than the run: the values it trained with
+    assert all(torch.equal(out["state_dict"][k], v) for k, v in vae.state_dict().items())
+
+
+def test_choose_evae_takes_the_shipped_one_unless_told_to_pretrain(tmp_path):
+    assert choose_evae(EVAEConfig(), "auto", tmp_path, LoggerConfig()) == SHIPPED_EVAES[0].path
+    assert choose_evae(EVAEConfig(), "shipped", tmp_path, LoggerConfig()) == SHIPPED_EVAES[0].path
+    with pytest.raises(ValueError, match="evae_source must be"):
+        choose_evae(EVAEConfig(), "sometimes", tmp_path, LoggerConfig())
+    assert not any(tmp_path.iterdir())  # nothing was pretrained
