@@ -118,7 +118,7 @@ def test_evaluate_evae_reports_every_course_and_the_random_control(heldout):
     result = evaluate_evae(EventVAE(cfg), heldout, EventVAE(cfg), seed=0, mlp=False)
     assert set(result["reconstruction"]) == {"all", "poles", "cones"}
     assert result["reconstruction"]["poles"]["windows"] == 80
-    assert set(result["probe"]) == {"evae", "random_evae"}
+    assert set(result["probe"]) == {"evae", "random_evae", "event_image_8x8"}
     assert set(result["probe"]["evae"]["linear"]) == set(LABEL_NAMES)
     unlabelled = EventDataset.create(heldout.path.parent / "plain", sensor_size=(16, 16))
     with pytest.raises(ValueError, match="no labels"):

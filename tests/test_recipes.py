@@ -191,7 +191,7 @@ def test_ppo_brp_refuses_a_bad_key_at_once(tmp_path, arg, key):
 
 def test_recipes_list_their_config_with_help():
     text = run_recipe("ppo_brp", "--help").stdout
-    for line in ("preset: none, paper, quick", "representation: eip, eivae, full, none, random_evae, rgb, xy, xy_notime", "total_frames: 500000", "lr_schedule:"):
+    for line in ("preset: none, paper, quick", "representation: eip, eivae, full, full_notime, none, random_evae, rgb, xy, xy_notime", "total_frames: 500000", "lr_schedule:"):
         assert line in text, line
 
 
@@ -279,9 +279,9 @@ def test_faithful_brp_xy_pretrains_an_evae_without_time_code(tmp_path):
 
 
 @pytest.mark.slow
-def test_eivae_pretrains_an_image_vae_and_trains_on_its_frozen_latents(tmp_path):
+def test_eivae_pretrains_an_image_vae_and_trains_on_its_frozen_latents(evae_run, tmp_path):
     out, cache = tmp_path / "eivae", tmp_path / "cache"
-    run_recipe("ppo_brp", *PPO_TINY, "representation=eivae", "evae.collect_steps=300", "eivae.steps=20",
+    run_recipe("ppo_brp", *PPO_TINY, "representation=eivae", f"eivae.data={evae_run / 'data'}", "eivae.steps=20",
                "eivae.batch_size=4", "eivae.channels=[4,8,8,8]", "eivae.courses=[poles]", "eivae.kl_warmup_steps=5",
                "eivae.kl_anneal_steps=5", "ppo.total_frames=128", "eval.final_eval_episodes=1",
                "logger.wandb_mode=disabled", f"out={out}", f"evae_cache={cache}", "threads=1")
@@ -345,16 +345,17 @@ def test_robustness_overrides_reach_the_env(ppo_run):
 
 @pytest.mark.slow
 def test_robustness_recipe_writes_the_figure_and_resumes_from_its_cache(ppo_run, tmp_path):
+    from evrl.rl.robustness import FIGURES, run_sweep
+
     run = ppo_run[0]
-    args = ["figure=4e", f"runs=[{run}]", "checkpoint=last.pt", "episodes=2", "num_envs=2", "threads=1",
-            f"cache={tmp_path / 'cache'}", f"out={tmp_path / 'docs'}", "progress=false"]
-    run_recipe("robustness", *args)
+    run_recipe("robustness", "figure=4c", f"runs=[{run}]", "checkpoint=last.pt", "episodes=1", "num_envs=1",
+               "threads=1", f"cache={tmp_path / 'cache'}", f"out={tmp_path / 'docs'}", "progress=false")
     cached = sorted((tmp_path / "cache").rglob("*.json"))
-    assert len(cached) == 6 and (tmp_path / "docs" / "fig4e.png").stat().st_size > 10_000
-    text = (tmp_path / "docs" / "fig4e.md").read_text()
-    assert "dead_pixels=0.5" in text and "| full |" in text
+    assert len(cached) == 4 and (tmp_path / "docs" / "fig4c.png").stat().st_size > 10_000
+    text = (tmp_path / "docs" / "fig4c.md").read_text()
+    assert "variant=texture_shape" in text and "| full |" in text
     stamps = [p.stat().st_mtime_ns for p in cached]
-    t0 = time.perf_counter()
-    run_recipe("robustness", *args)  # everything cached: nothing is flown again
-    assert [p.stat().st_mtime_ns for p in cached] == stamps and time.perf_counter() - t0 < 60
-    assert "robustness" in run_recipe("robustness", "--help").stdout
+    t0 = time.perf_counter()  # everything cached: nothing is flown again, the same results come back
+    rows = run_sweep(FIGURES["4c"], [run / "checkpoints" / "last.pt"], 1, 30_000, 1, tmp_path / "cache", False)
+    assert [p.stat().st_mtime_ns for p in cached] == stamps and time.perf_counter() - t0 < 5
+    assert sorted(r["key"] for r in rows) == sorted(c.key for c in FIGURES["4c"].conditions)

@@ -189,7 +189,7 @@ def test_eivae_representation_encodes_event_images_with_the_frozen_image_vae():
     vae = EventImageVAE(sensor_size=(64, 64), channels=(4, 8, 8, 8), extra={"threshold": 0.2, "control_hz": 200.0})
     payload = {**vae.payload(), "sha256": "x", "source": "test"}
     cfg = RepresentationConfig(name="eivae")
-    with pytest.raises(ValueError, match="needs a frozen eivae"):
+    with pytest.raises(ValueError, match="needs an EIVAE"):
         EnvFactory(EnvConfig(), cfg)
     with pytest.raises(ValueError, match="threshold"):
         check_encoder_fits(payload, EnvConfig(threshold=0.3), rep)

@@ -21,10 +21,12 @@ def test_the_shipped_file_verifies_loads_and_fits_the_default_run():
     assert vae.config.extra == {"threshold": 0.2, "control_hz": 200.0}
     assert find_shipped_evae(EVAEConfig()) == path  # the default ppo_brp pretraining's inputs, camera and shape
     assert find_shipped_evae(EVAEConfig(seed=3, steps=10)) == path  # how it trains is not what must match
+    notime = find_shipped_evae(EVAEConfig(use_time=False))  # representation=full_notime's
+    assert notime.name == "evae_full_notime_200hz.pt" and not EventVAE.load(notime).config.use_time
 
 
 @pytest.mark.parametrize("change", [{"threshold": 0.3}, {"control_hz": 100.0}, {"use_polarity": False},
-                                    {"use_time": False}, {"widths": [16, 32, 64]}])
+                                    {"use_time": False, "use_polarity": False}, {"widths": [16, 32, 64]}])
 def test_a_run_with_another_camera_or_shape_does_not_get_it(change):
     cfg = EVAEConfig(**change)
     assert find_shipped_evae(cfg) is None

@@ -60,8 +60,8 @@ class EnvFactory:
         self.rep = REPRESENTATIONS[self.representation.name]
         if self.rep.encoder_kind:
             if self.evae is None:
-                raise ValueError(f"representation {self.rep.name!r} needs a frozen {self.rep.encoder_kind}; got "
-                                 f"evae=None.")
+                what = {"evae": "an eVAE", "eivae": "an EIVAE"}[self.rep.encoder_kind]
+                raise ValueError(f"representation {self.rep.name!r} needs {what}; got evae=None.")
             check_encoder_fits(self.evae, self.env, self.rep, self.allow_mismatch)
 
     def base(self, lane: str, fresh_layouts: bool) -> EnvBase:

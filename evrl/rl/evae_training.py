@@ -9,19 +9,17 @@ from __future__ import annotations
 
 import logging
 import pathlib
-import time
 
 import torch
-from tqdm.auto import tqdm
 
 from evrl import events as ev
 from evrl.checkpoints import load_checkpoint
 from evrl.data import EventDataset, FixedCountWindows, FixedTimeWindows
 from evrl.data.collect import collect_events
-from evrl.loggers import RunLoggers
 from evrl.modules import EventVAE, EventVAEConfig
-from evrl.plots import curves, latent_traces, reconstruction_grid, sparsity_curve
-from evrl.rl.config import EVAEConfig, LoggerConfig, as_dict, value
+from evrl.plots import latent_traces, reconstruction_grid, sparsity_curve
+from evrl.rl.config import EVAEConfig, LoggerConfig, value
+from evrl.rl.vae_pretraining import fit_vae
 
 log = logging.getLogger(__name__)
 
@@ -122,51 +120,16 @@ def train_evae(cfg: EVAEConfig, out: str | pathlib.Path, logger: LoggerConfig | 
     ckpt = load_checkpoint(resume, "evae") if resume else None
     model = EventVAE.from_payload(ckpt) if ckpt else build_model(cfg, ds.sensor_size)
     sampler = make_sampler(cfg, ds, cfg.batch_size, model.config.target_mode, seed=cfg.seed)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    start = 0
-    if ckpt:
-        optimizer.load_state_dict(ckpt["optimizer"])
-        sampler.generator.set_state(ckpt["sampler_rng"])
-        torch.set_rng_state(ckpt["torch_rng"])
-        start = int(ckpt["step"])
-    logs = RunLoggers(out, "train_evae", value(logger.wandb_mode), config=as_dict(cfg),
-                      run_id=ckpt.get("wandb_run_id") if ckpt else None)
-
-    def save(step: int) -> None:
-        model.save(ckpt_path, step=step, optimizer=optimizer.state_dict(), sampler_rng=sampler.generator.get_state(),
-                   torch_rng=torch.get_rng_state(), train_config=as_dict(cfg), wandb_run_id=logs.run_id)
 
     # 3. training: reconstruction + annealed KL
-    history = {"step": [], "recon": [], "kl": [], "events_s": []}
-    bar = tqdm(range(start, cfg.steps), desc="eVAE", unit="step", disable=not logger.progress, initial=start,
-               total=cfg.steps)
-    t_last, n_events = time.perf_counter(), 0
-    for step in bar:
-        batch = sampler.sample()
+    def forward(batch):
         values, offsets = ev.to_csr(batch["events"])
         recon, mu, logvar = model(values, offsets, batch["event_window"])
-        losses = model.loss(recon, batch["target"], mu, logvar, model.config.kl_weight(step))
-        optimizer.zero_grad()
-        losses["loss"].backward()
-        optimizer.step()
-        n_events += values.shape[0]
-        if (step + 1) % logger.log_every == 0 or step + 1 == cfg.steps:
-            rate = n_events / (time.perf_counter() - t_last)
-            t_last, n_events = time.perf_counter(), 0
-            scalars = {"recon": float(losses["recon"].detach()), "kl": float(losses["kl"].detach()),
-                       "kl_weight": model.config.kl_weight(step), "events_per_s": rate}
-            logs.log(scalars, step + 1)
-            for k, v in (("step", step + 1), ("recon", scalars["recon"]), ("kl", scalars["kl"]), ("events_s", rate)):
-                history[k].append(v)
-            bar.set_postfix(recon=f"{scalars['recon']:.4f}", kl=f"{scalars['kl']:.2f}")
-        if (step + 1) % logger.checkpoint_every == 0 or step + 1 == cfg.steps:
-            save(step + 1)
-    bar.close()
+        return recon, batch["target"], mu, logvar, values.shape[0]
+
+    history, logs = fit_vae(model, sampler, forward, cfg, out, logger, ckpt, "train_evae", "eVAE", "events")
 
     # 4. figures a researcher looks at first
     result = write_figures(model, ds, cfg, out)
-    if history["step"]:
-        curves({"reconstruction loss": (history["step"], history["recon"]), "KL": (history["step"], history["kl"])},
-               out / "training_curves.png", "optimiser step", "eVAE training", logy=("reconstruction loss",))
     logs.close()
     return {"checkpoint": ckpt_path, "history": history, "model": model, **result}

@@ -227,6 +227,8 @@ register(Representation("random_evae", "random eVAE: BRP-full's inputs through a
                         evae_weights="random"))
 register(Representation("xy_notime", "BRP-xy (paper code): eVAE latents of (x, y) events without the time code, the "
                         "latest three stacked", False, use_time=False))
+register(Representation("full_notime", "BRP-full (paper code): eVAE latents of (x, y, p) events without the time "
+                        "code, the latest three stacked", True, use_time=False))
 register(Blind("none", "blind: the lateral offset alone, no camera (a control)", use_time=None))
 register(ImageRepresentation("eip", "EIP: a CNN on the latest three event images (signed polarity), trained end to end",
                              use_time=None, source="events", frame_mode="polarity"))

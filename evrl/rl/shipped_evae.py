@@ -69,6 +69,16 @@ SHIPPED_EVAES: tuple[ShippedEVAE, ...] = (
         command="python recipes/train_evae.py evae.collect_steps=30000 evae.steps=3000 evae.batch_size=64 "
                 "evae.window=step evae.seed=0 threads=1 out=outputs/evae_full_200hz",
     ),
+    ShippedEVAE(
+        name="evae_full_notime_200hz",
+        file="evae_full_notime_200hz.pt",
+        sha256="46689320af5231667a1de92cb69ca45434bcbf3e2790dae6d5a26469911c0e3d",
+        # representation=full_notime: no time code, the unsigned latest-event target, event pixels weighted 5x
+        # (docs/results/evae.md: the one eVAE whose latent reads the obstacles' bearing better than an untrained one)
+        command="python recipes/train_evae.py evae.collect_steps=30000 evae.steps=3000 evae.batch_size=64 "
+                "evae.window=step evae.use_time=false evae.target_mode=recency evae.event_weight=5 evae.seed=0 "
+                "threads=1 out=outputs/evae_full_notime_200hz",
+    ),
 )
 
 

@@ -4,7 +4,7 @@ defaults:
   - ppo_brp_schema
   - evrl_hydra              # run directory = out, log to the terminal (evrl/rl/config.py)
   - _self_
-  - representation: full    # full (BRP-full) | xy (BRP-xy, time-coded) | xy_notime (BRP-xy as the paper code) | eip | rgb | eivae | random_evae, none (controls)
+  - representation: full    # full (BRP-full) | full_notime (BRP-full, no time code) | xy (BRP-xy, time-coded) | xy_notime (BRP-xy as the paper code) | eip | rgb | eivae | random_evae, none (controls)
   - preset: none            # none (today's defaults) | quick (a few minutes) | paper (the paper code's PPO settings)
   - override hydra/job_logging: stdout
 
