@@ -150,3 +150,29 @@ def test_background_activity_gives_each_env_its_own_stream():
 
     stepped, reset = env1_noise([0.0, 0.01]), env1_noise([0.0, 0.0])  # env 0 stepped, or reset (no noise)
     assert stepped.shape[0] > 0 and torch.equal(stepped, reset)
+
+
+def test_pixel_dropout_per_step_masks_are_redrawn_every_step_with_the_exact_count():
+    """redraw="step" (the paper code's semantics): each step its own mask of round(p * H * W) dead pixels, online
+    and offline; over many steps every pixel fires at some point (none is permanently blind)."""
+    w, h = 8, 8
+    drop = PixelDropout(p=0.5, sensor_size=(w, h), seed=2, redraw="step")
+    values, offsets = _every_pixel(w, h, n_envs=2)
+    td = TensorDict(events=ev.from_csr(values, offsets), batch_size=[2])
+    drop._reset(TensorDict(batch_size=[2]), td.clone())
+    kept = []
+    for _ in range(20):
+        v, o = ev.to_csr(drop._call(td.clone())["events"])
+        assert o.diff().tolist() == [32, 32]
+        kept.append(v[: int(o[1])])
+    assert not torch.equal(kept[0], kept[1])
+    fired = torch.zeros(w * h, dtype=torch.bool)
+    for v in kept:
+        fired[(v[:, 1] * w + v[:, 0]).long()] = True
+    assert bool(fired.all())
+    offline = ev.pack_into(TensorDict(batch_size=[1, 2]), "events", values, offsets)
+    out = PixelDropout(p=0.5, sensor_size=(w, h), seed=0, redraw="step")(offline)
+    s0, s1 = (ev.to_csr(out[0, i]["events"])[0] for i in range(2))
+    assert s0.shape[0] == s1.shape[0] == 32 and not torch.equal(s0, s1)
+    with pytest.raises(ValueError, match="redraw must be"):
+        PixelDropout(p=0.5, redraw="event")

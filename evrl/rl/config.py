@@ -112,7 +112,8 @@ class EnvConfig:
     train_lane: int | None = None       # None: a random training lane per episode; k: lane k alone (the paper's code)
     randomize_layout: bool = True       # training lanes get fresh obstacle positions at every reset
     heldout_layouts: Layouts = Layouts.fixed  # evaluation: the held-out lane's one layout, or a fresh one per episode
-    dead_pixels: float = 0.0            # fraction of dead pixels (PixelDropout, one mask per episode)
+    dead_pixels: float = 0.0            # fraction of dead pixels (PixelDropout)
+    dead_pixel_redraw: str = "episode"  # episode: one mask per episode (a sensor's); step: a new mask every step
     background_rate_hz: float = 0.0     # background-activity noise per pixel (BackgroundActivity)
     num_envs: int = 8                   # courses stepped together (a SerialEnv)
 
@@ -121,6 +122,8 @@ class EnvConfig:
         _positive("env.speed", self.speed)
         _positive("env.threshold", self.threshold)
         _positive("env.num_envs", self.num_envs)
+        if self.dead_pixel_redraw not in ("episode", "step"):
+            raise ValueError(f"env.dead_pixel_redraw must be episode or step, got {self.dead_pixel_redraw!r}.")
         if not 0.0 <= self.dead_pixels <= 1.0:
             raise ValueError(f"env.dead_pixels must be a fraction in [0, 1], got {self.dead_pixels!r}.")
         if self.background_rate_hz < 0:
@@ -457,7 +460,7 @@ def as_dict(cfg) -> dict:
 # Keys added after checkpoints were written, with the value every run before them had in effect (not a newer
 # default): a checkpoint that lacks them is read with these, exactly what it was trained with.
 IMPLIED_BEFORE_KEY = {"evae.use_time": True, "evae.context_norm": True, "evae.recon_loss": None,
-                      "evae.target_mode": None, "evae.event_weight": 1.0, "evae_source": "pretrain",
+                      "evae.target_mode": None, "evae.event_weight": 1.0, "evae_source": "pretrain", "env.dead_pixel_redraw": "episode",
                       **{f"eivae.{k}": v for k, v in dataclasses.asdict(EIVAEConfig()).items()}}
 
 

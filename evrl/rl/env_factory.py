@@ -88,7 +88,7 @@ class EnvFactory:
         if self.rep.uses_events:
             transforms.append(EventSimulator(self.env.threshold, seed=seed))
             if self.env.dead_pixels:
-                transforms.append(PixelDropout(self.env.dead_pixels, seed=seed))
+                transforms.append(PixelDropout(self.env.dead_pixels, seed=seed, redraw=self.env.dead_pixel_redraw))
             if self.env.background_rate_hz:
                 transforms.append(BackgroundActivity(self.env.background_rate_hz, seed=seed))
         transforms += self.rep.observation_transforms(self.representation, self.evae)

@@ -11,7 +11,7 @@ checkpoint is never read from an old result. :data:`FIGURES` names the paper's f
 
 Examples:
     >>> [c.key for c in FIGURES["4e"].conditions][:2]
-    ['dead_pixels=0', 'dead_pixels=0.1']
+    ['dead_pixel_redraw=episode,dead_pixels=0', 'dead_pixel_redraw=episode,dead_pixels=0.1']
     >>> FIGURES["4b"].conditions[0].allow
     ('control_hz',)
 """
@@ -76,8 +76,12 @@ FIGURES: dict[str, Figure] = {f.name: f for f in (
            "BRPs beat EIP on unseen textures and shapes", xlabel="obstacle variant"),
     Figure("4d", "event threshold", "threshold", _sweep("threshold", [0.1, 0.15, 0.2, 0.3, 0.4, 0.5], ("threshold",)),
            "BRP holds up around the trained threshold (0.2)", xlabel="contrast threshold (log intensity)"),
-    Figure("4e", "dead pixels", "dead_pixels", _sweep("dead_pixels", [0.0, 0.1, 0.2, 0.3, 0.4, 0.5]),
-           "BRP is robust to 50% dead pixels", xlabel="fraction of dead pixels (one mask per episode)"),
+    Figure("4e", "dead pixels", "dead_pixels",
+           _sweep("dead_pixels", [0.0, 0.1, 0.2, 0.3, 0.4, 0.5], extra={"dead_pixel_redraw": "episode"})
+           + _sweep("dead_pixels", [0.1, 0.3, 0.5], extra={"dead_pixel_redraw": "step"}),
+           "BRP is robust to 50% dead pixels", group="dead_pixel_redraw",
+           xlabel="fraction of dead pixels (episode: one mask per episode, a sensor's; step: a new mask every "
+                  "step, the paper code's)"),
     Figure("4f", "background activity", "background_rate_hz",
            _sweep("background_rate_hz", [0.0, 1.0, 5.0, 10.0, 20.0, 50.0]),
            "BRP-full is more sensitive to noise than BRP-xy", xlabel="background activity (events / pixel / s)"),

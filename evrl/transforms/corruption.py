@@ -18,16 +18,19 @@ from evrl.transforms._common import (
 
 
 class PixelDropout(EventTransform):
-    """Dead pixels: a per-env set of pixels that never fire, drawn afresh at every reset.
+    """Dead pixels: a per-env set of pixels that never fire, drawn afresh at every reset (or every step).
 
-    The paper's "induced sparsity": ``p=0.5`` kills exactly ``round(0.5 * H * W)`` pixels of each env for
-    the whole episode (the mask is fixed per episode, not drawn per event). Offline, each trajectory of a
-    ``[*B, T]`` batch gets its own mask.
+    ``p=0.5`` kills exactly ``round(0.5 * H * W)`` pixels of each env. ``redraw="episode"`` (default) fixes the
+    mask for the whole episode, as a sensor's dead pixels are; offline, each trajectory of a ``[*B, T]`` batch
+    gets its own mask. ``redraw="step"`` draws a new mask at every step (offline: for every step of a
+    trajectory), as the paper's code did for its "induced sparsity" (it then indexed the mask ``x * y``, a bug
+    not reproduced here): a per-step mask thins the stream without leaving pixels permanently blind.
 
     Args:
         p: fraction of dead pixels, in [0, 1].
         sensor_size: ``(width, height)``; read from the parent env's ``"pixels"`` spec when omitted.
         seed: seeds the masks.
+        redraw: ``"episode"`` or ``"step"``: when a new mask is drawn.
         in_keys / out_keys: the events key (default ``"events"``, rewritten in place).
 
     Examples:
@@ -43,11 +46,14 @@ class PixelDropout(EventTransform):
     """
 
     def __init__(self, p: float, sensor_size: tuple[int, int] | None = None, seed: int | None = None,
-                 in_keys=("events",), out_keys=None):
+                 in_keys=("events",), out_keys=None, redraw: str = "episode"):
         super().__init__(in_keys, out_keys or in_keys)
         self.p = check_positive("p", p)
         if self.p > 1:
             raise ValueError(f"p must be a fraction of pixels in [0, 1], got {p}.")
+        if redraw not in ("episode", "step"):
+            raise ValueError(f"redraw must be 'episode' or 'step', got {redraw!r}.")
+        self.redraw = redraw
         self.sensor_size = sensor_size
         self._generator = make_generator(seed)
         self.dead: torch.Tensor | None = None  # [N, H * W] bool, True = dead
@@ -71,7 +77,9 @@ class PixelDropout(EventTransform):
     def _transform_events(self, td: TensorDictBase, traj_len: int | None) -> TensorDictBase:
         values, offsets = self.read_events(td)
         n_seg = offsets.numel() - 1
-        if traj_len is None:
+        if self.redraw == "step":  # every step (segment) its own mask, online and offline
+            dead, env = self.draw_masks(n_seg), ev.segment_ids(offsets)
+        elif traj_len is None:
             if self.dead is None:
                 raise RuntimeError("PixelDropout was stepped before any reset; call env.reset() first.")
             dead, env = self.dead, ev.segment_ids(offsets)
