@@ -17,6 +17,11 @@ logger = logging.getLogger(__name__)
 LABEL_NAMES = ("lateral", "obstacle_distance", "obstacle_bearing")
 
 
+def even_split(total: int, parts: int) -> list[int]:
+    """``total`` steps over ``parts`` courses, the first ``total % parts`` one more (how collection splits them)."""
+    return [total // parts + (i < total % parts) for i in range(parts)]
+
+
 class StickyRandomPolicy:
     """Random discrete actions that persist: each step keeps the last action with probability ``1 - p_switch``
     (wanders across the lane instead of jittering around a straight line)."""
@@ -63,7 +68,7 @@ def collect_events(
 
     if steps < 1:
         raise ValueError(f"steps must be positive, got {steps}.")
-    per_course = [steps // len(courses) + (i < steps % len(courses)) for i in range(len(courses))]
+    per_course = even_split(steps, len(courses))
     ds = EventDataset.create(path, sensor_size=(camera_size, camera_size), overwrite=overwrite,
                              label_names=LABEL_NAMES if labels else (), courses=list(courses), control_hz=control_hz,
                              threshold=threshold, seed=seed, lane=lane, randomize_layout=randomize_layout,

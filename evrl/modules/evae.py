@@ -40,6 +40,26 @@ def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
     return (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(-1)).mean()
 
 
+def vae_loss(recon: torch.Tensor, target: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor, kl_weight: float,
+             kind: str, event_weight: float = 1.0) -> dict[str, torch.Tensor]:
+    """``{"loss", "recon", "kl"}``: :func:`reconstruction_loss` + ``kl_weight`` x :func:`kl_divergence`."""
+    rec = reconstruction_loss(recon, target, kind, event_weight)
+    kl = kl_divergence(mu, logvar)
+    return {"loss": rec + kl_weight * kl, "recon": rec, "kl": kl}
+
+
+def reparameterise(mu: torch.Tensor, logvar: torch.Tensor, sample: bool = True) -> torch.Tensor:
+    """``z = mu + eps * exp(logvar / 2)`` with ``eps ~ N(0, I)`` when ``sample``, else ``mu``."""
+    return mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if sample else mu
+
+
+def kl_schedule(step: int, warmup_steps: int, anneal_steps: int, max_weight: float) -> float:
+    """The KL weight at ``step``: 0 for ``warmup_steps``, then linear up to ``max_weight`` over ``anneal_steps``."""
+    if step < warmup_steps:
+        return 0.0
+    return max_weight * min(1.0, (step - warmup_steps) / max(anneal_steps, 1))
+
+
 @dataclass
 class EventVAEConfig:
     """Everything needed to rebuild an :class:`EventVAE` (stored in every checkpoint).
@@ -119,10 +139,7 @@ class EventVAEConfig:
         return cls(**{"context_norm": False, **config})
 
     def kl_weight(self, step: int) -> float:
-        if step < self.kl_warmup_steps:
-            return 0.0
-        ramp = (step - self.kl_warmup_steps) / max(self.kl_anneal_steps, 1)
-        return self.kl_max_weight * min(1.0, ramp)
+        return kl_schedule(step, self.kl_warmup_steps, self.kl_anneal_steps, self.kl_max_weight)
 
 
 class EventVAE(nn.Module):
@@ -180,15 +197,12 @@ class EventVAE(nn.Module):
     def forward(self, values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor, sample: bool = True):
         """``(reconstruction, mu, logvar)``; ``z`` is sampled when ``sample`` else ``z = mu``."""
         mu, logvar = self.encode(values, offsets, window)
-        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if sample else mu
-        return self.decode(z), mu, logvar
+        return self.decode(reparameterise(mu, logvar, sample)), mu, logvar
 
     def loss(self, recon: torch.Tensor, target: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor,
              kl_weight: float) -> dict[str, torch.Tensor]:
         """Reconstruction (mean per pixel) + ``kl_weight`` times the KL to N(0, I) (mean over windows)."""
-        rec = reconstruction_loss(recon, target, self.config.recon_loss, self.config.event_weight)
-        kl = kl_divergence(mu, logvar)
-        return {"loss": rec + kl_weight * kl, "recon": rec, "kl": kl}
+        return vae_loss(recon, target, mu, logvar, kl_weight, self.config.recon_loss, self.config.event_weight)
 
     # ------------------------------------------------------------------ TensorDict interfaces
     def encoder_module(self, in_keys=("events", "event_window"), out_keys=("latent",)) -> TensorDictModule:

@@ -14,7 +14,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from evrl.checkpoints import atomic_save, load_checkpoint
-from evrl.modules.evae import RECON_LOSSES, kl_divergence, reconstruction_loss
+from evrl.modules.evae import RECON_LOSSES, kl_schedule, reparameterise, vae_loss
 
 SIGNED_MODES = ("polarity", "time_weighted")
 UNSIGNED_MODES = ("recency",)
@@ -70,10 +70,7 @@ class EventImageVAEConfig:
         return self.frame_mode in SIGNED_MODES
 
     def kl_weight(self, step: int) -> float:
-        if step < self.kl_warmup_steps:
-            return 0.0
-        ramp = (step - self.kl_warmup_steps) / max(self.kl_anneal_steps, 1)
-        return self.kl_max_weight * min(1.0, ramp)
+        return kl_schedule(step, self.kl_warmup_steps, self.kl_anneal_steps, self.kl_max_weight)
 
 
 class EventImageVAE(nn.Module):
@@ -130,15 +127,12 @@ class EventImageVAE(nn.Module):
     def forward(self, image: torch.Tensor, sample: bool = True):
         """``(reconstruction, mu, logvar)``; ``z`` is sampled when ``sample`` else ``z = mu``."""
         mu, logvar = self.encode(image)
-        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if sample else mu
-        return self.decode(z), mu, logvar
+        return self.decode(reparameterise(mu, logvar, sample)), mu, logvar
 
     def loss(self, recon: torch.Tensor, target: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor,
              kl_weight: float) -> dict[str, torch.Tensor]:
         """Reconstruction (weighted mean per pixel) + ``kl_weight`` times the KL to N(0, I), as the eVAE's."""
-        rec = reconstruction_loss(recon, target, self.config.recon_loss, self.config.event_weight)
-        kl = kl_divergence(mu, logvar)
-        return {"loss": rec + kl_weight * kl, "recon": rec, "kl": kl}
+        return vae_loss(recon, target, mu, logvar, kl_weight, self.config.recon_loss, self.config.event_weight)
 
     # ------------------------------------------------------------------ TensorDict interfaces and files
     def encoder_module(self, in_keys=("frame",), out_keys=("latent",)) -> TensorDictModule:

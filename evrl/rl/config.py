@@ -460,7 +460,8 @@ def as_dict(cfg) -> dict:
 # Keys added after checkpoints were written, with the value every run before them had in effect (not a newer
 # default): a checkpoint that lacks them is read with these, exactly what it was trained with.
 IMPLIED_BEFORE_KEY = {"evae.use_time": True, "evae.context_norm": True, "evae.recon_loss": None,
-                      "evae.target_mode": None, "evae.event_weight": 1.0, "evae_source": "pretrain", "env.dead_pixel_redraw": "episode",
+                      "evae.target_mode": None, "evae.event_weight": 1.0, "evae_source": "pretrain",
+                      "env.dead_pixel_redraw": "episode",
                       **{f"eivae.{k}": v for k, v in dataclasses.asdict(EIVAEConfig()).items()}}
 
 

@@ -24,9 +24,7 @@ CAMERA_KEYS = ("threshold", "control_hz")
 
 def evae_payload(path: str | pathlib.Path) -> dict:
     """An eVAE checkpoint's config and weights, with the file's SHA-256 and path (what policy checkpoints embed)."""
-    ckpt = load_checkpoint(path, "evae")
-    return {"config": ckpt["config"], "state_dict": ckpt["state_dict"], "sha256": file_sha256(path),
-            "source": str(path)}
+    return encoder_payload(path, "evae")
 
 
 def check_encoder_fits(evae: dict, env: EnvConfig, rep: Representation, allow: tuple[str, ...] = ()) -> None:
@@ -93,11 +91,10 @@ def _pretrained(cfg, cache, logger, kind: str, train) -> pathlib.Path:
 def encoder_payload(path: str | pathlib.Path, kind: str) -> dict:
     """A frozen encoder checkpoint's payload as policy checkpoints embed it: :func:`evae_payload` (``"evae"``) or
     the EIVAE's (``"eivae"``: its ``kind``, config and weights, the file's SHA-256 and path)."""
-    if kind == "evae":
-        return evae_payload(path)
     ckpt = load_checkpoint(path, kind)
-    return {"kind": kind, "config": ckpt["config"], "state_dict": ckpt["state_dict"], "sha256": file_sha256(path),
-            "source": str(path)}
+    payload = {"config": ckpt["config"], "state_dict": ckpt["state_dict"], "sha256": file_sha256(path),
+               "source": str(path)}
+    return payload if kind == "evae" else {"kind": kind, **payload}  # eVAE payloads predate the kind entry
 
 
 def choose_evae(cfg: EVAEConfig, source: str, cache: str | pathlib.Path, logger: LoggerConfig,

@@ -178,9 +178,10 @@ def latent_probe(latents: torch.Tensor, labels: torch.Tensor, groups: torch.Tens
 
 
 @torch.no_grad()
-def encode_steps(model, ds, index: torch.Tensor | None = None, chunk: int = 1024):
+def encode_steps(model, ds, index: torch.Tensor | None = None, chunk: int = 1024, decode: bool = True):
     """``(mu [S, D], reconstruction [S, 1, H, W], target [S, 1, H, W])`` of the dataset's steps (one control period
-    each, as a policy's encoder sees them), targets of the eVAE's own ``target_mode``."""
+    each, as a policy's encoder sees them), targets of the eVAE's own ``target_mode``; ``decode=False``: ``mu``
+    alone (reconstruction and target None)."""
     from evrl.transforms.frames import event_frame
 
     index = torch.arange(len(ds)) if index is None else torch.as_tensor(index)
@@ -192,9 +193,12 @@ def encode_steps(model, ds, index: torch.Tensor | None = None, chunk: int = 1024
         values, offsets, window = ds.steps(part, relative=True)
         mu, _ = model.encode(values, offsets, window)
         mus.append(mu)
-        recons.append(model.decode(mu))
-        targets.append(event_frame(values, offsets, window.float(), w, h, model.config.target_mode))
+        if decode:
+            recons.append(model.decode(mu))
+            targets.append(event_frame(values, offsets, window.float(), w, h, model.config.target_mode))
     model.train(was_training)
+    if not decode:
+        return torch.cat(mus), None, None
     return torch.cat(mus), torch.cat(recons), torch.cat(targets)
 
 
@@ -225,8 +229,9 @@ def course_of_steps(ds) -> list[str]:
         raise ValueError(f"{ds.path} records no courses in its metadata: it was not written by collect_events.")
     counts = meta.get("course_steps")
     if counts is None:
-        n = len(ds)
-        counts = [n // len(courses) + (i < n % len(courses)) for i in range(len(courses))]
+        from evrl.data.collect import even_split
+
+        counts = even_split(len(ds), len(courses))
     if sum(counts) != len(ds):
         raise ValueError(f"{ds.path}: course_steps {counts} do not add up to its {len(ds)} steps.")
     return [c for c, k in zip(courses, counts) for _ in range(k)]
@@ -247,7 +252,7 @@ def evaluate_evae(model, ds, random_model=None, seed: int = 0, mlp: bool = True)
         result["reconstruction"][c] = reconstruction_metrics(recon[rows], target[rows])
     result["probe"]["evae"] = latent_probe(mu, labels, episodes, ds.label_names, seed=seed, mlp=mlp)
     if random_model is not None:
-        mu_r, _, _ = encode_steps(random_model, ds)
+        mu_r, _, _ = encode_steps(random_model, ds, decode=False)
         result["probe"]["random_evae"] = latent_probe(mu_r, labels, episodes, ds.label_names, seed=seed, mlp=mlp)
         result["latent_std"] = {"evae": mu.std(0).tolist(), "random_evae": mu_r.std(0).tolist()}
     grid = event_count_grid(ds, cells=8)

@@ -80,13 +80,7 @@ class Representation:
         from evrl.transforms import EventEncoder
 
         vae = EventVAE.from_payload(evae)
-        stack_key = "latent_stack" if cfg.lateral_obs else "observation"
-        transforms = [EventEncoder(vae.encoder_module(), vae.config.latent_dim),
-                      CatFrames(N=cfg.frame_stack, dim=-1, in_keys=["latent"], out_keys=[stack_key]),
-                      ExcludeTransform("events", "pixels", "latent")]
-        if cfg.lateral_obs:
-            transforms.append(CatTensors(in_keys=["latent_stack", "lateral"], out_key="observation"))
-        return transforms
+        return _stack_latents(cfg, [EventEncoder(vae.encoder_module(), vae.config.latent_dim)], ["events", "pixels"])
 
     def make_models(self, cfg: RepresentationConfig, observation_spec, action_spec) -> tuple[ProbabilisticActor,
                                                                                               ValueOperator]:
@@ -96,6 +90,17 @@ class Representation:
                          activation_class=nn.Tanh)
         value_net = MLP(in_features=obs_dim, out_features=1, num_cells=list(cfg.hidden), activation_class=nn.Tanh)
         return _actor_critic(policy_net, value_net, ["observation"], action_spec)
+
+
+def _stack_latents(cfg: RepresentationConfig, encode: list[Transform], drop: list[str]) -> list[Transform]:
+    """``encode`` (transforms that write ``"latent"``), the ``frame_stack`` latest latents stacked (CatFrames),
+    ``drop`` and the latent excluded, the lateral offset appended when observed: ``"observation"``."""
+    stack_key = "latent_stack" if cfg.lateral_obs else "observation"
+    transforms = [*encode, CatFrames(N=cfg.frame_stack, dim=-1, in_keys=["latent"], out_keys=[stack_key]),
+                  ExcludeTransform(*drop, "latent")]
+    if cfg.lateral_obs:
+        transforms.append(CatTensors(in_keys=["latent_stack", "lateral"], out_key="observation"))
+    return transforms
 
 
 def _actor_critic(policy_net: nn.Module, value_net: nn.Module, in_keys: list[str], action_spec):
@@ -199,14 +204,9 @@ class ImageVAERepresentation(Representation):
         if vae.config.frame_mode != self.frame_mode:
             raise ValueError(f"the EIVAE encodes {vae.config.frame_mode!r} images, representation {self.name!r} "
                              f"makes {self.frame_mode!r} ones.")
-        stack_key = "latent_stack" if cfg.lateral_obs else "observation"
-        transforms = [EventsToFrame(self.frame_mode, out_keys=["frame"]),
-                      EventEncoder(vae.encoder_module(("frame",), ("latent",)), vae.config.latent_dim),
-                      CatFrames(N=cfg.frame_stack, dim=-1, in_keys=["latent"], out_keys=[stack_key]),
-                      ExcludeTransform("events", "pixels", "frame", "latent")]
-        if cfg.lateral_obs:
-            transforms.append(CatTensors(in_keys=["latent_stack", "lateral"], out_key="observation"))
-        return transforms
+        return _stack_latents(cfg, [EventsToFrame(self.frame_mode, out_keys=["frame"]),
+                                    EventEncoder(vae.encoder_module(("frame",), ("latent",)), vae.config.latent_dim)],
+                              ["events", "pixels", "frame"])
 
 
 REPRESENTATIONS: dict[str, Representation] = {}
