@@ -2,6 +2,7 @@
 
     python recipes/compare_representations.py "runs=[outputs/fig4a/full_s0,outputs/fig4a/full_s1,outputs/fig4a/eip_s0]"
     python recipes/compare_representations.py "runs=[...]" out=docs/results/fig4a
+    python recipes/compare_representations.py runs=[runs/fig4a]   # a multirun: ppo_brp.py -m ... out=runs/fig4a
 
 Method: (1) each run directory gives its config (the representation and seed), history (training returns, the
 periodic validations) and, once finished, its summary (the held-out test of the delivered policy with its 95%
@@ -19,7 +20,7 @@ import hydra
 from omegaconf import DictConfig
 
 from evrl.checkpoints import atomic_write_bytes
-from evrl.rl.comparison import group_by_representation, load_run, representations_figure, representations_table
+from evrl.rl.comparison import expand_runs, group_by_representation, load_run, representations_figure, representations_table
 from evrl.rl.config import register_configs, to_config
 
 register_configs()
@@ -28,7 +29,7 @@ register_configs()
 @hydra.main(version_base="1.3", config_path="config/compare_representations", config_name="config")
 def main(composed: DictConfig) -> dict:
     cfg = to_config(composed)
-    groups = group_by_representation([load_run(r) for r in cfg.runs])
+    groups = group_by_representation([load_run(r) for r in expand_runs(cfg.runs)])
     out = pathlib.Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     representations_figure(groups, out.with_suffix(".png"), cfg.smooth, cfg.title or "")

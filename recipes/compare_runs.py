@@ -2,6 +2,7 @@
 
     python recipes/compare_runs.py runs=[outputs/ppo_brp_seed0,outputs/ppo_brp_seed1,outputs/ppo_brp_seed2]
     python recipes/compare_runs.py runs=[outputs/a,outputs/b] "labels=[lr 3e-4,lr 1e-4]" out=cmp.png
+    python recipes/compare_runs.py runs=[outputs/ppo_brp]      # every job of a multirun (ppo_brp.py -m seed=0,1,2)
 
 Method: (1) each run directory's ``checkpoints/last.pt`` gives its config and history (training returns, the
 periodic validations); its ``summary.json`` (written when a run finishes) the final test of the delivered policy
@@ -20,7 +21,7 @@ from omegaconf import DictConfig
 
 from evrl.checkpoints import atomic_write_bytes
 from evrl.plots import curves
-from evrl.rl.comparison import load_run, running_mean
+from evrl.rl.comparison import expand_runs, load_run, running_mean
 from evrl.rl.config import register_configs, to_config
 
 register_configs()
@@ -77,7 +78,10 @@ def table(runs: dict[str, dict]) -> str:
 @hydra.main(version_base="1.3", config_path="config/compare_runs", config_name="config")
 def main(composed: DictConfig) -> dict:
     cfg = to_config(composed)
-    loaded = [load_run(r) for r in cfg.runs]
+    loaded = [load_run(r) for r in expand_runs(cfg.runs)]
+    if cfg.labels and len(cfg.labels) != len(loaded):
+        raise ValueError(f"labels must give one label per run; runs={list(cfg.runs)} hold {len(loaded)} runs, "
+                         f"labels={list(cfg.labels)!r}.")
     labels = list(cfg.labels) or [f"seed {r['config']['seed']}" for r in loaded]
     if len(set(labels)) != len(labels):
         raise ValueError(f"labels must be distinct (pass labels=[...]), got {labels!r}.")

@@ -82,7 +82,7 @@ def main(composed: DictConfig) -> dict:
     elif cfg.representation.obs_norm_steps and rep.normalise:
         factory.obs_norm = factory.observation_stats(cfg.representation.obs_norm_steps, cfg.seed + 777,
                                                      cfg.env.num_envs)
-    env_fn = functools.partial(factory.make, "train", cfg.seed, cfg.env.num_envs)
+    make_train_env = functools.partial(factory.make, "train")  # built where the collector steps it (collector.kind)
     probe = factory.make("train", cfg.seed, 1)
 
     # 3. models: policy and value networks on the representation's observation
@@ -97,7 +97,7 @@ def main(composed: DictConfig) -> dict:
     # 4. PPO: collect, GAE, clipped surrogate; validate, select, checkpoint (a checkpoint flies anywhere alone)
     config = as_dict(cfg)
     meta = {"config": config, "env_id": ENV_ID, "evae": evae, "obs_norm": factory.obs_norm}
-    trainer = PPOTrainer(cfg, actor, critic, env_fn, validation_env, out, meta, max_steps, resume)
+    trainer = PPOTrainer(cfg, actor, critic, make_train_env, validation_env, out, meta, max_steps, resume)
     atomic_write_bytes(json.dumps(config, indent=2).encode(), out / "config.json")
     trainer.train()
 

@@ -25,6 +25,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before torchrl / mujoco are importe
 import hydra
 from omegaconf import DictConfig
 
+from evrl.rl.comparison import expand_runs
 from evrl.rl.config import register_configs, to_config
 from evrl.rl.robustness import FIGURES, run_sweep, write_figure
 from evrl.rl.threads import set_threads
@@ -38,10 +39,10 @@ def main(composed: DictConfig) -> dict:
     set_threads(cfg.threads)
     figure = FIGURES[cfg.figure]
     checkpoints = []
-    for run in cfg.runs:
-        path = pathlib.Path(run) / "checkpoints" / cfg.checkpoint
+    for run in expand_runs(cfg.runs):  # run directories, or a multirun's out (every run below it)
+        path = run / "checkpoints" / cfg.checkpoint
         if not path.is_file():
-            raise FileNotFoundError(f"runs: {run!r} has no checkpoints/{cfg.checkpoint}; expected a ppo_brp.py run "
+            raise FileNotFoundError(f"runs: {str(run)!r} has no checkpoints/{cfg.checkpoint}; expected a ppo_brp.py run "
                                     f"directory.")
         checkpoints.append(path)
     rows = run_sweep(figure, checkpoints, cfg.episodes, cfg.seed, cfg.num_envs, cfg.cache, cfg.progress)

@@ -22,6 +22,7 @@ from omegaconf import DictConfig
 
 from evrl.rl.config import register_configs, to_config
 from evrl.rl.evae_training import train_evae
+from evrl.rl.sweeps import job_out
 from evrl.rl.threads import set_threads
 
 register_configs()
@@ -30,6 +31,8 @@ register_configs()
 @hydra.main(version_base="1.3", config_path="config/train_evae", config_name="config")
 def main(composed: DictConfig) -> None:
     cfg = to_config(composed)
+    if not cfg.resume:  # a multirun job's own directory (a resumed run keeps its saved out)
+        cfg.out = job_out(cfg.out)
     set_threads(cfg.threads)
     result = train_evae(cfg.evae, cfg.out, cfg.logger, resume=cfg.resume)
     recon = result["history"]["recon"]

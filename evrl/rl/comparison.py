@@ -19,6 +19,26 @@ import numpy as np
 from evrl.rl.evaluation import result_name
 
 
+def expand_runs(paths: Sequence[str | pathlib.Path]) -> list[pathlib.Path]:
+    """Run directories from run directories and sweep directories (a Hydra multirun's ``out``), in the given order.
+
+    A path with ``checkpoints/last.pt`` is a run; any other directory stands for every run below it (sorted; a
+    multirun's job directories, ``evrl.rl.sweeps``); a path that is neither, or a sweep with no run yet, is an
+    error naming it.
+    """
+    runs = []
+    for path in map(pathlib.Path, paths):
+        if (path / "checkpoints" / "last.pt").is_file():
+            runs.append(path)
+            continue
+        found = sorted(p.parent.parent for p in path.glob("**/checkpoints/last.pt")) if path.is_dir() else []
+        if not found:
+            raise FileNotFoundError(f"runs: {str(path)!r} is neither a ppo_brp.py run directory (with "
+                                    f"checkpoints/last.pt) nor a directory of runs (a multirun's out).")
+        runs.extend(found)
+    return runs
+
+
 def load_run(run: str | pathlib.Path) -> dict:
     """A ``ppo_brp.py`` run's config, history and (when present) its summary and unseen-layout evaluations."""
     from evrl.rl.runs import load_ppo_checkpoint, untrained_baseline

@@ -81,6 +81,13 @@ class EVAESource(str, enum.Enum):
     pretrain = "pretrain"  # pretrain with the run's evae keys (cached by their hash)
 
 
+class CollectorKind(str, enum.Enum):
+    single = "single"            # TorchRL's Collector: the training envs step in this process
+    multi_sync = "multi_sync"    # MultiSyncCollector: worker processes, every rollout a stack of all workers'
+    multi_async = "multi_async"  # MultiAsyncCollector: worker processes, each rollout one worker's, first come
+    ray = "ray"                  # torchrl.collectors.distributed.RayCollector: Ray actors, on this machine or a cluster
+
+
 class WandbMode(str, enum.Enum):
     offline = "offline"
     online = "online"
@@ -287,6 +294,30 @@ class LoggerConfig:
 
 
 @dataclass
+class CollectorConfig:
+    """Where the training envs step (evrl.rl.collectors): in this process, in worker processes, or on Ray actors.
+
+    Every worker builds ``env.num_envs`` courses with the whole observation pipeline (simulator, corruption,
+    encoder), so only observations (25 floats a step for BRP) and the policy's weights cross between processes.
+    """
+
+    kind: CollectorKind = CollectorKind.single
+    workers: int = 1                    # worker processes (multi_*) or Ray collector actors (ray)
+    worker_threads: int = 1             # intra-op threads of each worker (its simulator, encoder and policy)
+    ray_address: str | None = None      # ray: None starts a local Ray instance; "auto" or host:port joins a cluster
+    ray_num_cpus: int | None = None     # ray, local instance: the CPUs it may use (None: Ray counts them)
+    ray_sync: bool = True               # ray: every rollout gathers all actors' (on-policy); false: first come
+
+    def __post_init__(self):
+        _positive("collector.workers", self.workers)
+        _positive("collector.worker_threads", self.worker_threads)
+        _positive("collector.ray_num_cpus", self.ray_num_cpus, allow_none=True)
+        if value(self.kind) == "single" and self.workers != 1:
+            raise ValueError(f"collector.workers={self.workers} needs a multi-process collector (collector=multi_sync,"
+                             f" multi_async or ray); collector=single steps its envs in this process.")
+
+
+@dataclass
 class PPOBRPConfig:
     """``recipes/ppo_brp.py``: PPO on a representation of the drone's event camera."""
 
@@ -302,6 +333,7 @@ class PPOBRPConfig:
     eivae: EIVAEConfig = field(default_factory=EIVAEConfig)  # representation eivae's pretraining (cached by hash)
     evae_cache: str = "outputs/evae_cache"  # pretrained eVAEs, one directory per config hash (evae-{hash}/evae.pt)
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    collector: CollectorConfig = field(default_factory=CollectorConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     evae_logger: LoggerConfig = field(default_factory=lambda: LoggerConfig(checkpoint_every=500))  # the pretraining's
@@ -397,7 +429,7 @@ class RobustnessConfig:
 class CompareRepresentationsConfig:
     """``recipes/compare_representations.py``: the representations figure (Fig. 4a) and table of many runs."""
 
-    runs: list[str] = field(default_factory=list)  # ppo_brp.py run directories, any representations and seeds
+    runs: list[str] = field(default_factory=list)  # ppo_brp.py run or multirun directories, any representations/seeds
     out: str = "docs/results/fig4a"     # {out}.png and {out}.md
     title: str | None = None
     smooth: int = 10                    # the training-return panel's running mean, in rollouts
@@ -412,8 +444,8 @@ class CompareRepresentationsConfig:
 class CompareRunsConfig:
     """``recipes/compare_runs.py``: curves and a table of several runs."""
 
-    runs: list[str] = field(default_factory=list)
-    labels: list[str] = field(default_factory=list)
+    runs: list[str] = field(default_factory=list)  # run directories, or sweep directories (every run below them)
+    labels: list[str] = field(default_factory=list)  # one per run (after sweeps expand); default: "seed N"
     out: str = "outputs/compare_runs.png"
     title: str | None = None
     smooth: int = 10                    # the training-return panel's running mean, in rollouts
@@ -422,13 +454,33 @@ class CompareRunsConfig:
         if not self.runs:
             raise ValueError("runs must list ppo_brp.py run directories, e.g. runs=[outputs/a,outputs/b]; got [].")
         _positive("smooth", self.smooth)
-        if self.labels and len(self.labels) != len(self.runs):
-            raise ValueError(f"labels must give one label per run ({len(self.runs)}), got {self.labels!r}.")
 
 
 def value(x) -> str:
     """An enum member's value (a config's choice as the plain string it was given as); other values unchanged."""
     return x.value if isinstance(x, enum.Enum) else x
+
+
+def job_dir_name(overrides: str, num: int | str) -> str:
+    """A multirun job's directory name: its overrides (``representation=eip,seed=1``; a ``/`` in a value becomes
+    ``_``), or ``job{num}-{hash}`` where they would make a name over 120 characters.
+
+    Examples:
+        >>> job_dir_name("representation=eip,seed=1", 3), job_dir_name("", 0)
+        ('representation=eip,seed=1', 'job0')
+        >>> job_dir_name("representation.evae=runs/a/evae.pt", 1)
+        'representation.evae=runs_a_evae.pt'
+    """
+    name = str(overrides).replace("/", "_") or f"job{num}"
+    return name if len(name) <= 120 else f"job{num}-{hashlib.sha256(name.encode()).hexdigest()[:10]}"
+
+
+# the training recipes' multirun subdirectory (resolved where the launcher runs the job: evrl.rl.config is imported)
+OmegaConf.register_new_resolver("evrl_job_dir", job_dir_name, replace=True)
+
+# keys that do not change what a run computes, left out of a multirun job's directory name
+SWEEP_NAME_EXCLUDES = ("out", "threads", "logger.progress", "logger.wandb_mode", "evae_logger.progress",
+                       "evae_logger.wandb_mode", "evae_cache")
 
 
 def register_configs() -> None:
@@ -440,6 +492,11 @@ def register_configs() -> None:
     # no outputs/ of its own); its log goes to the terminal
     cs.store(name="evrl_hydra", package="_global_", node={
         "hydra": {"run": {"dir": "."}, "output_subdir": None, "job": {"chdir": False}}})
+    # the training recipes' multiruns (-m): the sweep directory is `out`, each job's run directory is named by its
+    # overrides (out/representation=eip,seed=1) and is the job's `out` (evrl.rl.sweeps.job_out)
+    cs.store(name="evrl_hydra_runs", package="_global_", node={
+        "hydra": {"sweep": {"dir": "${out}", "subdir": "${evrl_job_dir:${hydra:job.override_dirname},${hydra:job.num}}"},
+                  "job": {"config": {"override_dirname": {"exclude_keys": list(SWEEP_NAME_EXCLUDES)}}}}})
     for name, node in (("ppo_brp_schema", PPOBRPConfig), ("train_evae_schema", TrainEVAEConfig),
                        ("evaluate_schema", EvaluateConfig), ("compare_runs_schema", CompareRunsConfig),
                        ("evaluate_evae_schema", EvaluateEVAEConfig), ("robustness_schema", RobustnessConfig),
@@ -462,6 +519,7 @@ def as_dict(cfg) -> dict:
 IMPLIED_BEFORE_KEY = {"evae.use_time": True, "evae.context_norm": True, "evae.recon_loss": None,
                       "evae.target_mode": None, "evae.event_weight": 1.0, "evae_source": "pretrain",
                       "env.dead_pixel_redraw": "episode",
+                      **{f"collector.{k}": v for k, v in as_dict(CollectorConfig()).items()},
                       **{f"eivae.{k}": v for k, v in dataclasses.asdict(EIVAEConfig()).items()}}
 
 

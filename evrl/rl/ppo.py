@@ -15,7 +15,6 @@ import time
 from collections.abc import Callable
 
 import torch
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 from torchrl.objectives import ClipPPOLoss
@@ -24,6 +23,7 @@ from tqdm.auto import tqdm
 
 from evrl.checkpoints import atomic_save
 from evrl.loggers import RunLoggers
+from evrl.rl.collectors import local_envs, make_collector, sync_weights
 from evrl.rl.config import PPOBRPConfig, PPOConfig, value
 from evrl.rl.env_state import collector_state, restore_collector_state, restore_transforms_state, transforms_state
 from evrl.rl.evaluation import evaluate
@@ -57,12 +57,14 @@ def schedule_decay(frames: int, total_frames: int) -> float:
 
 
 class PPOTrainer:
-    """PPO on ``env_fn``'s envs, validated on ``validation_env``; state and checkpoints in ``out``.
+    """PPO on ``make_env``'s envs, validated on ``validation_env``; state and checkpoints in ``out``.
 
     Args:
         cfg: the run's config (``ppo``, ``eval`` and ``logger`` are read; all of it is saved in checkpoints).
         actor, critic: the policy and value modules (parameters materialised).
-        env_fn: a picklable factory of the training env (a ``functools.partial``) for TorchRL's ``Collector``.
+        make_env: a picklable factory of the training envs, ``make_env(seed=..., num_envs=...)`` (e.g.
+            ``functools.partial(EnvFactory.make, "train")``): the collector (``collector.kind``,
+            :mod:`evrl.rl.collectors`) builds them in this process or in each of its workers.
         validation_env: the env periodic validations fly (greedy).
         out: the run directory.
         meta: what every checkpoint carries besides the trainer's state (config, eVAE, observation norm...).
@@ -70,7 +72,7 @@ class PPOTrainer:
         resume: a loaded checkpoint to continue (weights, optimiser, history, RNG, selection).
     """
 
-    def __init__(self, cfg: PPOBRPConfig, actor, critic, env_fn: Callable, validation_env, out: pathlib.Path,
+    def __init__(self, cfg: PPOBRPConfig, actor, critic, make_env: Callable, validation_env, out: pathlib.Path,
                  meta: dict, max_steps: int, resume: dict | None = None):
         self.cfg, self.p, self.actor, self.out, self.meta = cfg, cfg.ppo, actor, pathlib.Path(out), meta
         self.validation_env, self.max_steps = validation_env, max_steps
@@ -90,14 +92,18 @@ class PPOTrainer:
             self.best = resume["best"]
         # training wall time of the earlier runs this one resumes
         self.wall_before, self.runs = (resume["wall_s"], resume["runs"] + 1) if resume else (0.0, 1)
-        self.collector = Collector(env_fn, actor, frames_per_batch=self.p.frames_per_batch,
-                                   total_frames=self.p.total_frames - self.start_frames, device=cfg.device)
+        self.collector = make_collector(cfg.collector, make_env, actor, seed=cfg.seed, num_envs=cfg.env.num_envs,
+                                        frames_per_batch=self.p.frames_per_batch,
+                                        total_frames=self.p.total_frames - self.start_frames, device=cfg.device)
         if resume:  # the envs mid-episode, the validation env's streams, then torch's RNG: the run goes on exactly
-            if resume["collector_state"] is not None:
+            if resume["collector_state"] is not None and local_envs(self.collector) is not None:
                 restore_collector_state(self.collector, resume["collector_state"])
+            elif local_envs(self.collector) is None:
+                log.warning("collector.kind=%s: the resumed run's envs start new episodes in the workers (only "
+                            "collector=single resumes them mid-episode)", value(cfg.collector.kind))
             else:
-                log.warning("resuming a finished run: its envs start new episodes (its last checkpoint was written "
-                            "after the collector closed them)")
+                log.warning("resuming a finished run (or one collected by workers): its envs start new episodes "
+                            "(its last checkpoint holds no mid-episode state)")
             restore_transforms_state(validation_env, resume["validation_state"])
             self.buffer.sampler.load_state_dict(resume["sampler"])
             torch.set_rng_state(resume["torch_rng"])
@@ -115,13 +121,15 @@ class PPOTrainer:
     def save(self, frames: int, name: str = "last.pt") -> pathlib.Path:
         """Write a checkpoint (atomically): what it takes to resume, and to fly the policy anywhere."""
         path = self.checkpoints / name
+        envs = local_envs(self.collector)
         atomic_save({"kind": "ppo", "format": CHECKPOINT_FORMAT, **self.meta, "frames": frames,
                      "loss_module": self.loss_module.state_dict(), "optimizer": self.optimizer.state_dict(),
                      "history": self.history, "torch_rng": torch.get_rng_state(), "wandb_run_id": self.logs.run_id,
                      "runs": self.runs, "best": self.best, "wall_s": self.wall_s(),
                      # a finished collector has closed its envs: a run extended from its last checkpoint restarts the
                      # episodes (only a checkpoint taken mid-run continues them exactly)
-                     "collector_state": None if self.collector.env.is_closed else collector_state(self.collector),
+                     # (workers hold their envs: a run they collected resumes with new episodes)
+                     "collector_state": None if envs is None or envs.is_closed else collector_state(self.collector),
                      "validation_state": transforms_state(self.validation_env),
                      # SamplerWithoutReplacement draws the next pass's permutation when a pass ends: keep it
                      "sampler": self.buffer.sampler.state_dict()}, path)
@@ -188,7 +196,7 @@ class PPOTrainer:
             self.loss_module.entropy_coeff.fill_(p.entropy_coeff * (decay if p.entropy_schedule == "linear" else 1.0))
             self.frames += data.numel()
             scalars = self.update(data)
-            self.collector.update_policy_weights_()
+            sync_weights(self.collector, self.actor)  # the workers collect the next rollout with the new policy
             scalars["env_steps_per_s"] = (self.frames - self.start_frames) / (time.perf_counter() - self.t_start)
             done = data["next", "done"].squeeze(-1)
             ep_returns = data["next", "episode_reward"][done]

@@ -14,11 +14,14 @@ from omegaconf import DictConfig, OmegaConf
 from evrl.checkpoints import load_checkpoint
 from evrl.envs import ENV_ID
 from evrl.rl.config import PPOBRPConfig, from_dict, to_config
+from evrl.rl.sweeps import job_out
 from evrl.rl.threads import set_threads
 from evrl.rl.ppo import CHECKPOINT_FORMAT
 
 # config groups a resume cannot change (they set many keys at once; the run's saved values stand)
 _GROUPS = ("representation", "preset")
+# config groups a resume may change, by the keys they set (a run collected by workers may resume on others)
+_KEYED_GROUPS = {"collector": ("collector.kind", "collector.workers")}
 
 
 def override_keys(task_overrides: list[str]) -> list[str]:
@@ -34,11 +37,14 @@ def resolve_ppo_config(composed: DictConfig, task_overrides: list[str]) -> tuple
     """
     resume = composed.get("resume")
     if not resume:
-        return to_config(composed), None
+        cfg = to_config(composed)
+        cfg.out = job_out(cfg.out)  # a multirun job's own directory (evrl.rl.sweeps)
+        return cfg, None
     path = pathlib.Path(resume)
     if not path.is_file():
         raise ValueError(f"resume must be a checkpoint file (checkpoints/last.pt of a run), got {str(path)!r}.")
     keys = [k for k in override_keys(task_overrides) if k != "resume"]
+    keys = [g for k in keys for g in _KEYED_GROUPS.get(k, (k,))]
     groups = [k for k in keys if k in _GROUPS]
     if groups:
         raise ValueError(f"resume continues a run with its saved config; the config group(s) {groups} cannot change "

@@ -4,8 +4,8 @@ Two torch threads on a machine that something else also loads oversubscribe the 
 ran 7x slower so, measured on 2 cores). ``threads="auto"`` (the recipes' default) therefore counts the cores
 that are idle now (from ``/proc/stat`` over a short interval, or the load average where that is missing)
 among the ones this process may run on (its CPU affinity), and takes that many, at least one. Runs started at
-the same moment cannot see each other: start seeds side by side with ``threads=1`` each (or let a launcher
-set it). torch's intra-op pool and numba's (the eVAE's table kernel) get the same count.
+the same moment cannot see each other: start seeds side by side with ``threads=1`` each, or as one Hydra
+multirun, whose jobs take the cores their launcher gives them (:mod:`evrl.rl.sweeps`). torch's intra-op pool and numba's (the eVAE's table kernel) get the same count.
 """
 from __future__ import annotations
 
@@ -75,7 +75,12 @@ def choose_threads(threads: int | str = "auto") -> int:
     n = check_threads(threads)
     if n is not None:
         return n
+    from evrl.rl.sweeps import launcher_cores
+
     allowed = allowed_cores()
+    given = launcher_cores()  # a job of a Hydra multirun: what its launcher gives it (evrl.rl.sweeps)
+    if given is not None:
+        return max(1, min(allowed, given))
     return max(1, min(allowed, allowed - int(round(busy_cores()))))
 
 

@@ -3,9 +3,11 @@
 defaults:
   - ppo_brp_schema
   - evrl_hydra              # run directory = out, log to the terminal (evrl/rl/config.py)
+  - evrl_hydra_runs         # multirun (-m): one run directory per job, out/{its overrides} (evrl/rl/sweeps.py)
   - _self_
   - representation: full    # full (BRP-full) | full_notime (BRP-full, no time code) | xy (BRP-xy, time-coded) | xy_notime (BRP-xy as the paper code) | eip | rgb | eivae | random_evae, none (controls)
   - preset: none            # none (today's defaults) | quick (a few minutes) | paper (the paper code's PPO settings)
+  - collector: single       # single (envs in this process) | multi_sync | multi_async (worker processes) | ray (evrl/rl/collectors.py)
   - override hydra/job_logging: stdout
 
 # the eVAE pretraining a run does when representation.evae is not given: 3000 steps of 64 one-control-period

@@ -3,6 +3,7 @@
 defaults:
   - train_evae_schema
   - evrl_hydra              # run directory = out, log to the terminal (evrl/rl/config.py)
+  - evrl_hydra_runs         # multirun (-m): one run directory per job, out/{its overrides} (evrl/rl/sweeps.py)
   - _self_
   - preset: none            # none (the paper-sized run) | quick (a couple of minutes)
   - override hydra/job_logging: stdout
