@@ -2,6 +2,7 @@
 and the figure scripts reading a sweep directory. The joblib launcher runs for real."""
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import pathlib
@@ -12,7 +13,7 @@ import pytest
 
 from evrl.rl.comparison import expand_runs
 from evrl.rl.config import job_dir_name
-from evrl.rl.sweeps import in_multirun, job_out, launcher_cores
+from evrl.rl.sweeps import cores_per_job, in_multirun, job_out, launcher_cores
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -32,6 +33,38 @@ def _run(script: str, *args: str) -> subprocess.CompletedProcess:
 
 def test_outside_a_multirun_a_run_keeps_its_out_and_its_threads():
     assert not in_multirun() and job_out("outputs/x") == "outputs/x" and launcher_cores() is None
+
+
+def _launcher(*overrides: str):
+    """``hydra.launcher`` of ppo_brp.py's config composed with ``overrides``, as the command line would."""
+    from hydra import compose, initialize_config_dir
+
+    from evrl.rl.config import register_configs
+
+    register_configs()
+    with initialize_config_dir(str(ROOT / "recipes" / "config" / "ppo_brp"), version_base="1.3"):
+        return compose("config", list(overrides), return_hydra_config=True).hydra.launcher
+
+
+LAUNCHERS = [("joblib", "hydra_joblib_launcher"), ("ray", "hydra_ray_launcher"),
+             ("submitit_slurm", "hydra_submitit_launcher")]
+
+
+@pytest.mark.parametrize("name,plugin", LAUNCHERS)
+def test_the_documented_launchers_compose_and_give_each_job_its_cores(name, plugin):
+    if importlib.util.find_spec(f"hydra_plugins.{plugin}") is None:
+        pytest.skip(f"the {plugin} plugin is not installed (its extra: see the README)")
+    extra = {"joblib": ["hydra.launcher.n_jobs=2"], "ray": ["hydra.launcher.ray.init.address=auto"],
+             "submitit_slurm": ["hydra.launcher.partition=cpu", "hydra.launcher.cpus_per_task=4",
+                                "hydra.launcher.timeout_min=240"]}[name]
+    launcher = _launcher(f"hydra/launcher={name}", *extra)  # the README's commands
+    assert plugin in launcher._target_
+    assert cores_per_job(launcher, allowed=2) == {"joblib": 1, "ray": 1, "submitit_slurm": 4}[name]
+    if name == "joblib":  # joblib's -1: one job per core
+        assert cores_per_job(_launcher("hydra/launcher=joblib"), allowed=8) == 1
+        assert cores_per_job(_launcher("hydra/launcher=joblib", "hydra.launcher.n_jobs=2"), allowed=8) == 4
+    if name == "ray":
+        assert cores_per_job(_launcher("hydra/launcher=ray", "+hydra.launcher.ray.remote.num_cpus=3")) == 3
 
 
 def test_a_job_directory_is_named_by_its_overrides_and_stays_short():

@@ -43,17 +43,25 @@ def job_out(out: str) -> str:
 
 def launcher_cores() -> int | None:
     """The cores the multirun's launcher gives each job; None outside a multirun or where it does not say."""
-    if not in_multirun():
-        return None
-    launcher = _hydra().launcher
+    return cores_per_job(_hydra().launcher) if in_multirun() else None
+
+
+def cores_per_job(launcher, allowed: int | None = None) -> int | None:
+    """The cores a Hydra launcher config (``hydra.launcher``) gives each job; None where it does not say.
+
+    joblib: the ``allowed`` cores (default: this process's) shared by the ``n_jobs`` jobs that run side by side
+    (``-1``: one job per core); Ray: the task's ``ray.remote.num_cpus`` (Ray's default 1); submitit: its
+    ``cpus_per_task`` (unset: None, and ``threads=auto`` counts the cores the allocation lets the job run on).
+    """
+    allowed = allowed_cores() if allowed is None else allowed
     target = str(launcher.get("_target_", ""))
     if "joblib" in target:  # n_jobs jobs side by side share the cores (joblib: -1 = all cores, -2 = all but one)
         n_jobs = int(launcher.get("n_jobs") or 1)
-        side_by_side = n_jobs if n_jobs > 0 else max(1, allowed_cores() + 1 + n_jobs)
-        return max(1, allowed_cores() // side_by_side)
+        side_by_side = n_jobs if n_jobs > 0 else max(1, allowed + 1 + n_jobs)
+        return max(1, allowed // side_by_side)
     if "ray" in target:  # a Ray task reserves remote.num_cpus (Ray's default: 1)
         remote = (launcher.get("ray") or {}).get("remote") or {}
         return int(remote.get("num_cpus") or 1)
     if "submitit" in target and launcher.get("cpus_per_task"):
-        return int(launcher.cpus_per_task)
+        return int(launcher.get("cpus_per_task"))
     return None
