@@ -5,6 +5,8 @@
     python recipes/robustness.py figure=4c runs=[...] episodes=20      # unseen textures and shapes
     python recipes/robustness.py figure=4d runs=[...]                  # event threshold 0.1-0.5
     python recipes/robustness.py figure=4f runs=[...]                  # background activity
+    python recipes/robustness.py figure=4f_paper runs=[...]            # noise on the paper code's axis (per active pixel)
+    python recipes/robustness.py figure=4e runs=[runs/fig4a]           # every run of a multirun (ppo_brp.py -m ...)
 
 Method: (1) each run's delivered policy (``checkpoints/best.pt``) is rebuilt from its checkpoint alone; (2) for
 every condition of the figure (``evrl.rl.robustness.FIGURES``: env overrides such as ``dead_pixels=0.3``; the

@@ -1,4 +1,4 @@
-"""PixelDropout and BackgroundActivity: exact fractions, rates within 10%, per-episode masks, time order."""
+"""PixelDropout, BackgroundActivity and ActivityScaledNoise: exact fractions, rates within 10%, per-episode masks, time order."""
 from __future__ import annotations
 
 import functools
@@ -10,7 +10,7 @@ from torchrl.envs import Compose, ExcludeTransform, SerialEnv, TransformedEnv, c
 
 from evrl import events as ev
 from evrl.envs import MovingBarEnv
-from evrl.transforms import BackgroundActivity, EventSimulator, PadEvents, PixelDropout
+from evrl.transforms import ActivityScaledNoise, BackgroundActivity, EventSimulator, PadEvents, PixelDropout
 
 
 def _every_pixel(w, h, n_envs=1, t=0.5):
@@ -176,3 +176,48 @@ def test_pixel_dropout_per_step_masks_are_redrawn_every_step_with_the_exact_coun
     assert s0.shape[0] == s1.shape[0] == 32 and not torch.equal(s0, s1)
     with pytest.raises(ValueError, match="redraw must be"):
         PixelDropout(p=0.5, redraw="event")
+
+
+def _active(w, h, counts, t=0.25):
+    """Row i: events at the first ``counts[i]`` pixels (two at pixel 0, so events != active pixels)."""
+    rows, offs = [], [0]
+    for n in counts:
+        idx = torch.cat([torch.zeros(1, dtype=torch.long), torch.arange(n)]) if n else torch.zeros(0, dtype=torch.long)
+        rows.append(torch.stack([(idx % w).float(), (idx // w).float(), torch.full((idx.numel(),), t),
+                                 torch.ones(idx.numel())], -1))
+        offs.append(offs[-1] + idx.numel())
+    return torch.cat(rows), torch.tensor(offs)
+
+
+def test_activity_scaled_noise_is_level_events_per_active_pixel_per_step():
+    w, h, level = 32, 32, 0.5
+    counts = [0, 10, 200]
+    values, offsets = _active(w, h, counts)
+    window = torch.tensor([[0.0, 0.005], [0.0, 0.005], [0.0, 0.5]], dtype=torch.float64)  # the length does not matter
+    td = TensorDict(events=ev.from_csr(values, offsets), event_window=window, batch_size=[3])
+    noise = ActivityScaledNoise(level=level, sensor_size=(w, h), seed=0)
+    totals, trials = torch.zeros(3), 200
+    for _ in range(trials):
+        v, o = ev.to_csr(noise(td)["events"])
+        totals += (o.diff() - offsets.diff()).float()
+        for i in range(3):
+            assert (v[o[i]:o[i + 1], 2].diff() >= 0).all()  # merged in time order
+    # binomial over 1024 pixels with p = level * active / 1024: mean level * active (active 0, 10, 200 pixels)
+    assert totals[0] == 0
+    for i, active in ((1, 10), (2, 200)):
+        mean, sd = level * active, (level * active * (1 - level * active / (w * h))) ** 0.5
+        assert abs(float(totals[i]) / trials - mean) < 4 * sd / trials ** 0.5
+    assert noise.saturated_steps == 0
+
+
+def test_activity_scaled_noise_saturates_loudly_and_refuses_a_negative_level(caplog):
+    w, h = 4, 4
+    values, offsets = _active(w, h, [16])
+    td = TensorDict(events=ev.from_csr(values, offsets), event_window=torch.tensor([[0.0, 1.0]]), batch_size=[1])
+    noise = ActivityScaledNoise(level=2.0, sensor_size=(w, h), seed=0)
+    out = noise(td)["events"]
+    assert out.offsets().tolist() == [0, 17 + 16]  # every pixel fired once: the most there is
+    assert noise.saturated_steps == 1 and "asked for more noise than pixels" in caplog.text
+    with pytest.raises(ValueError, match=r"level must be >= 0 \(noise events per active pixel per step\), got -0.1"):
+        ActivityScaledNoise(level=-0.1)
+    assert ActivityScaledNoise(level=0.0, sensor_size=(w, h))(td)["events"].offsets().tolist() == [0, 17]

@@ -333,9 +333,12 @@ def test_robustness_overrides_reach_the_env(ppo_run):
         td = step_mdp(td)
     assert distance == pytest.approx([20.0 / 400.0 * k for k in (1, 2, 3)], abs=1e-6)
     env.close()
-    env = env_of(("threshold",), threshold=0.35, course="cones", variant="texture_shape", background_rate_hz=5.0)
+    env = env_of(("threshold",), threshold=0.35, course="cones", variant="texture_shape", background_rate_hz=5.0,
+                 background_per_active=0.2)
     assert next(t for t in env.transform if isinstance(t, EventSimulator)).threshold_on == 0.35
-    assert next(t for t in env.transform if isinstance(t, BackgroundActivity)).rate_hz == 5.0
+    noises = [t for t in env.transform if isinstance(t, BackgroundActivity)]  # a sensor's, then the paper code's
+    assert [type(t).__name__ for t in noises] == ["BackgroundActivity", "ActivityScaledNoise"]
+    assert noises[0].rate_hz == 5.0 and noises[1].level == 0.2
     spec = env.base_env.gym_env.course_spec
     assert (spec.course, spec.variant) == ("cones", "texture_shape")
     env.close()

@@ -122,6 +122,7 @@ class EnvConfig:
     dead_pixels: float = 0.0            # fraction of dead pixels (PixelDropout)
     dead_pixel_redraw: str = "episode"  # episode: one mask per episode (a sensor's); step: a new mask every step
     background_rate_hz: float = 0.0     # background-activity noise per pixel (BackgroundActivity)
+    background_per_active: float = 0.0  # the paper code's noise: events per active pixel per step (ActivityScaledNoise)
     num_envs: int = 8                   # courses stepped together (a SerialEnv)
 
     def __post_init__(self):
@@ -135,6 +136,8 @@ class EnvConfig:
             raise ValueError(f"env.dead_pixels must be a fraction in [0, 1], got {self.dead_pixels!r}.")
         if self.background_rate_hz < 0:
             raise ValueError(f"env.background_rate_hz must be >= 0, got {self.background_rate_hz!r}.")
+        if not self.background_per_active >= 0:
+            raise ValueError(f"env.background_per_active must be >= 0, got {self.background_per_active!r}.")
         if self.train_lane is not None and self.train_lane < 0:
             raise ValueError(f"env.train_lane must be a lane index >= 0 or None, got {self.train_lane!r}.")
 
@@ -400,7 +403,7 @@ class EvaluateEVAEConfig:
 class RobustnessConfig:
     """``recipes/robustness.py``: one of the paper's robustness figures (evrl.rl.robustness.FIGURES) for some runs."""
 
-    figure: str = "4e"                  # 4b (control rate) | 4c (unseen obstacles) | 4d (threshold) | 4e | 4f
+    figure: str = "4e"                  # 4b (control rate) | 4c (unseen obstacles) | 4d (threshold) | 4e | 4f | 4f_paper
     runs: list[str] = field(default_factory=list)  # ppo_brp.py run directories (or multirun job directories)
     checkpoint: str = "best.pt"         # which checkpoint of each run: best.pt (the delivered policy) or last.pt
     episodes: int = 40                  # per run and condition, on the held-out lane with fresh layouts
@@ -518,7 +521,7 @@ def as_dict(cfg) -> dict:
 # default): a checkpoint that lacks them is read with these, exactly what it was trained with.
 IMPLIED_BEFORE_KEY = {"evae.use_time": True, "evae.context_norm": True, "evae.recon_loss": None,
                       "evae.target_mode": None, "evae.event_weight": 1.0, "evae_source": "pretrain",
-                      "env.dead_pixel_redraw": "episode",
+                      "env.dead_pixel_redraw": "episode", "env.background_per_active": 0.0,
                       **{f"collector.{k}": v for k, v in as_dict(CollectorConfig()).items()},
                       **{f"eivae.{k}": v for k, v in dataclasses.asdict(EIVAEConfig()).items()}}
 

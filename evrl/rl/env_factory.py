@@ -31,7 +31,8 @@ from evrl.envs import make_drone_env
 from evrl.rl.config import EnvConfig, RepresentationConfig, value
 from evrl.rl.encoders import check_encoder_fits
 from evrl.rl.representations import REPRESENTATIONS
-from evrl.transforms import BackgroundActivity, EventSimulator, PixelDropout, check_events_contained
+from evrl.transforms import (ActivityScaledNoise, BackgroundActivity, EventSimulator, PixelDropout,
+                             check_events_contained)
 
 
 @dataclass
@@ -91,6 +92,8 @@ class EnvFactory:
                 transforms.append(PixelDropout(self.env.dead_pixels, seed=seed, redraw=self.env.dead_pixel_redraw))
             if self.env.background_rate_hz:
                 transforms.append(BackgroundActivity(self.env.background_rate_hz, seed=seed))
+            if self.env.background_per_active:  # the paper code's activity-scaled noise (after a sensor's own)
+                transforms.append(ActivityScaledNoise(self.env.background_per_active, seed=seed + 1))
         transforms += self.rep.observation_transforms(self.representation, self.evae)
         if self.obs_norm is not None:
             transforms.append(ObservationNorm(loc=self.obs_norm[0], scale=self.obs_norm[1], in_keys=["observation"],

@@ -2,12 +2,22 @@
 (checkpoint, condition), and draw each figure with its intervals.
 
 A :class:`Condition` is a set of ``env.*`` overrides (``control_hz``, ``course``, ``variant``, ``threshold``,
-``dead_pixels``, ``background_rate_hz``) and the camera keys it changes on purpose (an eVAE trained at 200 Hz
+``dead_pixels``, ``background_rate_hz``, ``background_per_active``) and the camera keys it changes on purpose (an eVAE trained at 200 Hz
 and threshold 0.2 is evaluated at others: :func:`~evrl.rl.encoders.check_encoder_fits` must allow them).
 :func:`evaluate_condition` flies one policy under one condition (the held-out lane, a fresh layout every
 episode, ``num_envs`` episodes side by side) and caches the result as JSON, written atomically, under the
 checkpoint's SHA-256 and the condition's key: an interrupted sweep resumes where it stopped, and a changed
-checkpoint is never read from an old result. :data:`FIGURES` names the paper's five sweeps.
+checkpoint is never read from an old result. :data:`FIGURES` names the paper's five sweeps, and ``4f_paper``.
+
+The paper's axes and ours. Dead pixels (4e): the paper code drew a new mask every step (``dead_pixel_redraw=step``;
+its ``x * y`` indexing bug is not reproduced), a sensor's dead pixels stay for the episode (``episode``, evrl's
+default); both are swept, the fraction is the same axis. Noise (4f): evrl's ``background_rate_hz`` is a sensor's
+background activity, Poisson events per pixel and second (:class:`~evrl.transforms.BackgroundActivity`); the
+paper code's level added, each step, a noise event at every pixel with probability ``level * active / 4096``
+(``active``: the step's pixels with an event), ``level`` noise events per active pixel whatever the step's length
+(``background_per_active``, :class:`~evrl.transforms.ActivityScaledNoise`): ``figure=4f_paper`` sweeps it. The
+two do not map onto each other by a constant: at the drone course's ~A active pixels per 5 ms step, a level
+``L`` is ``L * A / (4096 * 0.005)`` events per pixel and second on average, but concentrated where the scene moves.
 
 Examples:
     >>> [c.key for c in FIGURES["4e"].conditions][:2]
@@ -85,6 +95,11 @@ FIGURES: dict[str, Figure] = {f.name: f for f in (
     Figure("4f", "background activity", "background_rate_hz",
            _sweep("background_rate_hz", [0.0, 1.0, 5.0, 10.0, 20.0, 50.0]),
            "BRP-full is more sensitive to noise than BRP-xy", xlabel="background activity (events / pixel / s)"),
+    # the paper code's noise axis: binomial per step, p = level * active pixels / 4096 (ActivityScaledNoise)
+    Figure("4f_paper", "background noise on the paper code's axis", "background_per_active",
+           _sweep("background_per_active", [0.0, 0.05, 0.1, 0.2, 0.5, 1.0]),
+           "BRP-full is more sensitive to noise than BRP-xy",
+           xlabel="noise events per active pixel per step (the paper code's level)"),
 )}
 
 

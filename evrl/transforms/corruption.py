@@ -1,6 +1,8 @@
 """Sensor corruptions for robustness studies: dead pixels and background-activity noise."""
 from __future__ import annotations
 
+import logging
+
 import torch
 from tensordict import TensorDictBase
 
@@ -15,6 +17,8 @@ from evrl.transforms._common import (
     reset_rows,
     sensor_size_from_parent,
 )
+
+log = logging.getLogger(__name__)
 
 
 class PixelDropout(EventTransform):
@@ -137,7 +141,7 @@ class BackgroundActivity(EventTransform):
     def _transform_events(self, td: TensorDictBase, traj_len: int | None) -> TensorDictBase:
         values, offsets = self.read_events(td)
         window = self.read_window(td, self.in_keys[1])
-        if self.rate_hz == 0:
+        if self.silent:
             return td
         w, h = sensor_size_from_parent(self, self.sensor_size)
         t0, dt = window[:, 0], window[:, 1] - window[:, 0]
@@ -145,12 +149,82 @@ class BackgroundActivity(EventTransform):
             raise ValueError(f"BackgroundActivity needs finite windows with t_end >= t_start; "
                              f"{int((~torch.isfinite(dt) | (dt < 0)).sum())} windows are not.")
         rows = traj_len or 1  # windows per stream: one env step online, a trajectory's T steps offline
+        active = self.active_pixels(values, offsets, w, h)
         fracs, codes = [], []
         for i in range(-(-dt.numel() // rows)):
             g, first = self.stream(i), i * rows
-            counts = torch.poisson((self.rate_hz * w * h * dt[first:first + rows]).float(), generator=g)
+            counts = self.noise_counts(dt[first:first + rows], None if active is None else active[first:first + rows],
+                                       w * h, g)
             frac, code = random_events(counts, w * h, g)
             fracs.append(frac)
             codes.append(code + (first << _ENV_SHIFT))  # rows of this stream -> rows of the batch
         noise_values, noise_offsets = assemble(torch.cat(fracs), torch.cat(codes), t0, dt, w)
         return self.write_events(td, *ev.merge(values, offsets, noise_values, noise_offsets))
+
+    @property
+    def silent(self) -> bool:
+        """Whether this noise adds nothing (a zero rate)."""
+        return self.rate_hz == 0
+
+    def active_pixels(self, values: torch.Tensor, offsets: torch.Tensor, w: int, h: int) -> torch.Tensor | None:
+        """Distinct pixels with an event, per window (what :class:`ActivityScaledNoise` scales by); None here."""
+        return None
+
+    def noise_counts(self, dt: torch.Tensor, active: torch.Tensor | None, pixels: int,
+                     g: torch.Generator) -> torch.Tensor:
+        """Noise events per window: Poisson with mean ``rate_hz * pixels * dt``."""
+        return torch.poisson((self.rate_hz * pixels * dt).float(), generator=g)
+
+
+class ActivityScaledNoise(BackgroundActivity):
+    """The paper code's background noise: at each step every pixel fires with probability
+    ``level * active / pixels``, ``active`` the number of pixels with an event in that step.
+
+    The expected noise is ``level`` events per active pixel per step, whatever the step's length: it scales with
+    the scene's activity (a static scene gets none), unlike :class:`BackgroundActivity`'s rate per pixel and
+    second, a sensor's dark current. Counts are binomial over the pixels; a probability over 1
+    (``level * active > pixels``) saturates at every pixel firing, and the steps where that happened are counted
+    in ``saturated_steps`` and logged. Noise events get uniform times in the step's window and random polarity.
+
+    Args:
+        level: expected noise events per active pixel per step (``noise`` in the paper's code), ``>= 0``.
+        sensor_size, seed, in_keys, out_keys: as :class:`BackgroundActivity`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from evrl.events import from_csr
+        >>> from evrl.transforms import ActivityScaledNoise
+        >>> table = torch.tensor([[0.0, 0.0, 0.1, 1.0], [1.0, 0.0, 0.2, 1.0], [1.0, 0.0, 0.3, -1.0]])
+        >>> td = TensorDict(events=from_csr(table, torch.tensor([0, 3, 3])), batch_size=[2],
+        ...                 event_window=torch.tensor([[0.0, 1.0], [1.0, 2.0]]))
+        >>> out = ActivityScaledNoise(level=0.5, sensor_size=(64, 64), seed=0)(td)["events"]
+        >>> out.offsets().diff().tolist()[1]  # the window without events gets no noise
+        0
+    """
+
+    def __init__(self, level: float, sensor_size: tuple[int, int] | None = None, seed: int | None = None,
+                 in_keys=("events", "event_window"), out_keys=None):
+        if not level >= 0:
+            raise ValueError(f"level must be >= 0 (noise events per active pixel per step), got {level!r}.")
+        super().__init__(1.0, sensor_size, seed, in_keys, out_keys)  # (its rate is not used: noise_counts is)
+        self.level = float(level)
+        self.saturated_steps = 0
+
+    @property
+    def silent(self) -> bool:
+        return self.level == 0
+
+    def active_pixels(self, values, offsets, w, h):
+        seg = ev.segment_ids(offsets)
+        code = seg * (w * h) + values[:, ev.Y].long() * w + values[:, ev.X].long()
+        return torch.bincount(torch.unique(code) // (w * h), minlength=offsets.numel() - 1)
+
+    def noise_counts(self, dt, active, pixels, g):
+        prob = self.level * active.double() / pixels
+        over = int((prob > 1).sum())
+        if over:
+            self.saturated_steps += over
+            log.warning("ActivityScaledNoise(level=%g): %d step(s) asked for more noise than pixels (every pixel "
+                        "fired); %d so far", self.level, over, self.saturated_steps)
+        return torch.binomial(torch.full_like(prob, float(pixels)), prob.clamp(max=1.0), generator=g)
