@@ -31,7 +31,8 @@ def steps_per_s(kind: str, workers: int, envs: int, frames: int, make_env, actor
     """Env steps/s of ``frames`` steps after one warm-up rollout; returns (rate, frames collected)."""
     per_batch = workers * envs * 32 if kind in ("multi_sync", "ray") else envs * 32
     total = per_batch * (1 + max(1, frames // per_batch))
-    cfg = CollectorConfig(kind=kind, workers=workers, ray_num_cpus=os.cpu_count())
+    # a local Ray instance with a logical CPU per actor (more actors than cores share them, as the processes do)
+    cfg = CollectorConfig(kind=kind, workers=workers, ray_num_cpus=max(os.cpu_count() or 1, workers))
     collector = make_collector(cfg, make_env, actor, seed=0, num_envs=envs, frames_per_batch=per_batch,
                                total_frames=total)
     n, t0 = 0, None

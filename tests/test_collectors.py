@@ -15,7 +15,8 @@ import pytest
 import torch
 
 from evrl.rl import REPRESENTATIONS, EnvFactory
-from evrl.rl.collectors import WORKER_SEED_STRIDE, WorkerEnv, check_collector_batch, make_collector, sync_weights
+from evrl.rl.collectors import (WORKER_SEED_STRIDE, WorkerEnv, check_collector_batch, check_local_ray_cpus,
+                                make_collector, sync_weights)
 from evrl.rl.config import CollectorConfig, EnvConfig, RepresentationConfig
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -32,6 +33,14 @@ def test_a_batch_that_does_not_split_over_the_workers_is_refused():
         CollectorConfig(kind="single", workers=2)
     with pytest.raises(ValueError, match=r"collector.workers must be positive, got 0"):
         CollectorConfig(kind="ray", workers=0)
+
+
+def test_more_ray_actors_than_the_local_instance_can_place_is_refused():
+    # Ray would leave the third and fourth actor pending for ever: a clear error instead
+    with pytest.raises(ValueError, match=r"collector.workers=4 Ray actors of collector.worker_threads=1 CPU\(s\) "
+                                         r"need 4 CPUs; the local Ray instance has 2"):
+        check_local_ray_cpus(CollectorConfig(kind="ray", workers=4, ray_num_cpus=2))
+    assert check_local_ray_cpus(CollectorConfig(kind="ray", workers=2), cores=2) == 2
 
 
 def test_a_worker_env_seeds_the_torch_rng_of_its_process():

@@ -121,6 +121,7 @@ def make_collector(cfg: CollectorConfig, make_env: Callable, policy, *, seed: in
         raise ImportError("collector.kind=ray needs Ray: pip install -e \".[ray]\"") from err
     if cfg.ray_address is None:  # the local instance this run starts: its collector actors at normal priority
         os.environ.setdefault("RAY_worker_niceness", "0")  # (Ray's default, 15, starves them beside the learner)
+        check_local_ray_cpus(cfg)
     init = {"address": cfg.ray_address, "num_cpus": cfg.ray_num_cpus if cfg.ray_address is None else None,
             "include_dashboard": False}
     collector = RayCollector(env_fns, policy, collector_class=Collector, frames_per_batch=frames_per_batch,
@@ -130,6 +131,24 @@ def make_collector(cfg: CollectorConfig, make_env: Callable, policy, *, seed: in
                              update_after_each_batch=False)
     sync_weights(collector, policy)  # Ray's weight sync starts with the central policy's weights
     return collector
+
+
+def check_local_ray_cpus(cfg: CollectorConfig, cores: int | None = None) -> int:
+    """The CPUs of the local Ray instance ``cfg`` starts; a ``ValueError`` when its actors could not all be placed
+    (Ray would leave them pending, and the run would wait for ever).
+
+    Examples:
+        >>> check_local_ray_cpus(CollectorConfig(kind="ray", workers=4, ray_num_cpus=4), cores=2)
+        4
+    """
+    cpus = cfg.ray_num_cpus or cores or os.cpu_count() or 1
+    need = cfg.workers * cfg.worker_threads
+    if need > cpus:
+        raise ValueError(f"collector.workers={cfg.workers} Ray actors of collector.worker_threads={cfg.worker_threads} "
+                         f"CPU(s) need {need} CPUs; the local Ray instance has {cpus} (collector.ray_num_cpus="
+                         f"{cfg.ray_num_cpus}): set collector.ray_num_cpus={need} to share the cores, or use fewer "
+                         f"workers.")
+    return cpus
 
 
 def sync_weights(collector, policy) -> None:
