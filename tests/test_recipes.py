@@ -236,8 +236,10 @@ def test_a_run_killed_after_a_checkpoint_and_resumed_equals_the_uninterrupted_ru
 @pytest.mark.slow
 def test_the_blind_control_trains_on_the_lateral_offset_alone(tmp_path):
     out = tmp_path / "blind"
+    # at 50 Hz an episode is a quarter of the steps (the blind policy needs no camera rate)
     run_recipe("ppo_brp", *PPO_TINY, "representation=none", "ppo.total_frames=128", "eval.final_eval_episodes=2",
-               "logger.wandb_mode=disabled", f"out={out}", f"evae_cache={tmp_path / 'cache'}", "threads=1")
+               "env.control_hz=50", "logger.wandb_mode=disabled", f"out={out}", f"evae_cache={tmp_path / 'cache'}",
+               "threads=1")
     summary = json.loads((out / "summary.json").read_text())
     ckpt = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
     assert summary["representation"] == "none" and ckpt["evae"] is None and summary["evae_sha256"] is None
