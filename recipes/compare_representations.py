@@ -20,7 +20,8 @@ import hydra
 from omegaconf import DictConfig
 
 from evrl.checkpoints import atomic_write_bytes
-from evrl.rl.comparison import expand_runs, group_by_representation, load_run, representations_figure, representations_table
+from evrl.rl.comparison import (expand_runs, group_by_representation, load_run, representations_figure,
+                                representations_table)
 from evrl.rl.config import register_configs, to_config
 
 register_configs()

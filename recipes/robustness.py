@@ -5,7 +5,7 @@
     python recipes/robustness.py figure=4c runs=[...] episodes=20      # unseen textures and shapes
     python recipes/robustness.py figure=4d runs=[...]                  # event threshold 0.1-0.5
     python recipes/robustness.py figure=4f runs=[...]                  # background activity
-    python recipes/robustness.py figure=4f_paper runs=[...]            # noise on the paper code's axis (per active pixel)
+    python recipes/robustness.py figure=4f_paper runs=[...]            # noise on the paper code's axis
     python recipes/robustness.py figure=4e runs=[runs/fig4a]           # every run of a multirun (ppo_brp.py -m ...)
 
 Method: (1) each run's delivered policy (``checkpoints/best.pt``) is rebuilt from its checkpoint alone; (2) for
@@ -44,8 +44,8 @@ def main(composed: DictConfig) -> dict:
     for run in expand_runs(cfg.runs):  # run directories, or a multirun's out (every run below it)
         path = run / "checkpoints" / cfg.checkpoint
         if not path.is_file():
-            raise FileNotFoundError(f"runs: {str(run)!r} has no checkpoints/{cfg.checkpoint}; expected a ppo_brp.py run "
-                                    f"directory.")
+            raise FileNotFoundError(f"runs: {str(run)!r} has no checkpoints/{cfg.checkpoint}; expected a ppo_brp.py "
+                                    f"run directory.")
         checkpoints.append(path)
     rows = run_sweep(figure, checkpoints, cfg.episodes, cfg.seed, cfg.num_envs, cfg.cache, cfg.progress)
     out = pathlib.Path(cfg.out)

@@ -1,4 +1,5 @@
-"""PixelDropout, BackgroundActivity and ActivityScaledNoise: exact fractions, rates within 10%, per-episode masks, time order."""
+"""PixelDropout, BackgroundActivity and ActivityScaledNoise: exact fractions, rates within 10%, per-episode masks,
+time order, noise per active pixel."""
 from __future__ import annotations
 
 import functools

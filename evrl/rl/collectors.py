@@ -27,7 +27,6 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
-import logging
 import os
 from collections.abc import Callable
 
@@ -35,8 +34,6 @@ import torch
 from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
 
 from evrl.rl.config import CollectorConfig, value
-
-log = logging.getLogger(__name__)
 
 WORKER_SEED_STRIDE = 1000  # worker i's envs and RNG: seed + 1000 * i (seeds 0..999 of runs never collide)
 

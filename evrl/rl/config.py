@@ -403,7 +403,8 @@ class EvaluateEVAEConfig:
 class RobustnessConfig:
     """``recipes/robustness.py``: one of the paper's robustness figures (evrl.rl.robustness.FIGURES) for some runs."""
 
-    figure: str = "4e"                  # 4b (control rate) | 4c (unseen obstacles) | 4d (threshold) | 4e | 4f | 4f_paper
+    # 4b (control rate) | 4c (unseen obstacles) | 4d (threshold) | 4e | 4f | 4f_paper (noise, the paper code's axis)
+    figure: str = "4e"
     runs: list[str] = field(default_factory=list)  # ppo_brp.py run directories (or multirun job directories)
     checkpoint: str = "best.pt"         # which checkpoint of each run: best.pt (the delivered policy) or last.pt
     episodes: int = 40                  # per run and condition, on the held-out lane with fresh layouts
@@ -498,7 +499,8 @@ def register_configs() -> None:
     # the training recipes' multiruns (-m): the sweep directory is `out`, each job's run directory is named by its
     # overrides (out/representation=eip,seed=1) and is the job's `out` (evrl.rl.sweeps.job_out)
     cs.store(name="evrl_hydra_runs", package="_global_", node={
-        "hydra": {"sweep": {"dir": "${out}", "subdir": "${evrl_job_dir:${hydra:job.override_dirname},${hydra:job.num}}"},
+        "hydra": {"sweep": {"dir": "${out}",
+                            "subdir": "${evrl_job_dir:${hydra:job.override_dirname},${hydra:job.num}}"},
                   "job": {"config": {"override_dirname": {"exclude_keys": list(SWEEP_NAME_EXCLUDES)}}}}})
     for name, node in (("ppo_brp_schema", PPOBRPConfig), ("train_evae_schema", TrainEVAEConfig),
                        ("evaluate_schema", EvaluateConfig), ("compare_runs_schema", CompareRunsConfig),

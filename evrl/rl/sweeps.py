@@ -7,18 +7,14 @@ launcher of choice (``hydra/launcher=joblib`` side by side on this machine, ``=r
 overrides (``out/representation=eip,seed=1``), which is the job's ``out``: the figure scripts take the sweep
 directory itself (:func:`evrl.rl.comparison.expand_runs`).
 
-``threads=auto`` in a job (:func:`evrl.rl.threads.choose_threads`) counts the cores the launcher gives it, not the cores idle at its start (jobs
-started together cannot see each other): the joblib launcher's ``n_jobs`` share the allowed cores, a Ray
-task has its ``hydra.launcher.ray.remote.num_cpus`` (1 by default), a Slurm task its ``cpus_per_task`` (or the
-CPUs its allocation lets it run on).
+``threads=auto`` in a job (:func:`evrl.rl.threads.choose_threads`) counts the cores the launcher gives it, not
+the cores idle at its start (jobs started together cannot see each other): the joblib launcher's ``n_jobs``
+share the allowed cores, a Ray task has its ``hydra.launcher.ray.remote.num_cpus`` (1 by default), a Slurm task
+its ``cpus_per_task`` (or the CPUs its allocation lets it run on).
 """
 from __future__ import annotations
 
-import logging
-
 from evrl.rl.threads import allowed_cores
-
-log = logging.getLogger(__name__)
 
 
 def _hydra():

@@ -5,7 +5,8 @@ ran 7x slower so, measured on 2 cores). ``threads="auto"`` (the recipes' default
 that are idle now (from ``/proc/stat`` over a short interval, or the load average where that is missing)
 among the ones this process may run on (its CPU affinity), and takes that many, at least one. Runs started at
 the same moment cannot see each other: start seeds side by side with ``threads=1`` each, or as one Hydra
-multirun, whose jobs take the cores their launcher gives them (:mod:`evrl.rl.sweeps`). torch's intra-op pool and numba's (the eVAE's table kernel) get the same count.
+multirun, whose jobs take the cores their launcher gives them (:mod:`evrl.rl.sweeps`). torch's intra-op pool
+and numba's (the eVAE's table kernel) get the same count.
 """
 from __future__ import annotations
 

@@ -207,7 +207,7 @@ class ActivityScaledNoise(BackgroundActivity):
                  in_keys=("events", "event_window"), out_keys=None):
         if not level >= 0:
             raise ValueError(f"level must be >= 0 (noise events per active pixel per step), got {level!r}.")
-        super().__init__(1.0, sensor_size, seed, in_keys, out_keys)  # (its rate is not used: noise_counts is)
+        super().__init__(0.0, sensor_size, seed, in_keys, out_keys)  # no Poisson rate: noise_counts is its own
         self.level = float(level)
         self.saturated_steps = 0
 
