@@ -127,11 +127,11 @@ def test_ray_collector_trains_a_tiny_run_on_a_local_ray_instance_and_resumes(tmp
     assert ckpt["collector_state"] is None  # the envs lived in the actors
     assert [s for s, _ in _losses(out)] == [32, 64] and all(math.isfinite(v) for _, v in _losses(out))
 
-    # resumed on one actor (the collector may change on resume): it takes the whole rollout
-    _recipe(f"resume={out / 'checkpoints' / 'last.pt'}", "ppo.total_frames=96", "collector.workers=1",
-            "collector.ray_num_cpus=2")
+    # resumed in this process's own collector (the collector may change on resume; a second Ray start would double
+    # the test's time): it takes the whole rollout and goes on from the Ray run's weights and optimiser
+    _recipe(f"resume={out / 'checkpoints' / 'last.pt'}", "ppo.total_frames=96", "collector=single")
     summary = json.loads((out / "summary.json").read_text())
-    assert json.loads((out / "config.json").read_text())["collector"]["workers"] == 1
+    assert json.loads((out / "config.json").read_text())["collector"]["kind"] == "single"
     assert summary["frames"] == 96 and summary["runs"] == 2 and summary["frames_this_run"] == 32
     resumed = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
     # the resumed run went on from the first run's optimiser state (Adam's step count: one minibatch per rollout)

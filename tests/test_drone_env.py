@@ -312,3 +312,42 @@ def test_nearest_obstacle_is_the_closest_centre_in_the_field_of_view():
     env = DroneObstacleEnv(course="empty", **SMALL)
     env.reset(seed=0)
     assert all(math.isnan(v) for v in env.nearest_obstacle())
+
+
+def test_a_moving_texture_moves_while_the_poles_stay_where_they_are():
+    """moving_texture turns each pole about its axis: the camera sees the pattern move; the flight (an analytic
+    cylinder's collisions) is the texture variant's, step for step."""
+    still = DroneObstacleEnv(course="poles", variant="texture", lane="heldout", camera_size=32)
+    moving = DroneObstacleEnv(course="poles", variant="moving_texture", lane="heldout", camera_size=32,
+                              course_kwargs={"spin_hz": 2.0})
+    a, _ = still.reset(seed=3)
+    b, _ = moving.reset(seed=3)
+    assert np.array_equal(a["pixels"], b["pixels"])  # t = 0: not turned yet
+    changed = 0
+    for action in [0, 1, 1, 2, 0, 0, 2, 2, 1, 0] * 8:
+        a, ra, ta, _, ia = still.step(action)
+        b, rb, tb, _, ib = moving.step(action)
+        assert (ra, ta, ia["distance"], ia["collision"]) == (rb, tb, ib["distance"], ib["collision"])
+        changed += int(not np.array_equal(a["pixels"], b["pixels"]))
+        if ta:
+            break
+    assert changed > 10
+    # the angle is spin_hz turns per second of simulated time: after k steps, 2 pi * 2 * k / 200 about z
+    k, i = moving._steps, moving._ob_ids[0]
+    angle = 2 * math.pi * 2.0 * k / 200.0
+    want = np.array([[math.cos(angle), -math.sin(angle), 0], [math.sin(angle), math.cos(angle), 0], [0, 0, 1]])
+    assert np.allclose(moving.data.geom_xmat[i].reshape(3, 3), want, atol=1e-9)
+    # the same pose at another time: the moving texture's frame changes, the still one's does not
+    for env in (still, moving):
+        state = env.get_state()
+        first = env._observe()["pixels"]
+        env.set_state({**state, "steps": state["steps"] + 7})
+        assert np.array_equal(env._observe()["pixels"], first) == (env is still)
+        env.close()
+
+
+def test_a_moving_texture_is_refused_where_the_shape_would_turn():
+    with pytest.raises(ValueError, match="variant='moving_texture' turns each obstacle.*course='gates'"):
+        CourseSpec(course="gates", variant="moving_texture")
+    cones = gym.make("evrl/DroneConesMovingTexture-v1", camera_size=16).unwrapped
+    assert cones.course_spec.spinning and "evrl/DroneGatesMovingTexture-v1" not in gym.registry

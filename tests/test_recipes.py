@@ -74,9 +74,11 @@ def test_train_evae_resume_continues_the_run(evae_run, tmp_path):
     assert all(torch.equal(resumed["state_dict"][k], unbroken["state_dict"][k]) for k in unbroken["state_dict"])
 
 
+# env.speed=80: a flight is a quarter of the steps at 20 m/s (the speed is no camera key: the 200 Hz eVAE still fits)
 PPO_TINY = ["preset=quick", "ppo.total_frames=256", "ppo.frames_per_batch=128", "ppo.minibatch_size=64",
             "ppo.epochs=2", "eval.eval_every=2", "eval.eval_episodes=1", "eval.final_eval_episodes=3", "env.num_envs=2",
-            "representation.obs_norm_steps=64", "logger.progress=false", "logger.wandb_mode=offline", "threads=1"]
+            "env.speed=80", "representation.obs_norm_steps=64", "logger.progress=false", "logger.wandb_mode=offline",
+            "threads=1"]
 
 
 @pytest.fixture(scope="module")
@@ -333,7 +335,7 @@ def test_robustness_overrides_reach_the_env(ppo_run):
         td = env.step(td.set("action", torch.tensor(0)))
         distance.append(float(td["next", "distance"]))
         td = step_mdp(td)
-    assert distance == pytest.approx([20.0 / 400.0 * k for k in (1, 2, 3)], abs=1e-6)
+    assert distance == pytest.approx([80.0 / 400.0 * k for k in (1, 2, 3)], abs=1e-6)  # PPO_TINY's env.speed=80
     env.close()
     env = env_of(("threshold",), threshold=0.35, course="cones", variant="texture_shape", background_rate_hz=5.0,
                  background_per_active=0.2)
@@ -356,7 +358,7 @@ def test_robustness_recipe_writes_the_figure_and_resumes_from_its_cache(ppo_run,
     run_recipe("robustness", "figure=4c", f"runs=[{run}]", "checkpoint=last.pt", "episodes=1", "num_envs=1",
                "threads=1", f"cache={tmp_path / 'cache'}", f"out={tmp_path / 'docs'}", "progress=false")
     cached = sorted((tmp_path / "cache").rglob("*.json"))
-    assert len(cached) == 4 and (tmp_path / "docs" / "fig4c.png").stat().st_size > 10_000
+    assert len(cached) == 5 and (tmp_path / "docs" / "fig4c.png").stat().st_size > 10_000
     text = (tmp_path / "docs" / "fig4c.md").read_text()
     assert "variant=texture_shape" in text and "| full |" in text
     stamps = [p.stat().st_mtime_ns for p in cached]

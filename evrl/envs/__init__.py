@@ -3,7 +3,7 @@
 Registered ids: ``evrl/DroneObstacles-v1`` (course, variant, lane... as kwargs) and named courses:
 ``evrl/DronePoles-v1``, ``evrl/DroneCones-v1``, ``evrl/DroneGates-v1`` (training variants), and for
 evaluation ``evrl/DronePolesTexture-v1``, ``evrl/DronePolesShape-v1``, ``evrl/DronePolesTextureShape-v1``
-(and the same for cones and gates).
+(and the same for cones and gates), ``evrl/DronePolesMovingTexture-v1`` and ``evrl/DroneConesMovingTexture-v1``.
 """
 from __future__ import annotations
 
@@ -24,7 +24,9 @@ def _register() -> None:
     gym.register(id=ENV_ID, entry_point=_ENTRY)
     for course in ("poles", "cones", "gates"):
         for variant, tag in (("train", ""), ("texture", "Texture"), ("shape", "Shape"),
-                             ("texture_shape", "TextureShape")):
+                             ("texture_shape", "TextureShape"), ("moving_texture", "MovingTexture")):
+            if variant == "moving_texture" and course == "gates":
+                continue  # square posts would turn too (CourseSpec refuses it)
             gym.register(id=f"evrl/Drone{course.capitalize()}{tag}-v{DroneObstacleEnv.VERSION}", entry_point=_ENTRY,
                          kwargs={"course": course, "variant": variant})
 

@@ -22,7 +22,7 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--course", default="poles", choices=["poles", "cones", "gates", "empty"])
-    ap.add_argument("--variant", default="train", choices=["train", "texture", "shape", "texture_shape"])
+    ap.add_argument("--variant", default="train", choices=["train", "texture", "shape", "texture_shape", "moving_texture"])
     ap.add_argument("--lane", default="train")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)

@@ -4,7 +4,9 @@ A course is a set of parallel lanes along +x, each ``length`` metres long betwee
 geofences: they collide but are not drawn), with
 obstacle density increasing from lane to lane, plus one held-out lane (its own layout, medium density)
 for evaluation. Variants change the obstacles' **texture** (checkerboard instead of plain), their **shape**
-(triangular / elliptical prisms instead of round poles and posts, pyramids instead of cones), or both.
+(triangular / elliptical prisms instead of round poles and posts, pyramids instead of cones), or both; the
+**moving texture** (the paper's appendix F case) spins each round, checkered obstacle about its vertical axis, so its
+texture moves while its shape stays where it is (the env turns it, :class:`~evrl.envs.drone.DroneObstacleEnv`).
 """
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ import numpy as np
 from evrl.envs._mujoco import mujoco
 
 COURSES = ("poles", "cones", "gates", "empty")
-VARIANTS = ("train", "texture", "shape", "texture_shape")
+VARIANTS = ("train", "texture", "shape", "texture_shape", "moving_texture")
 
 #: obstacles per training lane (100 m x 10 m), by course; the held-out lane uses ``HELDOUT_DENSITY``.
 LANE_DENSITY = {"poles": (8, 14, 20, 26), "cones": (6, 10, 14, 18), "gates": (4, 7, 10, 13), "empty": (0, 0, 0, 0)}
@@ -46,7 +48,8 @@ class CourseSpec:
 
     Args:
         course: ``"poles"``, ``"cones"``, ``"gates"`` or ``"empty"``.
-        variant: ``"train"``, ``"texture"``, ``"shape"`` or ``"texture_shape"``.
+        variant: ``"train"``, ``"texture"``, ``"shape"``, ``"texture_shape"`` or ``"moving_texture"`` (poles and
+            cones only: a round obstacle turned about its axis keeps its shape, so only its texture moves).
         seed: layout seed (same seed, same course).
         length: course length in metres (the goal line is at ``x = length``).
         lane_width: distance between a lane's side walls (m).
@@ -55,6 +58,8 @@ class CourseSpec:
         density: obstacles per training lane (defaults to ``LANE_DENSITY[course]``).
         heldout_density: obstacles in the held-out lane.
         extra_obstacles: ``(x, y, radius)`` poles added to lane 0 (tests, custom layouts).
+        spin_hz: turns per second of the ``"moving_texture"`` obstacles (1: a 0.35 m pole's surface moves at
+            2.2 m/s, a tenth of the drone's default speed).
     """
 
     course: str = "poles"
@@ -67,12 +72,19 @@ class CourseSpec:
     density: tuple[int, ...] | None = None
     heldout_density: int | None = None
     extra_obstacles: tuple[tuple[float, float, float], ...] = ()
+    spin_hz: float = 1.0
 
     def __post_init__(self):
         if self.course not in COURSES:
             raise ValueError(f"course must be one of {COURSES}, got {self.course!r}.")
         if self.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}.")
+        if self.variant == "moving_texture" and self.course == "gates":
+            raise ValueError("variant='moving_texture' turns each obstacle about its vertical axis, which moves only "
+                             "the texture of round obstacles (poles, cones); course='gates' has square posts and a "
+                             "bar, whose shape would turn too.")
+        if not self.spin_hz >= 0:
+            raise ValueError(f"spin_hz must be >= 0 turns per second, got {self.spin_hz!r}.")
         if self.length <= 0 or self.lane_width <= 1 or self.lane_spacing < self.lane_width:
             raise ValueError(
                 f"need length > 0, lane_width > 1 and lane_spacing >= lane_width; got {self.length}, "
@@ -97,6 +109,11 @@ class CourseSpec:
     @property
     def shaped(self) -> bool:
         return "shape" in self.variant
+
+    @property
+    def spinning(self) -> bool:
+        """Whether the obstacles turn about their vertical axes (``"moving_texture"``)."""
+        return self.variant == "moving_texture"
 
 
 def _prism(points_xy: np.ndarray, half_height: float) -> list[float]:

@@ -37,7 +37,10 @@ class DroneObstacleEnv(gym.Env):
 
     Args:
         course: ``"poles"``, ``"cones"``, ``"gates"`` or ``"empty"``.
-        variant: ``"train"``, ``"texture"``, ``"shape"`` or ``"texture_shape"`` (evaluation variants).
+        variant: ``"train"``, ``"texture"``, ``"shape"``, ``"texture_shape"`` or ``"moving_texture"`` (evaluation
+            variants; the moving texture turns every obstacle about its vertical axis at ``spin_hz`` turns per
+            second of simulated time, ``course_kwargs={"spin_hz": ...}``: the pattern moves, the round shape and so
+            the collisions stay as they are).
         lane: lane index, ``"train"`` (a random training lane per episode) or ``"heldout"`` (the held-out lane).
         control_hz: control rate (45 to 400 and beyond).
         speed: forward speed in m/s.
@@ -136,11 +139,17 @@ class DroneObstacleEnv(gym.Env):
                                 dtype=int)
         self._ob_group = m.geom_group[self._ob_ids].copy() if self._ob_ids.size else np.zeros(0, dtype=int)
         self.randomize_layout = bool(randomize_layout)
-        if self.randomize_layout:
+        self._spin = 2 * math.pi * self.course_spec.spin_hz if self.course_spec.spinning else 0.0  # rad/s
+        if self.randomize_layout or self._spin:
             # the world body's bounding-volume tree is built at compile time from the geoms' positions; moved
             # obstacles would be missed by it, so test every world geom against the sweep (bounding spheres first)
             m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_MIDPHASE)
+        if self._spin:
+            # the compiler marks a world geom's frame as its body's rotation (geom_sameframe) and then ignores
+            # geom_quat: mark the turning obstacles as frames of their own
+            m.geom_sameframe[self._ob_ids] = int(mujoco.mjtSameFrame.mjSAMEFRAME_NONE)
         self._ob_pos0 = m.geom_pos[self._ob_ids].copy() if self._ob_ids.size else np.zeros((0, 3))
+        self._ob_quat0 = m.geom_quat[self._ob_ids].copy() if self._ob_ids.size else np.zeros((0, 4))
         self._ob_xy0 = self.layout.obstacle_xy.copy()
         self._renderer = make_renderer(m, self.height, self.width)
         self._scene_option = mujoco.MjvOption()
@@ -199,8 +208,18 @@ class DroneObstacleEnv(gym.Env):
         visible = (rel[:, 0] > -2.0) & (rel[:, 0] < self.view_distance) & (np.abs(rel[:, 1]) < self.view_distance)
         self.model.geom_group[self._ob_ids] = np.where(visible, self._ob_group, _HIDDEN_GROUP)
 
+    def _turn_obstacles(self) -> None:
+        """Turn each obstacle about its vertical axis to ``spin * t`` (the moving texture's angle at this step)."""
+        half = 0.5 * self._spin * self._steps / self.control_hz
+        c, s = math.cos(half), math.sin(half)
+        w, x, y, z = self._ob_quat0.T
+        # (c, 0, 0, s) * q0: a turn about the world z axis after the geom's own orientation
+        self.model.geom_quat[self._ob_ids] = np.stack([c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w], 1)
+
     def _forward(self) -> bool:
         """Place the drone, run MuJoCo's kinematics and collision detection; return True on contact."""
+        if self._spin:
+            self._turn_obstacles()
         a = self._drone_qpos
         self.data.qpos[a:a + 7] = (*self._pos, 1.0, 0.0, 0.0, 0.0)
         mujoco.mj_forward(self.model, self.data)

@@ -38,6 +38,7 @@ class Variant(str, enum.Enum):
     texture = "texture"
     shape = "shape"
     texture_shape = "texture_shape"
+    moving_texture = "moving_texture"   # poles and cones: the obstacles turn, their texture moves (appendix F)
 
 
 class Layouts(str, enum.Enum):
@@ -112,7 +113,7 @@ class EnvConfig:
     """The drone course a policy flies and the event camera it sees it with."""
 
     course: Course = Course.poles
-    variant: Variant = Variant.train    # texture / shape / texture_shape: the evaluation variants
+    variant: Variant = Variant.train    # texture / shape / texture_shape / moving_texture: evaluation
     control_hz: float = 200.0
     speed: float = 20.0                 # m/s
     threshold: float = 0.2              # event camera contrast threshold (log intensity)

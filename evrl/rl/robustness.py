@@ -82,7 +82,7 @@ FIGURES: dict[str, Figure] = {f.name: f for f in (
            + _sweep("control_hz", [45.0, 100.0, 200.0, 300.0, 400.0], ("control_hz",), {"course": "cones"}),
            "BRP keeps its success at 400 Hz where EIP falls off", group="course", xlabel="control rate (Hz)"),
     Figure("4c", "generalisation to unseen obstacles", "variant",
-           _sweep("variant", ["train", "texture", "shape", "texture_shape"]),
+           _sweep("variant", ["train", "texture", "shape", "texture_shape", "moving_texture"]),
            "BRPs beat EIP on unseen textures and shapes", xlabel="obstacle variant"),
     Figure("4d", "event threshold", "threshold", _sweep("threshold", [0.1, 0.15, 0.2, 0.3, 0.4, 0.5], ("threshold",)),
            "BRP holds up around the trained threshold (0.2)", xlabel="contrast threshold (log intensity)"),
