@@ -346,6 +346,14 @@ def test_robustness_overrides_reach_the_env(ppo_run):
     spec = env.base_env.gym_env.course_spec
     assert (spec.course, spec.variant) == ("cones", "texture_shape")
     env.close()
+    env = env_of(variant="moving_texture")  # Fig. 4c's moving texture: the poles turn as the policy flies
+    gym_env = env.base_env.gym_env
+    env.rollout(5, break_when_any_done=False)
+    angle = 2 * math.pi * gym_env.course_spec.spin_hz * gym_env._steps / gym_env.control_hz
+    assert gym_env._steps > 0 and angle > 0
+    assert gym_env.data.geom_xmat[gym_env._ob_ids[0]][:2].tolist() == pytest.approx([math.cos(angle),
+                                                                                     -math.sin(angle)])
+    env.close()
     with pytest.raises(ValueError, match="threshold"):  # not allowed: the eVAE was trained at 0.2
         env_of(threshold=0.35)
 

@@ -83,7 +83,7 @@ FIGURES: dict[str, Figure] = {f.name: f for f in (
            "BRP keeps its success at 400 Hz where EIP falls off", group="course", xlabel="control rate (Hz)"),
     Figure("4c", "generalisation to unseen obstacles", "variant",
            _sweep("variant", ["train", "texture", "shape", "texture_shape", "moving_texture"]),
-           "BRPs beat EIP on unseen textures and shapes", xlabel="obstacle variant"),
+           "BRPs beat EIP on unseen textures and shapes (and a moving texture)", xlabel="obstacle variant"),
     Figure("4d", "event threshold", "threshold", _sweep("threshold", [0.1, 0.15, 0.2, 0.3, 0.4, 0.5], ("threshold",)),
            "BRP holds up around the trained threshold (0.2)", xlabel="contrast threshold (log intensity)"),
     Figure("4e", "dead pixels", "dead_pixels",
