@@ -18,11 +18,12 @@ def main() -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
+    from evrl.envs.courses import COURSES, VARIANTS
     from evrl.envs.drone import DroneObstacleEnv
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--course", default="poles", choices=["poles", "cones", "gates", "empty"])
-    ap.add_argument("--variant", default="train", choices=["train", "texture", "shape", "texture_shape", "moving_texture"])
+    ap.add_argument("--course", default="poles", choices=list(COURSES))
+    ap.add_argument("--variant", default="train", choices=list(VARIANTS))
     ap.add_argument("--lane", default="train")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
