@@ -210,7 +210,7 @@ def write_figure(rows: Sequence[dict], figure: Figure, png: str | pathlib.Path, 
         axes[1, j].set_xlabel(figure.xlabel or figure.axis)
         axes[0, j].set_title(f"{figure.group}={g}" if figure.group else figure.title, fontsize=10)
         if categorical:
-            axes[1, j].set_xticks(range(len(xs_all)), [str(x) for x in xs_all])
+            axes[1, j].set_xticks(range(len(xs_all)), [str(x).replace("_", "\n") for x in xs_all])  # "moving\ntexture"
         axes[0, j].legend(fontsize=8)
     fig.suptitle(f"Fig. {figure.name}: {figure.title}", fontsize=11)
     fig.tight_layout()
@@ -221,7 +221,7 @@ def write_figure(rows: Sequence[dict], figure: Figure, png: str | pathlib.Path, 
              f"The paper's claim: {figure.claim}.", "",
              f"Regenerate: `{command}`" if command else "", "",
              "## Per representation (mean across seeds; success: Wilson 95% interval of the pooled episodes; "
-             "distance: standard error across seeds)", "",
+             "distance: standard error across seeds, across episodes where there is one seed)", "",
              f"| representation | {figure.group or ''} | {figure.axis} | seeds | success | 95% CI | distance (m) |",
              "|---|---|---|---|---|---|---|"]
     for (rep, g), pts in sorted(agg.items(), key=lambda kv: (kv[0][0], str(kv[0][1]))):
