@@ -3,11 +3,11 @@
 Run: python benchmarks/profile_ppo.py [--steps 256] [--num-envs 8] [--minibatch 64] [--evae PATH]
 
 Times the pieces of the composed env with timers around each transform (the real env and transforms,
-stepping a random policy; ``--num-envs`` courses in a SerialEnv as ppo_brp.py does, ``--steps`` batched
-steps), then one PPO update pass (GAE + 8 epochs of ``--minibatch``, 64 as in ppo_brp.py) on the collected
+stepping a random policy; ``--num-envs`` courses in one DroneBatchEnv as ppo_brp.py steps them, in a SerialEnv of
+single-course envs for the reference, ``--steps`` batched steps), then one PPO update pass (GAE + 8 epochs of ``--minibatch``, 64 as in ppo_brp.py) on the collected
 frames, and prints a table of ms per env step and the share of each part: evrl's paths (the eVAE's table
-kernel, the simulator's numba step) beside the reference paths (``backend="dense"`` for the context network,
-``backend="torch"`` for the simulator), measured in the same run.
+kernel, the simulator's numba step, the batched env) beside the reference paths (``backend="dense"`` for the
+context network, ``backend="torch"`` for the simulator, a ``SerialEnv``), measured in the same run.
 """
 from __future__ import annotations
 
@@ -50,7 +50,7 @@ def main() -> None:
     ap.add_argument("--evae", default=None, help="an eVAE checkpoint (default: random paper-sized weights)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--minibatch", type=int, default=64, help="PPO minibatch size (ppo_brp.py: 64)")
-    ap.add_argument("--num-envs", type=int, default=8, help="envs stepped together (SerialEnv), as ppo_brp.py")
+    ap.add_argument("--num-envs", type=int, default=8, help="courses stepped together, as ppo_brp.py")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     runs = {name: profile(args, reference) for name, reference in (("evrl", False), ("reference", True))}
@@ -65,7 +65,7 @@ def main() -> None:
           f"{ref['total'] / ours['total']:>5.1f}x")
     print(f"env steps/s end to end: evrl {1e3 / ours['total']:.0f}, reference {1e3 / ref['total']:.0f} "
           f"({ours['steps']} steps each; torch threads {args.threads}; reference: context backend='dense', "
-          f"simulator backend='torch')")
+          f"simulator backend='torch', SerialEnv)")
 
 
 def profile(args, reference: bool) -> dict:
@@ -75,14 +75,23 @@ def profile(args, reference: bool) -> dict:
     sim = EventSimulator(0.2, backend="torch" if reference else "auto")
     enc = EventEncoder.from_checkpoint(args.evae) if args.evae else EventEncoder(EventVAE(sensor_size=(64, 64)).encoder_module())
     enc.module.module.vae.context.backend = "dense" if reference else "auto"
-    def course():
-        e = make_drone_env(course="poles", control_hz=200)
-        g = e.gym_env
+    def hook(g):
         g._renderer.render = timed("render (MuJoCo, 64x64)", g._renderer.render)
         g._forward = timed("physics + collisions", g._forward)
+
+    def course():
+        e = make_drone_env(course="poles", control_hz=200)
+        hook(e.gym_env)
         return e
 
-    base = course() if args.num_envs == 1 else SerialEnv(args.num_envs, course)
+    if args.num_envs == 1:
+        base = course()
+    elif reference:  # one TorchRL env per course, batched by SerialEnv
+        base = SerialEnv(args.num_envs, course)
+    else:  # the courses in one batched env, as evrl's env factory builds them
+        base = make_drone_env(course="poles", control_hz=200, num_envs=args.num_envs)
+        for g in base.gym_envs:
+            hook(g)
     sim._call = timed("events (EventSimulator)", sim._call)
     enc._call = timed("encoder (eVAE, 1024-wide)", enc._call)
     env = TransformedEnv(base, Compose(sim, enc, CatFrames(N=3, dim=-1, in_keys=["latent"], out_keys=["observation"]),

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 
+from evrl.envs.batched_env import DroneBatchEnv
 from evrl.envs.drone import DroneObstacleEnv
 from evrl.envs.synthetic import MovingBarEnv
 from evrl.envs.torchrl_env import DroneTorchEnv, make_drone_env
@@ -33,4 +34,4 @@ def _register() -> None:
 
 _register()
 
-__all__ = ["ENV_ID", "DroneObstacleEnv", "DroneTorchEnv", "MovingBarEnv", "make_drone_env"]
+__all__ = ["ENV_ID", "DroneBatchEnv", "DroneObstacleEnv", "DroneTorchEnv", "MovingBarEnv", "make_drone_env"]

@@ -12,6 +12,31 @@ from evrl.envs.drone import DroneObstacleEnv
 INFO_KEYS = ("distance", "success", "collision")
 
 
+def drone_specs(gym_env: DroneObstacleEnv, device: str | torch.device = "cpu"
+                ) -> tuple[Composite, Categorical | Bounded, Unbounded, Composite]:
+    """One course's observation, action, reward and done specs (unbatched), as :class:`DroneTorchEnv` has them."""
+    pix_shape = gym_env.observation_space["pixels"].shape
+    observation = Composite(
+        pixels=Bounded(0, 255, shape=pix_shape, dtype=torch.uint8, device=device),
+        time=Unbounded(shape=(1,), dtype=torch.float64, device=device),
+        lateral=Unbounded(shape=(1,), dtype=torch.float32, device=device),
+        distance=Unbounded(shape=(1,), dtype=torch.float64, device=device),
+        success=Binary(n=1, shape=(1,), dtype=torch.bool, device=device),
+        collision=Binary(n=1, shape=(1,), dtype=torch.bool, device=device),
+        device=device,
+    )
+    if gym_env.action_type == "discrete":
+        action = Categorical(3, shape=(), dtype=torch.int64, device=device)
+    else:
+        action = Bounded(-1.0, 1.0, shape=(1,), dtype=torch.float32, device=device)
+    reward = Unbounded(shape=(1,), dtype=torch.float32, device=device)
+    done = Composite(
+        {k: Binary(n=1, shape=(1,), dtype=torch.bool, device=device) for k in ("done", "terminated", "truncated")},
+        device=device,
+    )
+    return observation, action, reward, done
+
+
 class DroneTorchEnv(EnvBase):
     """A native TorchRL env around :class:`~evrl.envs.drone.DroneObstacleEnv` (same arguments).
 
@@ -20,7 +45,8 @@ class DroneTorchEnv(EnvBase):
     episode's ``"distance"`` (m), ``"success"`` and ``"collision"``. Writing TensorDicts directly costs about
     a tenth of a millisecond per step, against about one for ``GymWrapper`` (its info reader and spec
     conversions), which matters over half a million PPO steps. Compose it with
-    :class:`evrl.transforms.EventSimulator`; batch it with ``SerialEnv`` / ``ParallelEnv``.
+    :class:`evrl.transforms.EventSimulator`; batch it with :class:`~evrl.envs.DroneBatchEnv` (the same courses in one
+    batched step) or ``SerialEnv`` / ``ParallelEnv``.
 
     Examples:
         >>> from torchrl.envs import Compose, ExcludeTransform, TransformedEnv
@@ -36,26 +62,8 @@ class DroneTorchEnv(EnvBase):
     def __init__(self, device: str | torch.device = "cpu", **kwargs):
         super().__init__(device=device, batch_size=torch.Size([]))
         self.gym_env = DroneObstacleEnv(**kwargs)
-        g = self.gym_env
-        pix_shape = g.observation_space["pixels"].shape
-        self.observation_spec = Composite(
-            pixels=Bounded(0, 255, shape=pix_shape, dtype=torch.uint8, device=device),
-            time=Unbounded(shape=(1,), dtype=torch.float64, device=device),
-            lateral=Unbounded(shape=(1,), dtype=torch.float32, device=device),
-            distance=Unbounded(shape=(1,), dtype=torch.float64, device=device),
-            success=Binary(n=1, shape=(1,), dtype=torch.bool, device=device),
-            collision=Binary(n=1, shape=(1,), dtype=torch.bool, device=device),
-            device=device,
-        )
-        if g.action_type == "discrete":
-            self.action_spec = Categorical(3, shape=(), dtype=torch.int64, device=device)
-        else:
-            self.action_spec = Bounded(-1.0, 1.0, shape=(1,), dtype=torch.float32, device=device)
-        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=device)
-        self.done_spec = Composite(
-            {k: Binary(n=1, shape=(1,), dtype=torch.bool, device=device) for k in ("done", "terminated", "truncated")},
-            device=device,
-        )
+        (self.observation_spec, self.action_spec, self.reward_spec,
+         self.done_spec) = drone_specs(self.gym_env, device)
         self._next_seed: int | None = None
 
     def _obs_td(self, obs: dict, info: dict) -> TensorDict:
@@ -101,6 +109,13 @@ class DroneTorchEnv(EnvBase):
         super().close(raise_if_closed=raise_if_closed)
 
 
-def make_drone_env(device: str | torch.device = "cpu", **kwargs) -> DroneTorchEnv:
-    """A TorchRL drone env; kwargs go to :class:`~evrl.envs.drone.DroneObstacleEnv` (course, variant, lane...)."""
-    return DroneTorchEnv(device=device, **kwargs)
+def make_drone_env(device: str | torch.device = "cpu", num_envs: int | None = None, **kwargs) -> EnvBase:
+    """A TorchRL drone env; kwargs go to :class:`~evrl.envs.drone.DroneObstacleEnv` (course, variant, lane...).
+
+    ``num_envs=None`` gives one course (:class:`DroneTorchEnv`, ``batch_size=[]``), an int that many courses in one
+    batched env (:class:`~evrl.envs.DroneBatchEnv`, ``batch_size=[num_envs]``).
+    """
+    if num_envs is None:
+        return DroneTorchEnv(device=device, **kwargs)
+    from evrl.envs.batched_env import DroneBatchEnv  # it builds on this module's specs
+    return DroneBatchEnv(num_envs, device=device, **kwargs)

@@ -12,7 +12,6 @@ Examples:
 """
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 import torch
@@ -22,7 +21,6 @@ from torchrl.envs import (
     ObservationNorm,
     RewardScaling,
     RewardSum,
-    SerialEnv,
     StepCounter,
     TransformedEnv,
 )
@@ -65,19 +63,22 @@ class EnvFactory:
                 raise ValueError(f"representation {self.rep.name!r} needs {what}; got evae=None.")
             check_encoder_fits(self.evae, self.env, self.rep, self.allow_mismatch)
 
-    def base(self, lane: str, fresh_layouts: bool) -> EnvBase:
-        """One drone course as a TorchRL env (``"pixels"``, ``"time"``, ``"lateral"``...)."""
+    def base(self, lane: str, fresh_layouts: bool, num_envs: int | None = None) -> EnvBase:
+        """The drone course(s) as a TorchRL env (``"pixels"``, ``"time"``, ``"lateral"``...): one course
+        (``num_envs=None``) or ``num_envs`` in one batched env (:class:`~evrl.envs.DroneBatchEnv`)."""
         e = self.env
         lane_arg = e.train_lane if lane == "train" and e.train_lane is not None else lane
         return make_drone_env(course=value(e.course), variant=value(e.variant), control_hz=e.control_hz,
-                              speed=e.speed, lane=lane_arg, randomize_layout=fresh_layouts, device="cpu")
+                              speed=e.speed, lane=lane_arg, randomize_layout=fresh_layouts, device="cpu",
+                              num_envs=num_envs)
 
     def make(self, lane: str = "train", seed: int = 0, num_envs: int = 1,
              fresh_layouts: bool | None = None) -> TransformedEnv:
         """Course(s) -> events [-> dead pixels, noise] -> observation [-> normalised], episode stats, scaled reward.
 
-        ``num_envs > 1`` steps that many courses together (a ``SerialEnv``): the event simulator, the encoder
-        and the policy then run once per step on the whole batch. ``fresh_layouts`` (None: the training lanes
+        ``num_envs > 1`` steps that many courses together (one :class:`~evrl.envs.DroneBatchEnv`: what a
+        ``SerialEnv`` of them computes, seed for seed, without its per-course bookkeeping): the event simulator,
+        the encoder and the policy then run once per step on the whole batch. ``fresh_layouts`` (None: the training lanes
         follow ``env.randomize_layout``, the held-out lane ``env.heldout_layouts``) gives every episode a
         layout of its own.
         """
@@ -98,8 +99,7 @@ class EnvFactory:
         if self.obs_norm is not None:
             transforms.append(ObservationNorm(loc=self.obs_norm[0], scale=self.obs_norm[1], in_keys=["observation"],
                                               standard_normal=True))
-        base = functools.partial(self.base, lane, fresh_layouts)
-        env = TransformedEnv(base() if num_envs == 1 else SerialEnv(num_envs, base),
+        env = TransformedEnv(self.base(lane, fresh_layouts, None if num_envs == 1 else num_envs),
                              Compose(*transforms, StepCounter(), RewardSum(),  # episode_reward: the unscaled return
                                      RewardScaling(loc=0.0, scale=self.reward_scale)))
         check_events_contained(env)  # a representation must consume the ragged events within the step

@@ -12,14 +12,17 @@ import copy
 import torch
 from torchrl.envs import SerialEnv, TransformedEnv
 
-from evrl.envs import DroneTorchEnv
+from evrl.envs import DroneBatchEnv, DroneObstacleEnv
 
 
-def _drone_envs(env) -> list[DroneTorchEnv]:
+def _drone_envs(env) -> list[DroneObstacleEnv]:
+    """The MuJoCo courses under ``env`` (a DroneTorchEnv, a DroneBatchEnv or a SerialEnv of DroneTorchEnvs)."""
     base = env.base_env if isinstance(env, TransformedEnv) else env
+    if isinstance(base, DroneBatchEnv):
+        return list(base.gym_envs)
     if isinstance(base, SerialEnv):
-        return [e.base_env if isinstance(e, TransformedEnv) else e for e in base._envs]
-    return [base]
+        return [(e.base_env if isinstance(e, TransformedEnv) else e).gym_env for e in base._envs]
+    return [base.gym_env]
 
 
 def _capture(value):
@@ -75,7 +78,7 @@ def collector_state(collector) -> dict:
     """The training envs' and the collector's current state (see the module docstring)."""
     env = collector.env
     return {"carrier": collector._carrier.clone(), "transforms": transforms_state(env),
-            "drones": [d.gym_env.get_state() for d in _drone_envs(env)]}
+            "drones": [d.get_state() for d in _drone_envs(env)]}
 
 
 def restore_collector_state(collector, state: dict) -> None:
@@ -86,5 +89,5 @@ def restore_collector_state(collector, state: dict) -> None:
     if len(drones) != len(state["drones"]):
         raise ValueError(f"the checkpoint holds {len(state['drones'])} env states, the collector has {len(drones)} envs.")
     for d, s in zip(drones, state["drones"]):
-        d.gym_env.set_state(s)
+        d.set_state(s)
     collector._carrier = state["carrier"].clone()

@@ -1,0 +1,110 @@
+"""DroneBatchEnv: several drone courses as one batched TorchRL ``EnvBase`` (one TensorDict per step for all)."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl._utils import seed_generator  # the seed chain SerialEnv gives its envs (no public alias in 0.14)
+from torchrl.envs import EnvBase
+
+from evrl.envs.drone import DroneObstacleEnv
+from evrl.envs.torchrl_env import drone_specs
+
+
+class DroneBatchEnv(EnvBase):
+    """``num_envs`` drone courses stepped together, with ``batch_size=[num_envs]``.
+
+    It computes what ``SerialEnv(num_envs, lambda: DroneTorchEnv(**kwargs))`` computes, seed for seed (the courses
+    are seeded along TorchRL's seed chain, as ``SerialEnv.set_seed`` seeds its envs), without its per-env
+    bookkeeping: ``SerialEnv`` builds, copies and stacks one TensorDict per course and step (about a millisecond
+    per course-step on the 2-core machine, a quarter of a PPO step), this env steps the MuJoCo courses in a loop
+    over courses and writes one batched TensorDict. Partial resets (``"_reset"``, shape ``[num_envs, 1]``) reset
+    only the courses they mark.
+
+    Args:
+        num_envs: courses stepped together (>= 1).
+        device: where the TensorDicts live.
+        **kwargs: passed to every :class:`~evrl.envs.drone.DroneObstacleEnv` (course, variant, lane, ...).
+
+    Examples:
+        >>> from evrl.envs import DroneBatchEnv
+        >>> env = DroneBatchEnv(2, course="poles", camera_size=32)
+        >>> td = env.rollout(3)
+        >>> td["next", "pixels"].shape, td["next", "time"][:, -1, 0].tolist()
+        (torch.Size([2, 3, 32, 32, 3]), [0.015, 0.015])
+    """
+
+    def __init__(self, num_envs: int, device: str | torch.device = "cpu", **kwargs):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}.")
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.gym_envs = [DroneObstacleEnv(**kwargs) for _ in range(num_envs)]
+        obs, action, reward, done = drone_specs(self.gym_envs[0], device)
+        shape = self.batch_size
+        self.observation_spec = obs.expand(shape)
+        self.action_spec = action.expand(*shape, *action.shape)
+        self.reward_spec = reward.expand(*shape, *reward.shape)
+        self.done_spec = done.expand(shape)
+        self._next_seeds: list[int | None] = [None] * num_envs
+        self._last: list[tuple[dict, dict]] = [None] * num_envs  # each course's latest observation and info
+
+    def _batch(self) -> TensorDict:
+        obs, info = zip(*self._last)
+        dev = self.device
+        return TensorDict(
+            pixels=torch.from_numpy(np.stack([o["pixels"] for o in obs])),
+            time=torch.from_numpy(np.stack([o["time"] for o in obs])),
+            lateral=torch.from_numpy(np.stack([o["lateral"] for o in obs])),
+            distance=torch.from_numpy(np.array([[i["distance"]] for i in info], dtype=np.float64)),
+            success=torch.from_numpy(np.array([[i["success"]] for i in info], dtype=bool)),
+            collision=torch.from_numpy(np.array([[i["collision"]] for i in info], dtype=bool)),
+            batch_size=self.batch_size,
+        ).to(dev)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        n = self.batch_size[0]
+        mask = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(n).tolist()
+        for i, g in enumerate(self.gym_envs):
+            if mask is None or mask[i] or self._last[i] is None:
+                seed, self._next_seeds[i] = self._next_seeds[i], None
+                self._last[i] = g.reset(seed=seed)
+        out = self._batch()
+        flags = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
+        out.update({"done": flags, "terminated": flags.clone(), "truncated": flags.clone()})
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        actions = tensordict.get("action").cpu().numpy()
+        n = len(self.gym_envs)
+        reward = np.empty((n, 1), dtype=np.float32)
+        flags = np.empty((2, n, 1), dtype=bool)
+        for i, g in enumerate(self.gym_envs):
+            obs, reward[i, 0], flags[0, i, 0], flags[1, i, 0], info = g.step(actions[i])
+            self._last[i] = (obs, info)
+        out = self._batch()
+        terminated, truncated = torch.from_numpy(flags).to(self.device).unbind(0)
+        out.update({"reward": torch.from_numpy(reward).to(self.device), "terminated": terminated,
+                    "truncated": truncated, "done": terminated | truncated})
+        return out
+
+    def set_seed(self, seed: int | None = None, static_seed: bool = False) -> int | None:
+        """Seed the courses' next resets along TorchRL's seed chain (course 0: ``seed``); returns the next seed."""
+        for i in range(len(self.gym_envs)):
+            self._next_seeds[i] = seed
+            if seed is not None and not static_seed:
+                seed = seed_generator(seed)
+        return seed
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.set_seed(seed)
+
+    def render(self):
+        """The third-person views of the courses, stacked (needs ``render_mode="rgb_array"``)."""
+        return np.stack([g.render() for g in self.gym_envs])
+
+    def close(self, *, raise_if_closed: bool = True):
+        for g in self.gym_envs:
+            g.close()
+        super().close(raise_if_closed=raise_if_closed)
