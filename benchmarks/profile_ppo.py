@@ -4,10 +4,12 @@ Run: python benchmarks/profile_ppo.py [--steps 256] [--num-envs 8] [--minibatch 
 
 Times the pieces of the composed env with timers around each transform (the real env and transforms,
 stepping a random policy; ``--num-envs`` courses in one DroneBatchEnv as ppo_brp.py steps them, in a SerialEnv of
-single-course envs for the reference, ``--steps`` batched steps), then one PPO update pass (GAE + 8 epochs of ``--minibatch``, 64 as in ppo_brp.py) on the collected
-frames, and prints a table of ms per env step and the share of each part: evrl's paths (the eVAE's table
-kernel, the simulator's numba step, the batched env) beside the reference paths (``backend="dense"`` for the
-context network, ``backend="torch"`` for the simulator, a ``SerialEnv``), measured in the same run.
+single-course envs for the reference, ``--steps`` batched steps), then one PPO update pass (GAE + 8 epochs of
+``--minibatch``, 64 as in ppo_brp.py, each minibatch step as the trainer's: KL check, loss, backward, gradient
+clipping, Adam) on the collected frames, and prints a table of ms per env step and the share of each part: evrl's
+paths (the eVAE's table kernel, the simulator's numba step, the batched env, ppo_brp.py's loss module and
+optimiser) beside the reference paths (``backend="dense"`` for the context network, ``backend="torch"`` for the
+simulator, a ``SerialEnv``, TorchRL's functional ClipPPOLoss with the per-tensor Adam), measured in the same run.
 """
 from __future__ import annotations
 
@@ -30,6 +32,8 @@ from torchrl.objectives.value import GAE
 
 from evrl.envs import make_drone_env
 from evrl.modules import EventVAE
+from evrl.rl.config import PPOConfig
+from evrl.rl.ppo import make_loss, make_optimizer, policy_kl
 from evrl.transforms import EventEncoder, EventSimulator
 
 TIMES: dict[str, float] = defaultdict(float)
@@ -65,7 +69,7 @@ def main() -> None:
           f"{ref['total'] / ours['total']:>5.1f}x")
     print(f"env steps/s end to end: evrl {1e3 / ours['total']:.0f}, reference {1e3 / ref['total']:.0f} "
           f"({ours['steps']} steps each; torch threads {args.threads}; reference: context backend='dense', "
-          f"simulator backend='torch', SerialEnv)")
+          f"simulator backend='torch', SerialEnv, functional ClipPPOLoss + per-tensor Adam)")
 
 
 def profile(args, reference: bool) -> dict:
@@ -112,18 +116,26 @@ def profile(args, reference: bool) -> dict:
     n = data.numel()
 
     adv = GAE(gamma=0.99, lmbda=0.95, value_network=critic, average_gae=False)
-    loss = ClipPPOLoss(actor, critic, clip_epsilon=0.2, normalize_advantage=True)
-    opt = torch.optim.Adam(loss.parameters(), lr=1e-4)
+    ppo_cfg = PPOConfig(minibatch_size=args.minibatch)
+    if reference:  # TorchRL's defaults: a functional loss module, the per-tensor Adam
+        loss = ClipPPOLoss(actor, critic, clip_epsilon=0.2, entropy_coeff=0.01, critic_coeff=0.5,
+                           loss_critic_type="smooth_l1", normalize_advantage=True)
+        opt = torch.optim.Adam(loss.parameters(), lr=ppo_cfg.lr)
+    else:  # what ppo_brp.py's trainer builds
+        loss = make_loss(ppo_cfg, actor, critic)
+        opt = make_optimizer(ppo_cfg, loss)
     rb = ReplayBuffer(storage=LazyTensorStorage(n), sampler=SamplerWithoutReplacement(), batch_size=args.minibatch)
     t0 = time.perf_counter()
-    for _ in range(8):
+    for _ in range(8):  # the trainer's minibatch step: KL check, loss, backward, clipped gradients, Adam
         with torch.no_grad():
             adv(data)
         rb.extend(data.reshape(-1))
         for batch in rb:
+            policy_kl(actor, batch, loss.tensor_keys)
             lv = loss(batch)
             opt.zero_grad()
-            (lv["loss_objective"] + lv["loss_critic"]).backward()
+            (lv["loss_objective"] + lv["loss_critic"] + lv["loss_entropy"]).backward()
+            torch.nn.utils.clip_grad_norm_(loss.parameters(), ppo_cfg.max_grad_norm)
             opt.step()
     update = time.perf_counter() - t0
 

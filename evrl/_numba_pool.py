@@ -1,6 +1,8 @@
 """One count for torch's intra-op pool and numba's parallel pool (the kernels of the eVAE and the simulator)."""
 from __future__ import annotations
 
+import types
+
 import numba
 import torch
 
@@ -16,3 +18,21 @@ def size_numba_pool() -> int:
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
     return want
+
+
+def serial_twin(kernel, **options):
+    """``kernel`` (a ``parallel=True`` numba function) compiled without parallelism (``prange`` runs as ``range``),
+    cached on disk under its own name.
+
+    Numba's disk cache names a function's entries after its module, qualified name and first line and does not key
+    them by the ``parallel`` flag: a twin made as ``njit(cache=True)(kernel.py_func)`` shares the original's cache
+    entry, and whichever of the two compiles first is what both load from then on (measured: the "parallel" eVAE
+    kernel ran serially, 10.2 ms against 10.1 ms on 2 threads; 5.2 ms once compiled apart). The twin here is a copy
+    of the Python function under the name ``<name>_serial``, so each has its own entry.
+    """
+    f = kernel.py_func
+    twin = types.FunctionType(f.__code__, f.__globals__, f"{f.__name__}_serial", f.__defaults__, f.__closure__)
+    twin.__qualname__ = f"{f.__qualname__}_serial"
+    twin.__module__ = f.__module__
+    twin.__doc__ = f.__doc__
+    return numba.njit(cache=True, **options)(twin)

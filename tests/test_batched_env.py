@@ -75,3 +75,47 @@ def test_each_course_gets_its_own_seed():
 def test_bad_num_envs_is_refused(bad):
     with pytest.raises(ValueError, match="num_envs must be an int >= 1"):
         DroneBatchEnv(bad, **KW)
+
+
+def test_get_state_set_state_continues_mid_episode_exactly():
+    """A batch restored from get_state (into a new batch, as a resumed run does) flies on as the original:
+    the same steps through episode ends, whatever the new batch's own seed and first reset were."""
+    env = DroneBatchEnv(3, **KW)
+    env.set_seed(3)
+    td = env.reset()
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(10):
+        td["action"] = torch.randint(3, (3,), generator=gen)
+        td = env.step_and_maybe_reset(td)[1]
+    state, gen_state, carrier = env.get_state(), gen.get_state(), td.clone()
+
+    def go(e, td):
+        out = []
+        for _ in range(60):
+            td["action"] = torch.randint(3, (3,), generator=gen)
+            td, nxt = e.step_and_maybe_reset(td)
+            out.append(td.clone())
+            td = nxt
+        return torch.stack(out)
+
+    ref = go(env, td)
+    fresh = DroneBatchEnv(3, **KW)
+    fresh.set_seed(99)
+    fresh.reset()  # a new batch starts its own episodes, as a resumed run's collector does
+    fresh.set_state(state)
+    gen.set_state(gen_state)
+    got = go(fresh, carrier)
+    assert int(ref["next", "done"].sum()) >= 1  # partial resets after the restore are compared too
+    for key in ref.keys(True, True):
+        assert torch.equal(ref[key], got[key]), key
+    with pytest.raises(ValueError, match="state holds 3 courses, this DroneBatchEnv has 2"):
+        DroneBatchEnv(2, **KW).set_state(state)
+    env.close(), fresh.close()
+
+
+def test_is_open_until_closed():
+    """A run's checkpoint keeps its envs' mid-episode state only for open envs (EnvBase starts 'closed')."""
+    env, single = DroneBatchEnv(2, **KW), make_drone_env(**KW)
+    assert not env.is_closed and not single.is_closed
+    env.close(), single.close()
+    assert env.is_closed and single.is_closed

@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import gymnasium as gym
 
+# first: MuJoCo's GL backend loads at its import, and torchrl.envs (imported below) imports MuJoCo too; this import
+# turns a missing or broken backend into evrl's error that says what to do
+from evrl.envs import _mujoco  # noqa: F401
 from evrl.envs.batched_env import DroneBatchEnv
 from evrl.envs.drone import DroneObstacleEnv
 from evrl.envs.synthetic import MovingBarEnv

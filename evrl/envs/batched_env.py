@@ -1,6 +1,8 @@
 """DroneBatchEnv: several drone courses as one batched TorchRL ``EnvBase`` (one TensorDict per step for all)."""
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -47,6 +49,7 @@ class DroneBatchEnv(EnvBase):
         self.done_spec = done.expand(shape)
         self._next_seeds: list[int | None] = [None] * num_envs
         self._last: list[tuple[dict, dict]] = [None] * num_envs  # each course's latest observation and info
+        self.is_closed = False  # EnvBase starts 'closed' (a batched env's workers not started); this one is open
 
     def _batch(self) -> TensorDict:
         obs, info = zip(*self._last)
@@ -64,7 +67,7 @@ class DroneBatchEnv(EnvBase):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         n = self.batch_size[0]
         mask = None
-        if tensordict is not None and "_reset" in tensordict.keys():
+        if tensordict is not None and "_reset" in tensordict:
             mask = tensordict.get("_reset").reshape(n).tolist()
         for i, g in enumerate(self.gym_envs):
             if mask is None or mask[i] or self._last[i] is None:
@@ -99,6 +102,22 @@ class DroneBatchEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         self.set_seed(seed)
+
+    def get_state(self) -> dict:
+        """Everything a mid-episode batch needs to continue exactly (a resumed run's envs): each course's
+        :meth:`~evrl.envs.drone.DroneObstacleEnv.get_state`, its latest observation (a partial reset returns the
+        others' as they are) and the seeds of pending resets. :meth:`set_state` restores it."""
+        return {"courses": [g.get_state() for g in self.gym_envs], "last": copy.deepcopy(self._last),
+                "next_seeds": list(self._next_seeds)}
+
+    def set_state(self, state: dict) -> None:
+        """Restore a :meth:`get_state` (of a batch built with the same arguments and ``num_envs``)."""
+        if len(state["courses"]) != len(self.gym_envs):
+            raise ValueError(f"state holds {len(state['courses'])} courses, this DroneBatchEnv has "
+                             f"{len(self.gym_envs)}.")
+        for g, s in zip(self.gym_envs, state["courses"]):
+            g.set_state(s)
+        self._last, self._next_seeds = copy.deepcopy(state["last"]), list(state["next_seeds"])
 
     def render(self):
         """The third-person views of the courses, stacked (needs ``render_mode="rgb_array"``)."""

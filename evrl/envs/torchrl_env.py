@@ -65,6 +65,7 @@ class DroneTorchEnv(EnvBase):
         (self.observation_spec, self.action_spec, self.reward_spec,
          self.done_spec) = drone_specs(self.gym_env, device)
         self._next_seed: int | None = None
+        self.is_closed = False  # EnvBase starts 'closed' until a batched env's workers start; this one is open
 
     def _obs_td(self, obs: dict, info: dict) -> TensorDict:
         dev = self.device

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from numba import njit, prange
 
-from evrl._numba_pool import size_numba_pool
+from evrl._numba_pool import serial_twin, size_numba_pool
 
 _F = np.float32
 # 'reassoc' is left out on purpose: it would let LLVM fold the three-part reduction back into one product.
@@ -172,8 +172,8 @@ def prepare(values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor, s
 # OpenMP's idle threads spin after it, slowing what runs next. Below this much work (events x channels) the
 # serial kernel runs.
 PARALLEL_WORK = 2 * 2 ** 20
-_segment_max_serial = njit(fastmath=_FASTMATH, cache=True)(_segment_max.py_func)
-_segment_argmax_serial = njit(fastmath=_FASTMATH, cache=True)(_segment_argmax.py_func)
+_segment_max_serial = serial_twin(_segment_max, fastmath=_FASTMATH)
+_segment_argmax_serial = serial_twin(_segment_argmax, fastmath=_FASTMATH)
 
 
 def split_pairs(x: torch.Tensor) -> torch.Tensor:

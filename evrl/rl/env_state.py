@@ -77,8 +77,12 @@ def restore_transforms_state(env: TransformedEnv, states: list[dict]) -> None:
 def collector_state(collector) -> dict:
     """The training envs' and the collector's current state (see the module docstring)."""
     env = collector.env
-    return {"carrier": collector._carrier.clone(), "transforms": transforms_state(env),
-            "drones": [d.get_state() for d in _drone_envs(env)]}
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    state = {"carrier": collector._carrier.clone(), "transforms": transforms_state(env),
+             "drones": [d.get_state() for d in _drone_envs(env)]}
+    if isinstance(base, DroneBatchEnv):  # its latest observations and pending seeds too
+        state["batch_env"] = base.get_state()
+    return state
 
 
 def restore_collector_state(collector, state: dict) -> None:
@@ -90,4 +94,10 @@ def restore_collector_state(collector, state: dict) -> None:
         raise ValueError(f"the checkpoint holds {len(state['drones'])} env states, the collector has {len(drones)} envs.")
     for d, s in zip(drones, state["drones"]):
         d.set_state(s)
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    if isinstance(base, DroneBatchEnv):
+        if "batch_env" not in state:
+            raise ValueError("the checkpoint's envs were not a DroneBatchEnv (it holds no 'batch_env' state): resume it "
+                             "with the evrl version that wrote it.")
+        base.set_state(state["batch_env"])
     collector._carrier = state["carrier"].clone()

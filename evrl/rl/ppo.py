@@ -34,10 +34,31 @@ CHECKPOINT_FORMAT = 2  # 1: before the typed config and the embedded eVAE (refus
 
 
 def make_loss(cfg: PPOConfig, actor, critic) -> ClipPPOLoss:
-    """PPO's clipped surrogate + value + entropy loss; it holds the actor's and critic's weights."""
-    return ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff,
+    """PPO's clipped surrogate + value + entropy loss; it holds the actor's and critic's weights.
+
+    Built with ``functional=False``: PPO has no target networks, and TorchRL's functional mode swaps the weights
+    into the modules on every call (24 ``_to_module`` calls per minibatch, 0.7 of a 3.5 ms loss forward here). The
+    state dict then names the weights ``actor_network.*`` / ``critic_network.*``; checkpoints written in functional
+    mode (``actor_network_params.*``) still load (:func:`_legacy_loss_keys`).
+    """
+    loss = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff,
                        critic_coeff=cfg.critic_coeff, loss_critic_type=value(cfg.critic_loss),
-                       normalize_advantage=True)
+                       normalize_advantage=True, functional=False)
+    loss.register_load_state_dict_pre_hook(_legacy_loss_keys)
+    return loss
+
+
+def _legacy_loss_keys(module, state_dict, prefix, *args) -> None:
+    """Rename a functional-mode loss state's ``{actor,critic}_network_params.*`` keys to the module's names."""
+    for old in [k for k in state_dict if k.startswith((f"{prefix}actor_network_params.",
+                                                         f"{prefix}critic_network_params."))]:
+        state_dict[old.replace("_network_params.", "_network.", 1)] = state_dict.pop(old)
+
+
+def make_optimizer(cfg: PPOConfig, loss: ClipPPOLoss) -> torch.optim.Adam:
+    """Adam over the loss module's weights; the fused kernel (one pass over all weights: 0.34 ms a step here,
+    against 1.2 ms for the per-tensor loop on these small networks)."""
+    return torch.optim.Adam(loss.parameters(), lr=cfg.lr, fused=True)
 
 
 def policy_kl(actor, batch, keys) -> float:
@@ -79,7 +100,7 @@ class PPOTrainer:
         self.select_on_validation = cfg.eval.select == "validation"
         self.advantage = GAE(gamma=self.p.gamma, lmbda=self.p.gae_lambda, value_network=critic, average_gae=False)
         self.loss_module = make_loss(self.p, actor, critic)
-        self.optimizer = torch.optim.Adam(self.loss_module.parameters(), lr=self.p.lr)
+        self.optimizer = make_optimizer(self.p, self.loss_module)
         self.buffer = ReplayBuffer(storage=LazyTensorStorage(self.p.frames_per_batch),
                                    sampler=SamplerWithoutReplacement(), batch_size=self.p.minibatch_size)
         self.start_frames = 0

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from numba import njit, prange
 
-from evrl._numba_pool import size_numba_pool
+from evrl._numba_pool import serial_twin, size_numba_pool
 from evrl.transforms._common import _FRAC_BITS
 
 _SCALE = float(2 ** _FRAC_BITS)
@@ -99,7 +99,7 @@ def _decode(keys, codes, starts, t0, dt, width, values):
 # idle threads then spin, slowing what runs next. From PARALLEL_PIXELS env-pixels on, the parallel kernels run.
 PARALLEL_PIXELS = 2 ** 18
 _KERNELS = {True: (_count, _fill, _decode)}
-_KERNELS[False] = tuple(njit(cache=True, error_model="numpy")(k.py_func) for k in _KERNELS[True])
+_KERNELS[False] = tuple(serial_twin(k, error_model="numpy") for k in _KERNELS[True])
 
 
 def _launch(parallel: bool):
