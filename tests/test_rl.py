@@ -179,6 +179,40 @@ def test_policy_kl_is_zero_for_log_probs_one_rounding_apart():
     assert policy_kl(actor, batch, keys) > 1e-5
 
 
+def test_the_loss_module_loads_a_functional_mode_state_and_computes_what_torchrls_default_does():
+    """make_loss builds ClipPPOLoss with functional=False (faster); a checkpoint written by the functional default
+    (``actor_network_params.*`` keys) loads into it, and both give the same losses on a batch."""
+    from tensordict import TensorDict
+    from tensordict.nn import TensorDictModule
+    from torchrl.data import Categorical
+    from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
+    from torchrl.objectives import ClipPPOLoss
+
+    from evrl.rl.config import PPOConfig
+    from evrl.rl.ppo import make_loss
+
+    def models(seed):
+        torch.manual_seed(seed)
+        actor = ProbabilisticActor(TensorDictModule(MLP(in_features=5, out_features=3, num_cells=[8]), ["observation"],
+                                                    ["logits"]), in_keys=["logits"], spec=Categorical(3),
+                                   distribution_class=torch.distributions.Categorical, return_log_prob=True)
+        return actor, ValueOperator(MLP(in_features=5, out_features=1, num_cells=[8]), in_keys=["observation"])
+
+    cfg = PPOConfig()
+    old = ClipPPOLoss(*models(0), clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff,
+                      critic_coeff=cfg.critic_coeff, loss_critic_type="smooth_l1", normalize_advantage=True)
+    new = make_loss(cfg, *models(1))
+    assert any(k.startswith("actor_network_params.") for k in old.state_dict())
+    new.load_state_dict(old.state_dict())  # strict: every key matched after the rename
+    batch = TensorDict(observation=torch.randn(16, 5), batch_size=[16])
+    with torch.no_grad():
+        old.actor_network(batch)
+    batch["advantage"], batch["value_target"] = torch.randn(16, 1), torch.randn(16, 1)
+    a, b = old(batch.clone()), new(batch.clone())
+    for key in ("loss_objective", "loss_critic", "loss_entropy"):
+        assert torch.equal(a[key], b[key]), key
+
+
 def test_eivae_representation_encodes_event_images_with_the_frozen_image_vae():
     from evrl.modules.image_vae import EventImageVAE
     from evrl.rl.encoders import check_encoder_fits

@@ -124,7 +124,7 @@ class EnvConfig:
     dead_pixel_redraw: str = "episode"  # episode: one mask per episode (a sensor's); step: a new mask every step
     background_rate_hz: float = 0.0     # background-activity noise per pixel (BackgroundActivity)
     background_per_active: float = 0.0  # the paper code's noise: events per active pixel per step (ActivityScaledNoise)
-    num_envs: int = 8                   # courses stepped together (a SerialEnv)
+    num_envs: int = 8                   # courses stepped together (one DroneBatchEnv)
 
     def __post_init__(self):
         _positive("env.control_hz", self.control_hz)

@@ -52,7 +52,7 @@ def summarize(success: Sequence[bool], distance: Sequence[float]) -> dict:
 def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None, policy: str = "greedy") -> dict:
     """Fly ``episodes`` episodes: :func:`summarize` of their success and distance.
 
-    ``env`` may hold several envs (a ``SerialEnv``): each round seeds them, flies every one until its first
+    ``env`` may hold several envs (a ``DroneBatchEnv`` or a ``SerialEnv``): each round seeds them, flies every one until its first
     episode ends and keeps that episode; rounds repeat until ``episodes`` episodes are done. ``max_steps``
     bounds a round (None: the env's own truncation ends every episode). ``policy="greedy"`` flies the most
     likely action (TorchRL's ``ExplorationType.DETERMINISTIC``); ``"sampled"`` draws actions from the policy's
