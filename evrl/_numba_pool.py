@@ -27,8 +27,8 @@ def serial_twin(kernel, **options):
     Numba's disk cache names a function's entries after its module, qualified name and first line and does not key
     them by the ``parallel`` flag: a twin made as ``njit(cache=True)(kernel.py_func)`` shares the original's cache
     entry, and whichever of the two compiles first is what both load from then on (measured: the "parallel" eVAE
-    kernel ran serially, 10.2 ms against 10.1 ms on 2 threads; 5.2 ms once compiled apart). The twin here is a copy
-    of the Python function under the name ``<name>_serial``, so each has its own entry.
+    kernel ran serially, 10.97 ms on 2 threads against 10.97 ms serial; 5.2 ms once compiled apart). The twin
+    here is a copy of the Python function under the name ``<name>_serial``, so each has its own entry.
     """
     f = kernel.py_func
     twin = types.FunctionType(f.__code__, f.__globals__, f"{f.__name__}_serial", f.__defaults__, f.__closure__)

@@ -97,7 +97,7 @@ def restore_collector_state(collector, state: dict) -> None:
     base = env.base_env if isinstance(env, TransformedEnv) else env
     if isinstance(base, DroneBatchEnv):
         if "batch_env" not in state:
-            raise ValueError("the checkpoint's envs were not a DroneBatchEnv (it holds no 'batch_env' state): resume it "
-                             "with the evrl version that wrote it.")
+            raise ValueError("the checkpoint's envs were not a DroneBatchEnv (it holds no 'batch_env' state): "
+                             "resume it with the evrl version that wrote it.")
         base.set_state(state["batch_env"])
     collector._carrier = state["carrier"].clone()
