@@ -37,7 +37,7 @@ def make_loss(cfg: PPOConfig, actor, critic) -> ClipPPOLoss:
     """PPO's clipped surrogate + value + entropy loss; it holds the actor's and critic's weights.
 
     Built with ``functional=False``: PPO has no target networks, and TorchRL's functional mode swaps the weights
-    into the modules on every call (24 ``_to_module`` calls per minibatch, 0.7 of a 3.5 ms loss forward here). The
+    into the modules on every call (24 ``_to_module`` calls per minibatch, 0.7 ms of a 3.5 ms loss forward here). The
     state dict then names the weights ``actor_network.*`` / ``critic_network.*``; checkpoints written in functional
     mode (``actor_network_params.*``) still load (:func:`_legacy_loss_keys`).
     """
