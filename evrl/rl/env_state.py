@@ -15,13 +15,16 @@ from torchrl.envs import SerialEnv, TransformedEnv
 from evrl.envs import DroneBatchEnv, DroneObstacleEnv
 
 
+def _base(env):
+    return env.base_env if isinstance(env, TransformedEnv) else env
+
+
 def _drone_envs(env) -> list[DroneObstacleEnv]:
-    """The MuJoCo courses under ``env`` (a DroneTorchEnv, a DroneBatchEnv or a SerialEnv of DroneTorchEnvs)."""
-    base = env.base_env if isinstance(env, TransformedEnv) else env
-    if isinstance(base, DroneBatchEnv):
-        return list(base.gym_envs)
+    """The MuJoCo courses under ``env`` (a DroneTorchEnv or a SerialEnv of DroneTorchEnvs; a DroneBatchEnv's
+    state is its own :meth:`~evrl.envs.DroneBatchEnv.get_state`)."""
+    base = _base(env)
     if isinstance(base, SerialEnv):
-        return [(e.base_env if isinstance(e, TransformedEnv) else e).gym_env for e in base._envs]
+        return [_base(e).gym_env for e in base._envs]
     return [base.gym_env]
 
 
@@ -77,11 +80,11 @@ def restore_transforms_state(env: TransformedEnv, states: list[dict]) -> None:
 def collector_state(collector) -> dict:
     """The training envs' and the collector's current state (see the module docstring)."""
     env = collector.env
-    base = env.base_env if isinstance(env, TransformedEnv) else env
-    state = {"carrier": collector._carrier.clone(), "transforms": transforms_state(env),
-             "drones": [d.get_state() for d in _drone_envs(env)]}
-    if isinstance(base, DroneBatchEnv):  # its latest observations and pending seeds too
-        state["batch_env"] = base.get_state()
+    state = {"carrier": collector._carrier.clone(), "transforms": transforms_state(env)}
+    if isinstance(_base(env), DroneBatchEnv):  # its courses, latest observations and pending seeds
+        state["batch_env"] = _base(env).get_state()
+    else:
+        state["drones"] = [d.get_state() for d in _drone_envs(env)]
     return state
 
 
@@ -89,15 +92,17 @@ def restore_collector_state(collector, state: dict) -> None:
     """Put :func:`collector_state`'s capture back into a collector built with the same config."""
     env = collector.env
     restore_transforms_state(env, state["transforms"])
-    drones = _drone_envs(env)
-    if len(drones) != len(state["drones"]):
-        raise ValueError(f"the checkpoint holds {len(state['drones'])} env states, the collector has {len(drones)} envs.")
-    for d, s in zip(drones, state["drones"]):
-        d.set_state(s)
-    base = env.base_env if isinstance(env, TransformedEnv) else env
+    base = _base(env)
     if isinstance(base, DroneBatchEnv):
         if "batch_env" not in state:
             raise ValueError("the checkpoint's envs were not a DroneBatchEnv (it holds no 'batch_env' state): "
                              "resume it with the evrl version that wrote it.")
         base.set_state(state["batch_env"])
+    else:
+        drones = _drone_envs(env)
+        if len(drones) != len(state["drones"]):
+            raise ValueError(f"the checkpoint holds {len(state['drones'])} env states, the collector has "
+                             f"{len(drones)} envs.")
+        for d, s in zip(drones, state["drones"]):
+            d.set_state(s)
     collector._carrier = state["carrier"].clone()
