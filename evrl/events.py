@@ -99,10 +99,15 @@ def to_csr(events: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return events, torch.tensor([0, events.shape[0]], dtype=torch.int64, device=events.device)
 
 
-def pack(values: torch.Tensor, offsets: torch.Tensor, batch_shape: Sequence[int]) -> torch.Tensor:
-    """The TensorDict carrier for a batch of shape ``batch_shape`` (0 or 1 dims; see :func:`pack_into`)."""
+def pack(values: torch.Tensor, offsets: torch.Tensor, batch_shape: Sequence[int], checked: bool = False
+         ) -> torch.Tensor:
+    """The TensorDict carrier for a batch of shape ``batch_shape`` (0 or 1 dims; see :func:`pack_into`).
+
+    ``checked=True``: the caller built ``(values, offsets)`` itself and vouches for the CSR layout (a transform's
+    own output); its checks are skipped. Anything read from a user is checked."""
     batch_shape = tuple(batch_shape)
-    _check_csr(values, offsets)
+    if not checked:
+        _check_csr(values, offsets)
     n = offsets.numel() - 1
     if len(batch_shape) == 0:
         if n != 1:
@@ -111,22 +116,25 @@ def pack(values: torch.Tensor, offsets: torch.Tensor, batch_shape: Sequence[int]
     if len(batch_shape) == 1:
         if n != batch_shape[0]:
             raise ValueError(f"batch_shape {batch_shape} does not match the {n} segments of offsets.")
-        return from_csr(values, offsets)
+        return torch.nested.nested_tensor_from_jagged(values, offsets) if checked else from_csr(values, offsets)
     raise ValueError(
         f"a single tensor cannot carry ragged events for batch_shape {batch_shape} (2 or more dims); "
         "use evrl.events.pack_into, which builds a lazy stack, or export padded events (PadEvents)."
     )
 
 
-def pack_into(td, key, values: torch.Tensor, offsets: torch.Tensor, extra: dict | None = None):
+def pack_into(td, key, values: torch.Tensor, offsets: torch.Tensor, extra: dict | None = None,
+              checked: bool = False):
     """Write ragged events (one segment per batch element, row-major) and ``extra`` tensors into ``td``.
+
+    ``checked``: as in :func:`pack` (a transform packing the table it built).
 
     For batches of two or more dims the result is a ``LazyStackedTensorDict`` over the first dim (returned;
     ``td`` itself is not modified then). For 0- or 1-dim batches ``td`` is updated in place and returned.
     """
     extra = extra or {}
     if td.batch_dims <= 1:
-        td.set(key, pack(values, offsets, td.batch_size))
+        td.set(key, pack(values, offsets, td.batch_size, checked))
         for k, v in extra.items():
             td.set(k, v)
         return td
@@ -142,7 +150,7 @@ def pack_into(td, key, values: torch.Tensor, offsets: torch.Tensor, extra: dict 
         sub_off = offsets[i * per : (i + 1) * per + 1]
         sub_vals = values[int(sub_off[0]) : int(sub_off[-1])]
         sub_extra = {k: v[i] for k, v in extra.items()}
-        parts.append(pack_into(sub.copy(), key, sub_vals, sub_off - sub_off[0], sub_extra))
+        parts.append(pack_into(sub.copy(), key, sub_vals, sub_off - sub_off[0], sub_extra, checked))
     return LazyStackedTensorDict(*parts, stack_dim=0)
 
 

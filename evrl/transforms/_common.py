@@ -55,7 +55,7 @@ def read_time(td: TensorDictBase, key: str = "time") -> torch.Tensor:
             f"got shape {tuple(t.shape)} and dtype {t.dtype}."
         )
     t = t.reshape(-1).to(torch.float64)
-    if not torch.isfinite(t).all():
+    if not math.isfinite(float(t.sum())):  # one reduction: a NaN or an inf makes the float64 sum non-finite
         raise ValueError(f"{key!r} holds NaN or inf values: {t.tolist()[:8]}.")
     return t
 

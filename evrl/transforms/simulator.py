@@ -192,6 +192,9 @@ class EventSimulator(Transform):
                 draws[name] = torch.full((1, num_pixels), c)
         draws["uniform"] = self.threshold_sigma == 0
         draws["inv_c_on"], draws["neg_inv_c_off"] = 1.0 / draws["c_on"], -1.0 / draws["c_off"]
+        # the numba step's arguments, flat and contiguous once per sensor (not per step)
+        draws["flat"] = tuple(draws[k].reshape(-1).contiguous().numpy() for k in
+                              ("c_on", "c_off", "inv_c_on", "neg_inv_c_off"))
         n_hot = int(round(self.hot_pixel_fraction * num_pixels))
         draws["hot"] = torch.randperm(num_pixels, generator=g)[:n_hot]
         self._sensor = draws
@@ -310,9 +313,8 @@ class EventSimulator(Transform):
         s = self._sensor
         leak = (self.leak_rate_hz * dt.float()) if self.leak_rate_hz > 0 else torch.zeros(n_env)
         values, offsets = simulator_kernels.step(
-            log_i.contiguous(), state.last_log, state.ref, *(s[k].reshape(-1).contiguous() for k in
-                                                             ("c_on", "c_off", "inv_c_on", "neg_inv_c_off")),
-            leak.contiguous(), _LEVEL_TOL, t0.contiguous(), dt.contiguous(), width, self.max_events_per_step * n_env)
+            log_i.contiguous(), state.last_log, state.ref, *s["flat"], leak.contiguous(), _LEVEL_TOL,
+            t0.contiguous(), dt.contiguous(), width, self.max_events_per_step * n_env)
         if offsets is None:
             raise self._over_budget(values, n_env)
         state.t = t1.clone()
@@ -359,7 +361,7 @@ class EventSimulator(Transform):
     def _write(self, td: TensorDictBase, values, offsets, window) -> TensorDictBase:
         ev_key, win_key = self.out_keys
         window = window.reshape(*td.batch_size, 2)
-        return ev.pack_into(td, ev_key, values, offsets, {win_key: window})
+        return ev.pack_into(td, ev_key, values, offsets, {win_key: window}, checked=True)  # its own table
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         if self._state is None:

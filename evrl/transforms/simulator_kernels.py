@@ -100,6 +100,28 @@ def _decode(keys, codes, starts, t0, dt, width, values):
 PARALLEL_PIXELS = 2 ** 18
 _KERNELS = {True: (_count, _fill, _decode)}
 _KERNELS[False] = tuple(serial_twin(k, error_model="numpy") for k in _KERNELS[True])
+_count_serial, _fill_serial, _decode_serial = _KERNELS[False]
+
+
+@njit(cache=True, error_model="numpy")
+def _step_serial(log_i, last_log, ref, c_on, c_off, inv_c_on, neg_inv_c_off, leak, tol, t0, dt, width, budget):
+    """The three serial passes in one call (one dispatch from Python, not three: at one 64x64 env the calls
+    cost as much as the work). Returns ``(events, values, starts)``; over ``budget`` it stops after the count,
+    state untouched, with no values."""
+    n_env, n_pix = log_i.shape
+    counts = np.empty((n_env, n_pix), np.int64)
+    per_env = _count_serial(log_i, ref, c_on, inv_c_on, neg_inv_c_off, leak, tol, counts)
+    starts = np.zeros(n_env + 1, np.int64)
+    starts[1:] = np.cumsum(per_env)
+    total = starts[-1]
+    if total > budget:
+        return total, np.empty((0, 4), np.float32), starts
+    keys = np.empty(total, np.int64)
+    codes = np.empty(total, np.int64)
+    _fill_serial(log_i, last_log, ref, c_on, c_off, leak, counts, starts, keys, codes)
+    values = np.empty((total, 4), np.float32)
+    _decode_serial(keys, codes, starts, t0, dt, width, values)
+    return total, values, starts
 
 
 def _launch(parallel: bool):
@@ -110,19 +132,28 @@ def _launch(parallel: bool):
     return _KERNELS[True]
 
 
-def step(log_i: torch.Tensor, last_log: torch.Tensor, ref: torch.Tensor, c_on: torch.Tensor, c_off: torch.Tensor,
-         inv_c_on: torch.Tensor, neg_inv_c_off: torch.Tensor, leak: torch.Tensor, tol: float, t0: torch.Tensor,
+def step(log_i: torch.Tensor, last_log: torch.Tensor, ref: torch.Tensor, c_on: np.ndarray, c_off: np.ndarray,
+         inv_c_on: np.ndarray, neg_inv_c_off: np.ndarray, leak: torch.Tensor, tol: float, t0: torch.Tensor,
          dt: torch.Tensor, width: int, budget: int):
     """One simulator step for ``N`` envs (``log_i``, ``last_log``, ``ref`` ``[N, P]`` float32, updated in place;
-    thresholds ``[P]`` and their ``1 / c_on``, ``-1 / c_off`` (the sensor's, computed once); ``leak`` ``[N]`` (leak rate x dt, 0: none); ``t0``, ``dt`` ``[N]`` float64).
+    thresholds ``[P]`` and their ``1 / c_on``, ``-1 / c_off`` as float32 numpy arrays (the sensor's, made once);
+    ``leak`` ``[N]`` (leak rate x dt, 0: none); ``t0``, ``dt`` ``[N]`` float64).
 
     Returns ``(values [E, 4], offsets [N + 1])``, or ``(number of events, None)`` without touching the state when
     the step would emit more than ``budget`` events (the caller raises)."""
     n_env, n_pix = log_i.shape
-    count, fill, decode = _launch(n_env * n_pix >= PARALLEL_PIXELS and n_env > 1 and torch.get_num_threads() > 1)
+    parallel = n_env * n_pix >= PARALLEL_PIXELS and n_env > 1 and torch.get_num_threads() > 1
+    args = (log_i.numpy(), last_log.numpy(), ref.numpy(), c_on, c_off, inv_c_on, neg_inv_c_off, leak.numpy(),
+            np.float32(tol), t0.numpy(), dt.numpy(), int(width))
+    if not parallel:
+        total, values, starts = _step_serial(*args, int(budget))
+        if total > budget:
+            return int(total), None
+        return torch.from_numpy(values), torch.from_numpy(starts)
+    count, fill, decode = _launch(True)
+    log_np, last_np, ref_np, _, _, _, _, leak_np, tol32, t0_np, dt_np, width = args
     counts = np.empty((n_env, n_pix), np.int64)
-    per_env = count(log_i.numpy(), ref.numpy(), c_on.numpy(), inv_c_on.numpy(), neg_inv_c_off.numpy(), leak.numpy(),
-                    np.float32(tol), counts)
+    per_env = count(log_np, ref_np, c_on, inv_c_on, neg_inv_c_off, leak_np, tol32, counts)
     total = int(per_env.sum())
     if total > budget:
         return total, None
@@ -130,8 +161,7 @@ def step(log_i: torch.Tensor, last_log: torch.Tensor, ref: torch.Tensor, c_on: t
     np.cumsum(per_env, out=starts[1:])
     keys = np.empty(total, np.int64)
     codes = np.empty(total, np.int64)
-    fill(log_i.numpy(), last_log.numpy(), ref.numpy(), c_on.numpy(), c_off.numpy(), leak.numpy(), counts, starts,
-          keys, codes)
+    fill(log_np, last_np, ref_np, c_on, c_off, leak_np, counts, starts, keys, codes)
     values = np.empty((total, 4), np.float32)
-    decode(keys, codes, starts, t0.numpy(), dt.numpy(), int(width), values)
+    decode(keys, codes, starts, t0_np, dt_np, width, values)
     return torch.from_numpy(values), torch.from_numpy(starts)
