@@ -119,3 +119,42 @@ def test_is_open_until_closed():
     assert not env.is_closed and not single.is_closed
     env.close(), single.close()
     assert env.is_closed and single.is_closed
+
+
+def test_held_courses_are_not_flown_and_see_a_still_scene():
+    env = DroneBatchEnv(2, **KW)
+    env.set_seed(3)
+    td = env.reset()
+    act = torch.ones(2, dtype=torch.int64)
+    td = env.step(td.set("action", act))["next"]
+    env.hold(torch.tensor([True, False]))
+    course = env.gym_envs[0]
+    state, pixels = course.get_state(), td["pixels"][0].clone()
+    for k in range(3):
+        td = env.step(td.set("action", act))["next"]
+        assert td["time"].flatten().tolist() == pytest.approx([(2 + k) / 200] * 2)  # both clocks run on
+        assert torch.equal(td["pixels"][0], pixels) and not bool(td["done"][0])  # the parked view, never done
+        assert float(td["reward"][0]) == 0.0 and float(td["reward"][1]) != 0.0
+    assert course.get_state()["steps"] == state["steps"]  # the parked course was not stepped
+    assert float(td["distance"][1]) > float(td["distance"][0])
+    td["_reset"] = torch.tensor([[True], [False]])
+    env.reset(td)  # its reset releases it
+    assert not env._held.any()
+    with pytest.raises(ValueError, match="one bool per course"):
+        env.hold(torch.ones(3, dtype=torch.bool))
+    env.close()
+
+
+def test_evaluation_with_held_courses_flies_the_same_episodes_as_a_serial_env():
+    from evrl.rl import evaluate
+
+    def actor(td):  # deterministic, different per course: some crash early, some fly on
+        return td.set("action", ((td["time"] * 1000).long() + (td["lateral"] * 7).long()).reshape(-1) % 3)
+
+    batched, serial = DroneBatchEnv(3, **KW), SerialEnv(3, lambda: make_drone_env(**KW))
+    parked, hold = [], batched.hold
+    batched.hold = lambda mask: (parked.append(mask.clone()), hold(mask))
+    a, b = evaluate(batched, actor, 6, seed=11), evaluate(serial, actor, 6, seed=11)
+    assert a == b  # the same episodes, whether the finished courses fly on (serial) or are parked
+    assert a["mean_distance_se"] > 0 and any(0 < int(m.sum()) < 3 for m in parked)  # some were parked early
+    batched.close(), serial.close(raise_if_closed=False)

@@ -23,6 +23,9 @@ class DroneBatchEnv(EnvBase):
     over courses and writes one batched TensorDict. Partial resets (``"_reset"``, shape ``[num_envs, 1]``) reset
     only the courses they mark.
 
+    :meth:`hold` parks courses whose flight no longer matters (an evaluation's episode that is over while the
+    others fly on): they are neither simulated nor rendered until their next reset.
+
     Args:
         num_envs: courses stepped together (>= 1).
         device: where the TensorDicts live.
@@ -49,6 +52,7 @@ class DroneBatchEnv(EnvBase):
         self.done_spec = done.expand(shape)
         self._next_seeds: list[int | None] = [None] * num_envs
         self._last: list[tuple[dict, dict]] = [None] * num_envs  # each course's latest observation and info
+        self._held = np.zeros(num_envs, dtype=bool)  # courses parked by hold(), released by their reset
         self.is_closed = False  # EnvBase starts 'closed' (a batched env's workers not started); this one is open
 
     def _batch(self) -> TensorDict:
@@ -73,6 +77,7 @@ class DroneBatchEnv(EnvBase):
             if mask is None or mask[i] or self._last[i] is None:
                 seed, self._next_seeds[i] = self._next_seeds[i], None
                 self._last[i] = g.reset(seed=seed)
+                self._held[i] = False
         out = self._batch()
         flags = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
         out.update({"done": flags, "terminated": flags.clone(), "truncated": flags.clone()})
@@ -84,13 +89,39 @@ class DroneBatchEnv(EnvBase):
         reward = np.empty((n, 1), dtype=np.float32)
         flags = np.empty((2, n, 1), dtype=bool)
         for i, g in enumerate(self.gym_envs):
-            obs, reward[i, 0], flags[0, i, 0], flags[1, i, 0], info = g.step(actions[i])
+            if self._held[i]:  # parked: the same view a step later, no reward, never done (no auto-reset)
+                obs, info = self._last[i]
+                obs = {**obs, "time": obs["time"] + 1.0 / g.control_hz}
+                reward[i, 0], flags[:, i, 0] = 0.0, False
+            else:
+                obs, reward[i, 0], flags[0, i, 0], flags[1, i, 0], info = g.step(actions[i])
             self._last[i] = (obs, info)
         out = self._batch()
         terminated, truncated = torch.from_numpy(flags).to(self.device).unbind(0)
         out.update({"reward": torch.from_numpy(reward).to(self.device), "terminated": terminated,
                     "truncated": truncated, "done": terminated | truncated})
         return out
+
+    def hold(self, mask) -> None:
+        """Park the courses ``mask`` (``[num_envs]`` bools) marks until their next reset: a parked course is not
+        simulated or rendered; each step returns its last view (its time advanced by one control period, as a
+        camera watching a still scene: no events), reward 0 and not done. An evaluation parks the courses whose
+        episode it has kept and saves their steps; courses not marked are untouched (already parked ones stay).
+
+        Examples:
+            >>> import torch
+            >>> from evrl.envs import DroneBatchEnv
+            >>> env = DroneBatchEnv(2, course="poles", camera_size=16)
+            >>> td = env.reset()
+            >>> env.hold(torch.tensor([True, False]))
+            >>> td = env.step(td.set("action", torch.ones(2, dtype=torch.int64)))["next"]
+            >>> td["distance"].flatten().tolist()[0], td["time"].flatten().tolist()
+            (0.0, [0.005, 0.005])
+        """
+        mask = torch.as_tensor(mask, dtype=torch.bool).reshape(-1).numpy()
+        if mask.shape != self._held.shape:
+            raise ValueError(f"mask must hold one bool per course ({self._held.size}), got shape {mask.shape}.")
+        self._held |= mask
 
     def set_seed(self, seed: int | None = None, static_seed: bool = False) -> int | None:
         """Seed the courses' next resets along TorchRL's seed chain (course 0: ``seed``); returns the next seed."""

@@ -14,7 +14,10 @@ import pathlib
 from collections.abc import Sequence
 
 import torch
+from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from evrl.envs import DroneBatchEnv
 
 # a lane's layouts when none are asked for: the held-out lane's own layout; the training lanes' moved afresh
 DEFAULT_LAYOUTS = {"heldout": "fixed", "train": "fresh"}
@@ -57,10 +60,15 @@ def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None,
     bounds a round (None: the env's own truncation ends every episode). ``policy="greedy"`` flies the most
     likely action (TorchRL's ``ExplorationType.DETERMINISTIC``); ``"sampled"`` draws actions from the policy's
     distribution as in training, from torch's RNG seeded with ``seed`` (the caller's RNG state is restored after).
+    On a ``DroneBatchEnv`` (under its transforms) the courses whose kept episode is over are parked
+    (:meth:`~evrl.envs.DroneBatchEnv.hold`) until the round ends: the same episodes, without flying the ones
+    that would be thrown away.
     """
     if policy not in EVAL_POLICIES:
         raise ValueError(f"policy must be one of {sorted(EVAL_POLICIES)}, got {policy!r}.")
     n = env.batch_size.numel() if env.batch_size else 1
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    hold = base.hold if isinstance(base, DroneBatchEnv) else None
     success, distance = [], []
     sampled = policy == "sampled"  # greedy episodes draw nothing from torch's RNG: a training run's stays as it was
     with torch.random.fork_rng(enabled=sampled), set_exploration_type(EVAL_POLICIES[policy]):
@@ -80,6 +88,8 @@ def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None,
                 finished |= done
                 if finished.all():
                     break
+                if hold is not None and bool(new.any()):
+                    hold(finished)  # their next episode (just auto-reset) would be thrown away: park them
                 td = td_next
             success += ok.tolist()
             distance += dist.tolist()
