@@ -31,6 +31,7 @@ import json
 import logging
 import math
 import pathlib
+import textwrap
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -207,7 +208,7 @@ def write_figure(rows: Sequence[dict], figure: Figure, png: str | pathlib.Path, 
         axes[0, j].set_ylim(-0.03, 1.03)
         axes[0, j].set_ylabel("success rate (95% Wilson)")
         axes[1, j].set_ylabel("distance (m, +- SE)")
-        axes[1, j].set_xlabel(figure.xlabel or figure.axis)
+        axes[1, j].set_xlabel(textwrap.fill(figure.xlabel or figure.axis, 52))  # within its panel's width
         axes[0, j].set_title(f"{figure.group}={g}" if figure.group else figure.title, fontsize=10)
         if categorical:
             axes[1, j].set_xticks(range(len(xs_all)), [str(x).replace("_", "\n") for x in xs_all])  # "moving\ntexture"
