@@ -166,6 +166,7 @@ class EventSimulator(Transform):
         self._sensor: dict[str, torch.Tensor] | None = None  # per-pixel draws, fixed per sensor size
         self._state: _SensorState | None = None
         self._last: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None  # last step's output
+        self._flat: tuple | None = None  # the sensor's thresholds as the numba step takes them (not state)
 
     # ------------------------------------------------------------------ pixel model
     def log_intensity(self, intensity: torch.Tensor) -> torch.Tensor:
@@ -192,9 +193,6 @@ class EventSimulator(Transform):
                 draws[name] = torch.full((1, num_pixels), c)
         draws["uniform"] = self.threshold_sigma == 0
         draws["inv_c_on"], draws["neg_inv_c_off"] = 1.0 / draws["c_on"], -1.0 / draws["c_off"]
-        # the numba step's arguments, flat and contiguous once per sensor (not per step)
-        draws["flat"] = tuple(draws[k].reshape(-1).contiguous().numpy() for k in
-                              ("c_on", "c_off", "inv_c_on", "neg_inv_c_off"))
         n_hot = int(round(self.hot_pixel_fraction * num_pixels))
         draws["hot"] = torch.randperm(num_pixels, generator=g)[:n_hot]
         self._sensor = draws
@@ -313,12 +311,20 @@ class EventSimulator(Transform):
         s = self._sensor
         leak = (self.leak_rate_hz * dt.float()) if self.leak_rate_hz > 0 else torch.zeros(n_env)
         values, offsets = simulator_kernels.step(
-            log_i.contiguous(), state.last_log, state.ref, *s["flat"], leak.contiguous(), _LEVEL_TOL,
+            log_i.contiguous(), state.last_log, state.ref, *self._kernel_thresholds(s), leak.contiguous(), _LEVEL_TOL,
             t0.contiguous(), dt.contiguous(), width, self.max_events_per_step * n_env)
         if offsets is None:
             raise self._over_budget(values, n_env)
         state.t = t1.clone()
         return values, offsets, torch.stack([t0, t1], -1)
+
+    def _kernel_thresholds(self, s: dict) -> tuple:
+        """``c_on, c_off, 1 / c_on, -1 / c_off`` as flat numpy arrays, made once per sensor draw (a restored
+        checkpoint's draws are new tensors: they are made again)."""
+        if self._flat is None or self._flat[0] is not s["c_on"]:
+            self._flat = (s["c_on"], tuple(s[k].reshape(-1).contiguous().numpy() for k in
+                                           ("c_on", "c_off", "inv_c_on", "neg_inv_c_off")))
+        return self._flat[1]
 
     def _refractory(self, state, pix, group, cnt, k, frac, t0, dt, env) -> torch.Tensor:
         """Keep the crossings that respect the refractory period; remember each pixel's last event time.
