@@ -20,6 +20,12 @@ def test_wilson_interval_matches_its_closed_form():
     assert wilson_interval(8, 10) == pytest.approx((0.4902, 0.9433), abs=1e-4)  # the textbook 8/10 example
     with pytest.raises(ValueError, match="successes"):
         wilson_interval(11, 10)
+    # the interval holds the rate itself, to the last bit, at 0 and n successes too (a plot's error bars are
+    # p - low and high - p: rounding made them -1e-17 for 0 of 7 and 10 of 10)
+    for n in range(1, 200):
+        for k in (0, n // 3, n):
+            low, high = wilson_interval(k, n)
+            assert 0.0 <= low <= k / n <= high <= 1.0, (k, n)
 
 
 def test_summarize_gives_the_standard_error_of_the_mean_distance():

@@ -35,7 +35,8 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
     p = successes / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # it contains p exactly: at 0 (or n) successes centre - half (centre + half) is 0 (1) only up to rounding
+    return min(max(0.0, centre - half), p), max(min(1.0, centre + half), p)
 
 
 def summarize(success: Sequence[bool], distance: Sequence[float]) -> dict:
