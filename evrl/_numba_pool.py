@@ -20,7 +20,7 @@ def size_numba_pool() -> int:
     return want
 
 
-def serial_twin(kernel, **options):
+def serial_twin(kernel, calls: dict | None = None, **options):
     """``kernel`` (a ``parallel=True`` numba function) compiled without parallelism (``prange`` runs as ``range``),
     cached on disk under its own name.
 
@@ -29,9 +29,13 @@ def serial_twin(kernel, **options):
     entry, and whichever of the two compiles first is what both load from then on (measured: the "parallel" eVAE
     kernel ran serially, 10.97 ms on 2 threads against 10.97 ms serial; 5.2 ms once compiled apart). The twin
     here is a copy of the Python function under the name ``<name>_serial``, so each has its own entry.
+
+    ``calls`` maps global names the kernel uses to what its twin uses instead (the serial twins of the kernels it
+    calls), so that one body orchestrates either kernel set.
     """
     f = kernel.py_func
-    twin = types.FunctionType(f.__code__, f.__globals__, f"{f.__name__}_serial", f.__defaults__, f.__closure__)
+    scope = {**f.__globals__, **calls} if calls else f.__globals__
+    twin = types.FunctionType(f.__code__, scope, f"{f.__name__}_serial", f.__defaults__, f.__closure__)
     twin.__qualname__ = f"{f.__qualname__}_serial"
     twin.__module__ = f.__module__
     twin.__doc__ = f.__doc__

@@ -54,6 +54,22 @@ def test_reconstruction_metrics_of_a_known_error():
         reconstruction_metrics(recon, target[:1])
 
 
+def test_rank_k_ratio_against_an_explicit_projection():
+    from evrl.rl.evae_quality import rank_k_ratio
+
+    g = torch.Generator().manual_seed(0)
+    low = torch.randn(50, 3, generator=g, dtype=torch.float64) @ torch.randn(3, 36, generator=g, dtype=torch.float64)
+    images = (low + 5.0).reshape(50, 1, 6, 6)  # rank 3 about a constant image
+    assert rank_k_ratio(images, 3) < 1e-20 and rank_k_ratio(images, 0) == pytest.approx(1.0)
+    noisy = images + torch.randn(images.shape, generator=g, dtype=torch.float64)
+    x = noisy.flatten(1) - noisy.flatten(1).mean(0)
+    vecs = torch.linalg.eigh(x.T @ x).eigenvectors[:, -2:]  # the 2 leading principal directions
+    projected = x @ vecs @ vecs.T
+    assert rank_k_ratio(noisy, 2) == pytest.approx(float((x - projected).pow(2).sum() / x.pow(2).sum()), rel=1e-9)
+    with pytest.raises(ValueError, match="k must be >= 0, got -1"):
+        rank_k_ratio(noisy, -1)
+
+
 def test_probe_recovers_what_the_latent_holds_and_not_what_it_lacks():
     g = torch.Generator().manual_seed(1)
     z = torch.randn(600, 4, generator=g)
@@ -118,6 +134,7 @@ def test_evaluate_evae_reports_every_course_and_the_random_control(heldout):
     result = evaluate_evae(EventVAE(cfg), heldout, EventVAE(cfg), seed=0, mlp=False)
     assert set(result["reconstruction"]) == {"all", "poles", "cones"}
     assert result["reconstruction"]["poles"]["windows"] == 80
+    assert all(0.0 <= m["rank_k_ratio"] <= 1.0 for m in result["reconstruction"].values())
     assert set(result["probe"]) == {"evae", "random_evae", "event_image_8x8"}
     assert set(result["probe"]["evae"]["linear"]) == set(LABEL_NAMES)
     unlabelled = EventDataset.create(heldout.path.parent / "plain", sensor_size=(16, 16))

@@ -25,6 +25,14 @@ KERNELS = textwrap.dedent('''
 
 
     spread_serial = serial_twin(spread)
+
+
+    @njit(parallel=True, cache=True)
+    def gather(n):  # one body orchestrating a kernel: its twin calls the kernel's twin
+        return spread(n)
+
+
+    gather_serial = serial_twin(gather, {"spread": spread_serial})
 ''')
 
 # Compile in the order given (the first compile is the one a shared cache entry would keep), then report how many
@@ -59,6 +67,12 @@ def test_serial_twin_and_parallel_kernel_keep_apart_across_cached_runs(tmp_path)
     assert first == cached == {"spread_serial": 1, "spread": 2}
     index = sorted(p.name.split("-")[0] for p in (tmp_path / "cache").rglob("*.nbi"))
     assert index == ["kernels.spread", "kernels.spread_serial"]  # one cache entry each
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="a parallel region needs 2 threads to show")
+def test_serial_twin_of_an_orchestrating_body_calls_the_substituted_kernels(tmp_path):
+    (tmp_path / "kernels.py").write_text(KERNELS)
+    assert _run(tmp_path, "gather_serial,gather") == {"gather_serial": 1, "gather": 2}
 
 
 def test_serial_twin_computes_what_the_kernel_computes():

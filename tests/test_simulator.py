@@ -386,7 +386,28 @@ def test_numba_step_equals_the_torch_reference_bit_for_bit(kw):
     assert torch.equal(fast_state.ref, ref_state.ref) and torch.equal(fast_state.last_log, ref_state.last_log)
 
 
-def test_numba_step_keeps_the_event_budget():
+@pytest.fixture
+def parallel_kernels(monkeypatch):
+    """The numba step's parallel kernels (over envs) at any size: they run from PARALLEL_PIXELS env-pixels on and
+    with more than one torch thread; the serial twins otherwise."""
+    from evrl.transforms import simulator_kernels
+
+    monkeypatch.setattr(simulator_kernels, "PARALLEL_PIXELS", 0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.mark.parametrize("kw", [{}, {"leak_rate_hz": 5.0}])
+def test_numba_parallel_step_equals_the_torch_reference_bit_for_bit(kw, parallel_kernels):
+    test_numba_step_equals_the_torch_reference_bit_for_bit(kw)
+
+
+@pytest.mark.parametrize("parallel", [False, True])
+def test_numba_step_keeps_the_event_budget(parallel, request):
+    if parallel:
+        request.getfixturevalue("parallel_kernels")
     flash = torch.tensor([0.05, 1.0])[:, None, None, None].expand(2, 2, 8, 8)
     for backend in ("torch", "numba"):
         # floor(ln(1 / 0.05) / 0.2) = 14 crossings per pixel, x 64 pixels x 2 envs

@@ -3,7 +3,8 @@ the events are, and a latent probe of what the env knows and a policy needs.
 
 * :func:`reconstruction_metrics`: the reconstruction's mean squared error over that of the best constant predictor,
   the mean target image of the same windows (``recon_ratio``; below 1 the eVAE learnt something about each window,
-  1 is a blank mean image), and how well the reconstruction places the pixels that had an event: the AUROC of
+  1 is a blank mean image) beside :func:`rank_k_ratio`, what the best linear code as wide as the latent reaches on
+  the same windows (``rank_k_ratio``), and how well the reconstruction places the pixels that had an event: the AUROC of
   ``|reconstruction|`` as a score for "this pixel had an event" (0.5: chance) and ``iou_at_k``, the IoU of the
   ``k`` highest-scoring pixels with the ``k`` pixels that had an event (a threshold-free IoU).
 * :func:`latent_probe`: regressions from a latent to per-step labels (the lane offset, the nearest visible
@@ -60,6 +61,24 @@ def reconstruction_metrics(recon: torch.Tensor, target: torch.Tensor) -> dict[st
             "recon_ratio": mse / baseline if baseline > 0 else math.nan,
             "auroc": auroc(score.reshape(-1), hit.reshape(-1)), "iou_at_k": iou_at_k(score, hit),
             "event_pixel_fraction": float(hit.double().mean()), "windows": int(target.shape[0])}
+
+
+def rank_k_ratio(target: torch.Tensor, k: int) -> float:
+    """The squared error of the best rank-``k`` affine reconstruction of ``target`` ``[N, ...]`` (the mean image
+    plus its ``k`` leading principal components, fit on these same windows) over that of the mean image alone.
+
+    A reference for ``recon_ratio``: a linear code as wide as the latent, with the advantage of an in-sample fit.
+    When it stays near 1, the windows differ mostly in what no ``k`` numbers describe (here: which pixels of an edge
+    fired in one short window), and a low ``recon_ratio`` is out of reach for any code of that width that a linear
+    decoder reads; the eVAE's nonlinear decoder may beat it, but it calibrates the target.
+    """
+    if k < 0:
+        raise ValueError(f"k must be >= 0, got {k}.")
+    x = target.reshape(target.shape[0], -1).double()
+    x = x - x.mean(0, keepdim=True)
+    s2 = torch.linalg.svdvals(x).pow(2)
+    total = float(s2.sum())
+    return float(s2[k:].sum()) / total if total > 0 else math.nan
 
 
 def auroc(score: torch.Tensor, label: torch.Tensor) -> float:
@@ -246,10 +265,13 @@ def evaluate_evae(model, ds, random_model=None, seed: int = 0, mlp: bool = True)
     labels, episodes = steps["labels"].clone(), steps["episode"].clone()
     course = course_of_steps(ds)
     mu, recon, target = encode_steps(model, ds)
+    width = mu.shape[1]
     result = {"reconstruction": {"all": reconstruction_metrics(recon, target)}, "probe": {}}
+    result["reconstruction"]["all"]["rank_k_ratio"] = rank_k_ratio(target, width)
     for c in dict.fromkeys(course):
         rows = torch.tensor([k == c for k in course])
         result["reconstruction"][c] = reconstruction_metrics(recon[rows], target[rows])
+        result["reconstruction"][c]["rank_k_ratio"] = rank_k_ratio(target[rows], width)
     result["probe"]["evae"] = latent_probe(mu, labels, episodes, ds.label_names, seed=seed, mlp=mlp)
     if random_model is not None:
         mu_r, _, _ = encode_steps(random_model, ds, decode=False)

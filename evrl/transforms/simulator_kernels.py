@@ -98,19 +98,17 @@ def _decode(keys, codes, starts, t0, dt, width, values):
 # busy machine, waits for a free core (measured on 2 loaded cores: ~1 ms per call for 0.1 ms of work); OpenMP's
 # idle threads then spin, slowing what runs next. From PARALLEL_PIXELS env-pixels on, the parallel kernels run.
 PARALLEL_PIXELS = 2 ** 18
-_KERNELS = {True: (_count, _fill, _decode)}
-_KERNELS[False] = tuple(serial_twin(k, error_model="numpy") for k in _KERNELS[True])
-_count_serial, _fill_serial, _decode_serial = _KERNELS[False]
+_count_serial, _fill_serial, _decode_serial = (serial_twin(k, error_model="numpy") for k in (_count, _fill, _decode))
 
 
-@njit(cache=True, error_model="numpy")
-def _step_serial(log_i, last_log, ref, c_on, c_off, inv_c_on, neg_inv_c_off, leak, tol, t0, dt, width, budget):
-    """The three serial passes in one call (one dispatch from Python, not three: at one 64x64 env the calls
-    cost as much as the work). Returns ``(events, values, starts)``; over ``budget`` it stops after the count,
-    state untouched, with no values."""
+@njit(parallel=True, cache=True, error_model="numpy")
+def _step(log_i, last_log, ref, c_on, c_off, inv_c_on, neg_inv_c_off, leak, tol, t0, dt, width, budget):
+    """The three passes in one call (one dispatch from Python, not three: at one 64x64 env the calls cost as much
+    as the work). Returns ``(events, values, starts)``; over ``budget`` it stops after the count, state untouched,
+    with no values. :data:`_step_serial` is this body calling the serial twins."""
     n_env, n_pix = log_i.shape
     counts = np.empty((n_env, n_pix), np.int64)
-    per_env = _count_serial(log_i, ref, c_on, inv_c_on, neg_inv_c_off, leak, tol, counts)
+    per_env = _count(log_i, ref, c_on, inv_c_on, neg_inv_c_off, leak, tol, counts)
     starts = np.zeros(n_env + 1, np.int64)
     starts[1:] = np.cumsum(per_env)
     total = starts[-1]
@@ -118,18 +116,14 @@ def _step_serial(log_i, last_log, ref, c_on, c_off, inv_c_on, neg_inv_c_off, lea
         return total, np.empty((0, 4), np.float32), starts
     keys = np.empty(total, np.int64)
     codes = np.empty(total, np.int64)
-    _fill_serial(log_i, last_log, ref, c_on, c_off, leak, counts, starts, keys, codes)
+    _fill(log_i, last_log, ref, c_on, c_off, leak, counts, starts, keys, codes)
     values = np.empty((total, 4), np.float32)
-    _decode_serial(keys, codes, starts, t0, dt, width, values)
+    _decode(keys, codes, starts, t0, dt, width, values)
     return total, values, starts
 
 
-def _launch(parallel: bool):
-    """The kernels to run; the parallel ones on numba's pool sized as torch's (:func:`size_numba_pool`)."""
-    if not parallel:
-        return _KERNELS[False]
-    size_numba_pool()
-    return _KERNELS[True]
+_step_serial = serial_twin(_step, {"_count": _count_serial, "_fill": _fill_serial, "_decode": _decode_serial},
+                           error_model="numpy")
 
 
 def step(log_i: torch.Tensor, last_log: torch.Tensor, ref: torch.Tensor, c_on: np.ndarray, c_off: np.ndarray,
@@ -143,25 +137,12 @@ def step(log_i: torch.Tensor, last_log: torch.Tensor, ref: torch.Tensor, c_on: n
     the step would emit more than ``budget`` events (the caller raises)."""
     n_env, n_pix = log_i.shape
     parallel = n_env * n_pix >= PARALLEL_PIXELS and n_env > 1 and torch.get_num_threads() > 1
-    args = (log_i.numpy(), last_log.numpy(), ref.numpy(), c_on, c_off, inv_c_on, neg_inv_c_off, leak.numpy(),
-            np.float32(tol), t0.numpy(), dt.numpy(), int(width))
-    if not parallel:
-        total, values, starts = _step_serial(*args, int(budget))
-        if total > budget:
-            return int(total), None
-        return torch.from_numpy(values), torch.from_numpy(starts)
-    count, fill, decode = _launch(True)
-    log_np, last_np, ref_np, _, _, _, _, leak_np, tol32, t0_np, dt_np, width = args
-    counts = np.empty((n_env, n_pix), np.int64)
-    per_env = count(log_np, ref_np, c_on, inv_c_on, neg_inv_c_off, leak_np, tol32, counts)
-    total = int(per_env.sum())
+    if parallel:
+        size_numba_pool()  # numba's pool sized as torch's
+    kernel = _step if parallel else _step_serial
+    total, values, starts = kernel(log_i.numpy(), last_log.numpy(), ref.numpy(), c_on, c_off, inv_c_on,
+                                   neg_inv_c_off, leak.numpy(), np.float32(tol), t0.numpy(), dt.numpy(), int(width),
+                                   int(budget))
     if total > budget:
-        return total, None
-    starts = np.zeros(n_env + 1, np.int64)
-    np.cumsum(per_env, out=starts[1:])
-    keys = np.empty(total, np.int64)
-    codes = np.empty(total, np.int64)
-    fill(log_np, last_np, ref_np, c_on, c_off, leak_np, counts, starts, keys, codes)
-    values = np.empty((total, 4), np.float32)
-    decode(keys, codes, starts, t0_np, dt_np, width, values)
+        return int(total), None
     return torch.from_numpy(values), torch.from_numpy(starts)
