@@ -10,11 +10,14 @@ with its 95% interval (and the last policy's), wall time and env steps/s; the de
 ``eval_heldout_fresh[_best].json`` / ``eval_train[_best].json`` (``evaluate_brp.py layouts=fresh`` /
 ``lane=train``) the success on unseen layouts, where present; (2) the curves of all runs are drawn on shared
 panels (training return, periodic success, periodic distance); (3) the table is printed (markdown) and written
-beside the figure.
+beside the figure (``out`` with ``.md``), under a header naming the figure and this command. A rerun rewrites the
+table and keeps whatever text stands above its marker line, so a results page's own discussion survives.
 """
 from __future__ import annotations
 
 import pathlib
+import shlex
+import sys
 
 import hydra
 from omegaconf import DictConfig
@@ -75,6 +78,21 @@ def table(runs: dict[str, dict]) -> str:
     return "\n".join(rows)
 
 
+TABLE_MARK = "<!-- compare_runs.py rewrites what is below this line; the text above it is kept -->"
+
+
+def document(text: str, md: pathlib.Path, title: str, figure: pathlib.Path) -> str:
+    """The markdown page: the kept text above :data:`TABLE_MARK` of an existing ``md`` (else a header: title,
+    figure, the command), the mark, then the table ``text``."""
+    old = md.read_text() if md.is_file() else ""
+    if TABLE_MARK in old:
+        head = old.split(TABLE_MARK, 1)[0].rstrip("\n")
+    else:
+        command = " ".join(shlex.quote(a) for a in ["python", "recipes/compare_runs.py", *sys.argv[1:]])
+        head = f"# {title}\n\n![{title}]({figure.name})\n\nMade by `{command}`."
+    return f"{head}\n\n{TABLE_MARK}\n\n{text}\n"
+
+
 @hydra.main(version_base="1.3", config_path="config/compare_runs", config_name="config")
 def main(composed: DictConfig) -> dict:
     cfg = to_config(composed)
@@ -90,16 +108,17 @@ def main(composed: DictConfig) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     first = loaded[0]["config"]
     smooth = cfg.smooth
+    title = cfg.title or f"{first['representation']['name']} PPO on {first['env']['course']}"
     curves({f"training episode return (mean of {smooth} rollouts)" if smooth > 1 else "training episode return":
             {k: running_mean(r["history"]["frames"], r["history"]["train_return"], smooth) for k, r in runs.items()},
             "periodic success rate": {k: (r["history"]["eval_frames"], r["history"]["success"])
                                       for k, r in runs.items()},
             "periodic mean distance (m)": {k: (r["history"]["eval_frames"], r["history"]["distance"])
                                            for k, r in runs.items()}},
-           out, "env steps", cfg.title or f"{first['representation']['name']} PPO on {first['env']['course']}",
-           ylim={"periodic success rate": (-0.03, 1.03)})
+           out, "env steps", title, ylim={"periodic success rate": (-0.03, 1.03)})
     text = table(runs)
-    atomic_write_bytes((text + "\n").encode(), out.with_suffix(".md"))
+    md = out.with_suffix(".md")
+    atomic_write_bytes(document(text, md, title, out).encode(), md)
     print(text)
     return {"table": text, "figure": out, "runs": runs}
 
