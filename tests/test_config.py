@@ -54,7 +54,8 @@ def test_wrong_types_and_unknown_keys_fail_at_composition(arg, key):
                                         ("env.dead_pixels=1.5", "env.dead_pixels"),
                                         ("representation.name=dvs_cnn", "representation.name"),
                                         ("threads=two", "threads must be 'auto' or a positive integer"),
-                                        ("threads=0", "threads")])
+                                        ("threads=0", "threads"),
+                                        ("evae.mixed_hz=[45]", r"evae.mixed_hz must be two positive control rates")])
 def test_ranges_are_checked_before_any_work(arg, match):
     with pytest.raises(ValueError, match=match):
         to_config(composed(arg))

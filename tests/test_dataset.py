@@ -108,6 +108,31 @@ def test_fixed_time_windows(tmp_path):
     assert (batch["target"] >= 0).all() and (batch["target"] <= 1).all()
 
 
+def test_mixed_duration_windows_are_log_uniform_and_hold_their_events(tmp_path):
+    ds = EventDataset.create(tmp_path / "d", sensor_size=(16, 12))
+    values, offsets, window = _steps(20, 40, seed=5)
+    ds.append(values, offsets, window, episode=0)
+    short, long = 0.0025, 0.0222  # 400 Hz and 45 Hz control periods
+    sampler = FixedTimeWindows(ds, duration_s=(short, long), batch_size=4000, target_mode="recency", seed=2)
+    batch = sampler.sample()
+    w = batch["event_window"] + batch["time_origin"][:, None]
+    whole = w[:, 0] > 0  # a window clamped at the episode's start is shorter
+    length = batch["event_window"][whole, 1]
+    assert bool((length >= short - 1e-6).all() and (length <= long + 1e-6).all())
+    # uniform in log-duration: a quarter of them below short * (long / short) ** 0.25, half below the geometric mean
+    for q in (0.25, 0.5, 0.75):
+        frac = float((length < short * (long / short) ** q).double().mean())
+        assert frac == pytest.approx(q, abs=0.03)
+    v, o = ev.to_csr(batch["events"])
+    t_all = values[:, 2].double()
+    for i in range(0, 4000, 397):
+        expected = int(((t_all >= w[i, 0] - 5e-7) & (t_all <= w[i, 1] + 5e-7)).sum())
+        assert int(o[i + 1] - o[i]) == expected
+    for bad in ((0.01, 0.005), (0.0, 0.01), (0.01,)):
+        with pytest.raises(ValueError, match="duration_s must be"):
+            FixedTimeWindows(ds, duration_s=bad)
+
+
 def test_interleaved_episodes_are_ordered(tmp_path):
     ds = EventDataset.create(tmp_path / "d", sensor_size=(16, 12))
     a, b = _steps(4, 25, seed=6), _steps(4, 25, seed=7)

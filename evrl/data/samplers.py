@@ -1,6 +1,8 @@
 """Window samplers for eVAE training: fixed-count and fixed-time windows, batched ragged, with targets."""
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDict
 
@@ -92,21 +94,50 @@ class FixedCountWindows(_WindowSampler):
 
 class FixedTimeWindows(_WindowSampler):
     """Windows of ``duration_s`` seconds ending at a random step's end, with all events of that episode in
-    them (so a window can hold 0 events). Same output as :class:`FixedCountWindows`."""
+    them (so a window can hold 0 events). Same output as :class:`FixedCountWindows`.
 
-    def __init__(self, dataset: EventDataset, duration_s: float, batch_size: int = 50,
+    ``duration_s`` may be a range ``(shortest, longest)``: each window then draws its own duration, uniform in
+    log-duration (so each octave of control rates gets as many windows): one eVAE for policies at 45-400 Hz
+    trains on ``(1 / 400, 1 / 45)``.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from evrl.data import EventDataset, FixedTimeWindows
+        >>> ds = EventDataset.create(tempfile.mkdtemp(), sensor_size=(8, 8))
+        >>> t = torch.arange(100.0) * 1e-3
+        >>> table = torch.stack([t * 0 + 1, t * 0 + 2, t, torch.ones(100)], -1)
+        >>> ds.append(table, torch.tensor([0, 50, 100]), torch.tensor([[0.0, 0.05], [0.05, 0.1]]), episode=0)
+        >>> batch = FixedTimeWindows(ds, (0.0025, 0.0222), batch_size=64, seed=0).sample()
+        >>> lengths = batch["event_window"][:, 1]
+        >>> bool((lengths >= 0.0025 - 1e-6).all() and (lengths <= 0.0222 + 1e-6).all())
+        True
+    """
+
+    def __init__(self, dataset: EventDataset, duration_s: float | tuple[float, float], batch_size: int = 50,
                  target_mode: str = "time_weighted", seed: int | None = 0):
         super().__init__(dataset, batch_size, target_mode, seed)
-        if not duration_s > 0:
-            raise ValueError(f"duration_s must be positive, got {duration_s}.")
-        self.duration_us = int(round(duration_s * 1e6))
+        span = tuple(duration_s) if isinstance(duration_s, (tuple, list)) else (duration_s, duration_s)
+        if len(span) != 2 or not 0 < span[0] <= span[1]:
+            raise ValueError(f"duration_s must be a positive duration or a range (shortest, longest) with "
+                             f"0 < shortest <= longest, got {duration_s!r}.")
+        self.duration_us = (int(round(span[0] * 1e6)), int(round(span[1] * 1e6)))
+        if self.duration_us[0] < 1:
+            raise ValueError(f"duration_s must be at least 1 us (the dataset's clock), got {duration_s!r}.")
         _, steps = dataset.tensordict()
         self.step_episode, self.step_end = steps["episode"].clone(), steps["window"][:, 1].clone()
+
+    def _durations(self) -> torch.Tensor:
+        """Each window's duration in us: the one duration, or log-uniform over the range."""
+        short, long = self.duration_us
+        if short == long:
+            return torch.full((self.batch_size,), short, dtype=torch.int64)
+        u = torch.rand(self.batch_size, generator=self.generator, dtype=torch.float64)
+        return torch.exp(math.log(short) + u * (math.log(long) - math.log(short))).round().long()
 
     def sample(self) -> TensorDict:
         s = torch.randint(self.step_end.numel(), (self.batch_size,), generator=self.generator)
         ep, t_end = self.step_episode[s], self.step_end[s]
-        t_start = (t_end - self.duration_us).clamp(min=0)
+        t_start = (t_end - self._durations()).clamp(min=0)
         lo = torch.searchsorted(self.key, (ep << 40) | t_start)
         hi = torch.searchsorted(self.key, (ep << 40) | t_end, right=True)
         return self._gather(lo, hi - lo, torch.stack([t_start, t_end], -1))

@@ -64,6 +64,7 @@ class EvalPolicy(str, enum.Enum):
 class Window(str, enum.Enum):
     count = "count"
     step = "step"
+    mixed = "mixed"
 
 
 class CriticLoss(str, enum.Enum):
@@ -163,6 +164,8 @@ class EVAEConfig:
     steps: int = 20000                  # optimiser steps
     batch_size: int = 50                # windows per batch (paper: 50)
     window: Window = Window.count       # count: events_per_window events (the paper); step: one control period
+    #   mixed: one duration per window, log-uniform over the control periods of mixed_hz (one eVAE for all rates)
+    mixed_hz: list[float] = field(default_factory=lambda: [45.0, 400.0])
     events_per_window: int = 2000
     lr: float = 1e-3
     kl_warmup_steps: int = 1000
@@ -175,6 +178,9 @@ class EVAEConfig:
             _positive(f"evae.{name}", getattr(self, name))
         if not self.courses:
             raise ValueError("evae.courses must name at least one course, got [].")
+        if len(self.mixed_hz) != 2 or not 0 < min(self.mixed_hz):
+            raise ValueError(f"evae.mixed_hz must be two positive control rates [slowest, fastest], got "
+                             f"{list(self.mixed_hz)}.")
         if self.recon_loss not in (None, "huber", "mse", "bce"):
             raise ValueError(f"evae.recon_loss must be huber, mse, bce or null, got {self.recon_loss!r}.")
         if self.recon_loss == "bce" and self.use_polarity:
@@ -523,7 +529,8 @@ def as_dict(cfg) -> dict:
 # Keys added after checkpoints were written, with the value every run before them had in effect (not a newer
 # default): a checkpoint that lacks them is read with these, exactly what it was trained with.
 IMPLIED_BEFORE_KEY = {"evae.use_time": True, "evae.context_norm": True, "evae.recon_loss": None,
-                      "evae.target_mode": None, "evae.event_weight": 1.0, "evae_source": "pretrain",
+                      "evae.target_mode": None, "evae.event_weight": 1.0, "evae.mixed_hz": [45.0, 400.0],
+                      "evae_source": "pretrain",
                       "env.dead_pixel_redraw": "episode", "env.background_per_active": 0.0,
                       **{f"collector.{k}": v for k, v in as_dict(CollectorConfig()).items()},
                       **{f"eivae.{k}": v for k, v in dataclasses.asdict(EIVAEConfig()).items()}}

@@ -41,6 +41,9 @@ def make_sampler(cfg: EVAEConfig, ds: EventDataset, batch_size: int, target_mode
     """The training windows: fixed event count (the paper) or one control period (what a policy's encoder sees)."""
     if cfg.window == "count":
         return FixedCountWindows(ds, cfg.events_per_window, batch_size, target_mode, seed=seed)
+    if cfg.window == "mixed":
+        slow, fast = sorted(float(hz) for hz in cfg.mixed_hz)
+        return FixedTimeWindows(ds, (1.0 / fast, 1.0 / slow), batch_size, target_mode, seed=seed)
     return FixedTimeWindows(ds, 1.0 / cfg.control_hz, batch_size, target_mode, seed=seed)
 
 
