@@ -2,10 +2,12 @@
 
     python recipes/evaluate_evae.py checkpoint=outputs/evae/checkpoints/last.pt
     python recipes/evaluate_evae.py checkpoint=outputs/evae_cache/evae-<hash>/evae.pt out=outputs/evae_quality
+    python recipes/evaluate_evae.py checkpoint=evrl/assets/evae_full_notime_200hz.pt control_hz=45  # another rate
 
 Method: (1) held-out flights are collected once with labels (the held-out lane, obstacles placed afresh every
 episode, seeds no pretraining used; per step the lane offset and the nearest visible obstacle's distance and
-bearing) on the eVAE's own camera (threshold, control rate); (2) the eVAE encodes every control period and
+bearing) on the eVAE's own camera (threshold; its control rate unless ``control_hz`` names another: windows of
+another length than it trained on, as a policy flown at that rate gives it); (2) the eVAE encodes every control period and
 decodes its latent mean; (3) reconstruction error over that of the mean target image, and the AUROC and IoU of the
 pixels that had an event, per course; (4) linear and MLP probes from the 8-d latent to the labels, fit on 70% of
 the episodes and scored by R² on the rest, for the eVAE and for an untrained eVAE of the same shape;
@@ -42,9 +44,9 @@ def main(composed: DictConfig) -> dict:
     ckpt = pathlib.Path(cfg.checkpoint)
     model = EventVAE.load(ckpt)
     camera = model.config.extra
-    ds = heldout_dataset(cfg.data, cfg.collect_steps, [value(c) for c in cfg.courses],
-                         float(camera.get("control_hz", 200.0)), float(camera.get("threshold", 0.2)),
-                         cfg.collect_seed, cfg.progress)
+    rate = float(cfg.control_hz or camera.get("control_hz", 200.0))  # another rate: windows it did not train on
+    ds = heldout_dataset(cfg.data, cfg.collect_steps, [value(c) for c in cfg.courses], rate,
+                         float(camera.get("threshold", 0.2)), cfg.collect_seed, cfg.progress)
     with torch.random.fork_rng():
         torch.manual_seed(cfg.seed)
         untrained = EventVAE(model.config)

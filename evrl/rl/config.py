@@ -395,6 +395,7 @@ class EvaluateEVAEConfig:
     collect_steps: int = 6000           # held-out env steps to collect when data is not there (split over courses)
     courses: list[Course] = field(default_factory=lambda: [Course.poles, Course.cones, Course.gates])
     collect_seed: int = 1000            # the held-out flights' seed (pretraining collects from seed 0 up)
+    control_hz: float | None = None     # the held-out flights' control rate (one window each); None: the eVAE's own
     seed: int = 0                       # the probe's episode split, its MLP and the random eVAE's weights
     mlp_probe: bool = True              # also probe with a small MLP (beside the linear probe)
     threads: str = "auto"              # intra-op threads: auto (the idle cores, evrl.rl.threads) or a count
@@ -403,6 +404,8 @@ class EvaluateEVAEConfig:
 
     def __post_init__(self):
         _positive("collect_steps", self.collect_steps)
+        if self.control_hz is not None:
+            _positive("control_hz", self.control_hz)
         _threads("threads", self.threads)
 
 

@@ -303,7 +303,7 @@ def heldout_dataset(path: str | pathlib.Path | None, steps: int, courses: Sequen
     meta = ds.meta.get("metadata", {})
     for key, want in (("control_hz", control_hz), ("threshold", threshold)):
         if key in meta and float(meta[key]) != float(want):
-            raise ValueError(f"{path} was collected with {key}={meta[key]}, but the eVAE was trained with {want}: "
+            raise ValueError(f"{path} was collected with {key}={meta[key]}, but {want} was asked for: "
                              f"collect held-out data for this camera (another data path).")
     return ds
 
