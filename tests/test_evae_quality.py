@@ -3,7 +3,12 @@ held-out collection, and the whole evaluation of a tiny eVAE."""
 from __future__ import annotations
 
 import itertools
+import json
 import math
+import os
+import pathlib
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -140,3 +145,29 @@ def test_evaluate_evae_reports_every_course_and_the_random_control(heldout):
     unlabelled = EventDataset.create(heldout.path.parent / "plain", sensor_size=(16, 16))
     with pytest.raises(ValueError, match="no labels"):
         evaluate_evae(EventVAE(cfg), unlabelled)
+
+
+def run_recipe(name: str, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+    root = pathlib.Path(__file__).resolve().parents[1]
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "HYDRA_FULL_ERROR": "0"}
+    proc = subprocess.run([sys.executable, str(root / "recipes" / f"{name}.py"), *args], capture_output=True,
+                          text=True, timeout=600, env=env, cwd=root)
+    assert not check or proc.returncode == 0, f"{name}.py {args}:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    return proc
+
+
+def test_evaluate_evae_recipe_writes_its_report_and_refuses_data_of_another_rate(heldout, tmp_path):
+    torch.manual_seed(0)
+    ckpt = tmp_path / "evae.pt"
+    EventVAE(EventVAEConfig(sensor_size=(16, 16), widths=(8, 16, 32),
+                            extra={"threshold": 0.2, "control_hz": 200.0})).save(ckpt)
+    out = tmp_path / "quality"
+    proc = run_recipe("evaluate_evae", f"checkpoint={ckpt}", f"data={heldout.path}", f"out={out}", "threads=1",
+                      "mlp_probe=false", "progress=false")
+    report = json.loads((out / "evae_quality.json").read_text())
+    assert set(report["reconstruction"]) == {"all", "poles", "cones"} and "best rank-8 linear code" in proc.stdout
+    assert (out / "reconstructions_cones.png").stat().st_size > 5000
+    # the windows of a 45 Hz policy are not in a 200 Hz collection: refused, naming both rates
+    proc = run_recipe("evaluate_evae", f"checkpoint={ckpt}", f"data={heldout.path}", f"out={out}", "threads=1",
+                      "control_hz=45", check=False)
+    assert proc.returncode != 0 and "collected with control_hz=200.0, but 45.0 was asked for" in proc.stderr
