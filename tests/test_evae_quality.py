@@ -75,6 +75,23 @@ def test_rank_k_ratio_against_an_explicit_projection():
         rank_k_ratio(noisy, -1)
 
 
+def test_previous_window_ratio_of_a_repeating_and_of_an_independent_flight():
+    from evrl.rl.evae_quality import previous_window_ratio
+
+    g = torch.Generator().manual_seed(1)
+    scenes = (torch.rand(4, 1, 8, 8, generator=g) < 0.2).double()
+    still = scenes.repeat_interleave(25, 0)  # 4 flights, each the same window 25 times
+    episodes = torch.arange(4).repeat_interleave(25)
+    assert previous_window_ratio(still, episodes, sigma=0.0) < 1e-20  # the predecessor is the window itself
+    assert 0.0 < previous_window_ratio(still, episodes, sigma=1.0) < 1.0  # blurred: close, not exact
+    noise = (torch.rand(2000, 1, 8, 8, generator=g) < 0.2).double()  # every window drawn afresh
+    assert previous_window_ratio(noise, torch.zeros(2000, dtype=torch.long), 0.0) == pytest.approx(1.0, abs=0.01)
+    # windows of different flights never predict each other: 1 window per flight leaves nothing to score
+    assert math.isnan(previous_window_ratio(noise[:5], torch.arange(5), 0.0))
+    with pytest.raises(ValueError, match="sigma must be >= 0"):
+        previous_window_ratio(still, episodes, sigma=-1.0)
+
+
 def test_probe_recovers_what_the_latent_holds_and_not_what_it_lacks():
     g = torch.Generator().manual_seed(1)
     z = torch.randn(600, 4, generator=g)
@@ -140,6 +157,7 @@ def test_evaluate_evae_reports_every_course_and_the_random_control(heldout):
     assert set(result["reconstruction"]) == {"all", "poles", "cones"}
     assert result["reconstruction"]["poles"]["windows"] == 80
     assert all(0.0 <= m["rank_k_ratio"] <= 1.0 for m in result["reconstruction"].values())
+    assert all(m["previous_window_ratio"] > 0.0 for m in result["reconstruction"].values())
     assert set(result["probe"]) == {"evae", "random_evae", "event_image_8x8"}
     assert set(result["probe"]["evae"]["linear"]) == set(LABEL_NAMES)
     unlabelled = EventDataset.create(heldout.path.parent / "plain", sensor_size=(16, 16))

@@ -4,7 +4,8 @@ the events are, and a latent probe of what the env knows and a policy needs.
 * :func:`reconstruction_metrics`: the reconstruction's mean squared error over that of the best constant predictor,
   the mean target image of the same windows (``recon_ratio``; below 1 the eVAE learnt something about each window,
   1 is a blank mean image) beside :func:`rank_k_ratio`, what the best linear code as wide as the latent reaches on
-  the same windows (``rank_k_ratio``), and how well the reconstruction places the pixels that had an event: the AUROC of
+  the same windows (``rank_k_ratio``) and what the window before it in the same flight predicts
+  (:func:`previous_window_ratio`), and how well the reconstruction places the pixels that had an event: the AUROC of
   ``|reconstruction|`` as a score for "this pixel had an event" (0.5: chance) and ``iou_at_k``, the IoU of the
   ``k`` highest-scoring pixels with the ``k`` pixels that had an event (a threshold-free IoU).
 * :func:`latent_probe`: regressions from a latent to per-step labels (the lane offset, the nearest visible
@@ -79,6 +80,45 @@ def rank_k_ratio(target: torch.Tensor, k: int) -> float:
     s2 = torch.linalg.svdvals(x).pow(2)
     total = float(s2.sum())
     return float(s2[k:].sum()) / total if total > 0 else math.nan
+
+
+def previous_window_ratio(target: torch.Tensor, episodes: torch.Tensor, sigma: float = 1.0) -> float:
+    """A scene-aware reference for ``recon_ratio``: each window predicted from the window before it in the same
+    flight (the same obstacles seen 1 control period earlier), blurred by a Gaussian of ``sigma`` pixels and scaled
+    by the one least-squares factor about the mean image; its squared error over the mean image's, on the windows
+    that have a predecessor. ``target`` ``[N, C, H, W]`` in time order, ``episodes`` ``[N]``.
+
+    It knows where the edges are to within a step's motion but not which of their pixels fire next: near 1, the
+    windows' differences are mostly that draw, which no code of the scene predicts either.
+    """
+    if target.dim() != 4 or episodes.shape != (target.shape[0],):
+        raise ValueError(f"target must be [N, C, H, W] and episodes [N], got {tuple(target.shape)} and "
+                         f"{tuple(episodes.shape)}.")
+    if not sigma >= 0:
+        raise ValueError(f"sigma must be >= 0, got {sigma}.")
+    has_prev = torch.zeros(target.shape[0], dtype=torch.bool)
+    has_prev[1:] = episodes[1:] == episodes[:-1]
+    idx = has_prev.nonzero().squeeze(1)
+    if idx.numel() < 2:
+        return math.nan
+    x = target.double()
+    cur = x[idx]
+    mean = cur.mean(0, keepdim=True)
+    prev = x[idx - 1] - mean
+    if sigma > 0:
+        r = max(1, math.ceil(3 * sigma))
+        k = torch.arange(-r, r + 1, dtype=torch.float64)
+        g = torch.exp(-k ** 2 / (2 * sigma ** 2))
+        g = g / g.sum()
+        n, c, h, w = prev.shape
+        flat = prev.reshape(n * c, 1, h, w)
+        flat = nn.functional.conv2d(flat, g.view(1, 1, 1, -1), padding=(0, r))
+        prev = nn.functional.conv2d(flat, g.view(1, 1, -1, 1), padding=(r, 0)).reshape(n, c, h, w)
+    centred = cur - mean
+    denom = float(prev.pow(2).sum())
+    scale = float((prev * centred).sum()) / denom if denom > 0 else 0.0
+    baseline = float(centred.pow(2).sum())
+    return float((centred - scale * prev).pow(2).sum()) / baseline if baseline > 0 else math.nan
 
 
 def auroc(score: torch.Tensor, label: torch.Tensor) -> float:
@@ -267,11 +307,13 @@ def evaluate_evae(model, ds, random_model=None, seed: int = 0, mlp: bool = True)
     mu, recon, target = encode_steps(model, ds)
     width = mu.shape[1]
     result = {"reconstruction": {"all": reconstruction_metrics(recon, target)}, "probe": {}}
-    result["reconstruction"]["all"]["rank_k_ratio"] = rank_k_ratio(target, width)
+    result["reconstruction"]["all"].update(rank_k_ratio=rank_k_ratio(target, width),
+                                           previous_window_ratio=previous_window_ratio(target, episodes))
     for c in dict.fromkeys(course):
         rows = torch.tensor([k == c for k in course])
         result["reconstruction"][c] = reconstruction_metrics(recon[rows], target[rows])
-        result["reconstruction"][c]["rank_k_ratio"] = rank_k_ratio(target[rows], width)
+        result["reconstruction"][c].update(rank_k_ratio=rank_k_ratio(target[rows], width),
+                                           previous_window_ratio=previous_window_ratio(target[rows], episodes[rows]))
     result["probe"]["evae"] = latent_probe(mu, labels, episodes, ds.label_names, seed=seed, mlp=mlp)
     if random_model is not None:
         mu_r, _, _ = encode_steps(random_model, ds, decode=False)
