@@ -36,12 +36,21 @@ WRITERS = {"ppo": "recipes/ppo_brp.py (checkpoints/last.pt or best.pt)",
 LEGACY = {"evae": lambda ckpt: "config" in ckpt and "state_dict" in ckpt}
 
 
+def _umask() -> int:
+    mask = os.umask(0)  # the only way to read it is to set it: put it straight back
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(data: bytes, path: str | os.PathLike) -> None:
-    """Write ``data`` to ``path`` atomically (temporary file in the same directory, fsync, ``os.replace``)."""
+    """Write ``data`` to ``path`` atomically (temporary file in the same directory, fsync, ``os.replace``), with
+    the permissions ``open`` would give a new file (``mkstemp``'s own are owner-only: a lab's shared results
+    directory would hold files its other members cannot read)."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

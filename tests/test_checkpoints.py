@@ -45,6 +45,22 @@ def test_a_file_rewritten_atomically_survives_sigkill_at_random_moments(tmp_path
     assert all(name.startswith(".ckpt.bin.") for name in leftovers)  # at most the killed write's temporary file
 
 
+def test_an_atomic_write_gets_the_permissions_of_a_plain_new_file(tmp_path):
+    import os
+    import stat
+
+    from evrl.checkpoints import atomic_write_bytes
+
+    old = os.umask(0o022)
+    try:
+        atomic_write_bytes(b"{}", tmp_path / "a.json")
+        (tmp_path / "b.json").write_bytes(b"{}")
+    finally:
+        os.umask(old)
+    mode = lambda name: stat.S_IMODE((tmp_path / name).stat().st_mode)  # noqa: E731
+    assert mode("a.json") == mode("b.json") == 0o644
+
+
 def test_bad_files_are_refused_naming_the_file_and_the_expected_kind(tmp_path):
     good = tmp_path / "good.pt"
     atomic_save({"kind": "ppo", "format": 2, "frames": 3}, good)
