@@ -133,6 +133,28 @@ def test_mixed_duration_windows_are_log_uniform_and_hold_their_events(tmp_path):
             FixedTimeWindows(ds, duration_s=bad)
 
 
+def test_an_event_on_a_window_end_that_is_no_whole_microsecond_stays_in_its_window(tmp_path):
+    # 45 Hz: window ends at k / 45 s (22222.2 us, ...); float32 event times at those ends round 1 us past them
+    ends = torch.arange(1, 201, dtype=torch.float64) / 45.0
+    window = torch.stack([ends - 1 / 45.0, ends], -1)
+    t = torch.stack([window[:, 0], (window[:, 0] + window[:, 1]) / 2, window[:, 1]], 1).reshape(-1).float()
+    values = torch.stack([torch.zeros_like(t), torch.zeros_like(t), t, torch.ones_like(t)], -1)
+    offsets = torch.arange(0, 601, 3)
+    plain = np.rint(t.double().numpy() * 1e6).astype(np.int64)
+    window_us = np.rint(window.numpy() * 1e6).astype(np.int64)
+    assert (plain.reshape(200, 3)[:, 2] > window_us[:, 1]).any()  # the case: rounding alone puts some past the end
+    ds = EventDataset.create(tmp_path / "d", sensor_size=(4, 4))
+    ds.append(values, offsets, window, episode=0)
+    events, steps = ds.tensordict()
+    stored = events["t"].clone().reshape(200, 3)
+    lo, hi = steps["window"][:, :1].clone(), steps["window"][:, 1:].clone()
+    assert bool(((stored >= lo) & (stored <= hi)).all())
+    assert bool(((stored[:, 2:] - hi).abs() <= 1).all() and ((stored[:, :1] - lo).abs() <= 1).all())
+    assert torch.equal(stored[:, 1], torch.from_numpy(plain.reshape(200, 3)[:, 1]))  # the others as rounded
+    v, o, w = ds.steps(torch.arange(200), relative=True)
+    event_frame(v, o, w.float(), 4, 4, "recency")  # every event inside its step's window: no error
+
+
 def test_interleaved_episodes_are_ordered(tmp_path):
     ds = EventDataset.create(tmp_path / "d", sensor_size=(16, 12))
     a, b = _steps(4, 25, seed=6), _steps(4, 25, seed=7)

@@ -19,6 +19,31 @@ STEP_WIDTH = {"episode": 1, "window": 2}  # values per step of each step column
 LABEL_DTYPE = np.float32  # the optional "labels" step column: one float per name in meta["label_names"]
 
 
+def _times_in_windows(t: np.ndarray, offsets: np.ndarray, window_us: np.ndarray, dtype: torch.dtype) -> np.ndarray:
+    """Event times ``t`` (seconds, float64 copies of ``dtype`` values) as int64 microseconds, those on their step's
+    window ends kept on them.
+
+    An event exactly at its window's end can round 1 us past it: times are float32 (an ulp is 0.24 us at 4 s)
+    and a window's end is rarely a whole microsecond (1 / 45 s is 22222.2 us); the stored event would then fall
+    outside the window its step reports. An event past an end by no more than the two roundings and its time's own
+    representation error explain is put on that end, where the unrounded values place it. Events further out are
+    stored as given (a table whose windows do not bound its events: :func:`~evrl.transforms.frames.event_frame`
+    refuses those, naming them).
+    """
+    t_us = np.rint(t * 1e6).astype(np.int64)
+    if t.size == 0 or window_us.shape[0] == 0:
+        return t_us
+    step = np.repeat(np.arange(window_us.shape[0]), np.diff(offsets))
+    lo, hi = window_us[step, 0], window_us[step, 1]
+    eps = torch.finfo(dtype).eps if dtype.is_floating_point else 0.0
+    slack = 1 + np.ceil(np.abs(t) * 1e6 * eps).astype(np.int64)  # both roundings, and the time's own
+    past_end = (t_us > hi) & (t_us <= hi + slack)
+    before_start = (t_us < lo) & (t_us >= lo - slack)
+    t_us[past_end] = hi[past_end]
+    t_us[before_start] = lo[before_start]
+    return t_us
+
+
 class EventDataset:
     """Events of many steps on disk: flat ``x, y`` (int16), ``t`` (int64 us since episode start), ``p`` (int8)
     plus per-step ``offsets`` (int64 ``[S + 1]``), ``episode`` id and ``window`` (us), and optionally per-step
@@ -142,9 +167,10 @@ class EventDataset:
             raise ValueError(f"events fall outside the {w}x{h} sensor of this dataset.")
         episode = torch.as_tensor(episode, dtype=torch.int64).expand(s).numpy()
         origin = np.int64(origin_us)
-        cols = {"x": v[:, 0], "y": v[:, 1], "t": np.rint(v[:, 2] * 1e6).astype(np.int64) + origin, "p": v[:, 3]}
-        steps = {"episode": episode,
-                 "window": np.rint(window.detach().cpu().double().numpy() * 1e6).astype(np.int64) + origin}
+        window_us = np.rint(window.detach().cpu().double().numpy() * 1e6).astype(np.int64)
+        t_us = _times_in_windows(v[:, 2], offsets.cpu().numpy(), window_us, values.dtype)
+        cols = {"x": v[:, 0], "y": v[:, 1], "t": t_us + origin, "p": v[:, 3]}
+        steps = {"episode": episode, "window": window_us + origin}
         data = {**{n: cols[n].astype(d).tobytes() for n, d in EVENT_COLUMNS.items()},
                 **{n: steps[n].astype(d).tobytes() for n, d in STEP_COLUMNS.items()},
                 "offsets": (offsets[1:].cpu().numpy().astype(np.int64) + self.num_events).tobytes()}
