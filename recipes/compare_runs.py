@@ -81,6 +81,16 @@ def table(runs: dict[str, dict]) -> str:
 TABLE_MARK = "<!-- compare_runs.py rewrites what is below this line; the text above it is kept -->"
 
 
+def _shell_word(arg: str) -> str:
+    """``arg`` as a shell reads it back, written as a person would: bare, in double quotes (Hydra's lists of
+    quoted strings), or shell-quoted where neither will do."""
+    if shlex.quote(arg) == arg:
+        return arg
+    if not any(c in arg for c in '"$`\\!'):
+        return f'"{arg}"'
+    return shlex.quote(arg)
+
+
 def document(text: str, md: pathlib.Path, title: str, figure: pathlib.Path) -> str:
     """The markdown page: the kept text above :data:`TABLE_MARK` of an existing ``md`` (else a header: title,
     figure, the command), the mark, then the table ``text``."""
@@ -88,7 +98,7 @@ def document(text: str, md: pathlib.Path, title: str, figure: pathlib.Path) -> s
     if TABLE_MARK in old:
         head = old.split(TABLE_MARK, 1)[0].rstrip("\n")
     else:
-        command = " ".join(shlex.quote(a) for a in ["python", "recipes/compare_runs.py", *sys.argv[1:]])
+        command = " ".join(_shell_word(a) for a in ["python", "recipes/compare_runs.py", *sys.argv[1:]])
         head = f"# {title}\n\n![{title}]({figure.name})\n\nMade by `{command}`."
     return f"{head}\n\n{TABLE_MARK}\n\n{text}\n"
 

@@ -110,7 +110,7 @@ def test_a_joblib_multirun_writes_one_run_per_job_with_the_cores_shared(tmp_path
     md = table.with_suffix(".md")
     mark = "<!-- compare_runs.py rewrites what is below this line; the text above it is kept -->"
     head, body = md.read_text().split(mark)
-    assert "![" in head and f"compare_runs.py 'runs=[{out}]'" in head  # the figure and the command that made it
+    assert "![" in head and f'compare_runs.py "runs=[{out}]"' in head  # the figure and the command that made it
     rows = body.strip().splitlines()
     assert [r.split(" | ")[0] for r in rows[2:]] == ["| seed 0", "| seed 1"]
     # a rerun keeps the page's own text above the mark and rewrites the table
