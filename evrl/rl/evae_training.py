@@ -38,7 +38,8 @@ def load_or_collect_data(cfg: EVAEConfig, out: pathlib.Path, progress: bool = Tr
 
 
 def make_sampler(cfg: EVAEConfig, ds: EventDataset, batch_size: int, target_mode: str, seed: int):
-    """The training windows: fixed event count (the paper) or one control period (what a policy's encoder sees)."""
+    """The training windows: fixed event count (the paper), one control period (what a policy's encoder sees) or
+    mixed (each window one control period of a rate drawn log-uniformly from ``mixed_hz``)."""
     if cfg.window == "count":
         return FixedCountWindows(ds, cfg.events_per_window, batch_size, target_mode, seed=seed)
     if cfg.window == "mixed":
