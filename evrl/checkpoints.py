@@ -37,7 +37,16 @@ LEGACY = {"evae": lambda ckpt: "config" in ckpt and "state_dict" in ckpt}
 
 
 def _umask() -> int:
-    mask = os.umask(0)  # the only way to read it is to set it: put it straight back
+    """The process's umask, read without changing it where Linux reports it (``/proc/self/status``): setting and
+    restoring it, the portable way, briefly leaves files that other threads create in between unmasked."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except OSError:
+        pass
+    mask = os.umask(0)
     os.umask(mask)
     return mask
 
