@@ -58,7 +58,7 @@ def main(composed: DictConfig) -> dict:
     atomic_write_bytes(json.dumps(result, indent=1).encode(), out / "evae_quality.json")
     rec, probe = result["reconstruction"], result["probe"]
     print(f"eVAE {ckpt}: recon/mean-image error " + ", ".join(f"{c} {m['recon_ratio']:.3f}" for c, m in rec.items())
-          + " (best rank-" + f"{model.config.latent_dim} linear code: "
+          + f" (best rank-{model.config.latent_dim} linear code: "
           + ", ".join(f"{c} {m['rank_k_ratio']:.3f}" for c, m in rec.items()) + ")"
           + f"; event AUROC {rec['all']['auroc']:.3f}; bearing R² linear {probe['evae']['linear']['obstacle_bearing']:.3f}"
           f" (random eVAE {probe['random_evae']['linear']['obstacle_bearing']:.3f}); {out / 'evae_quality.json'}")

@@ -305,15 +305,14 @@ def evaluate_evae(model, ds, random_model=None, seed: int = 0, mlp: bool = True)
     labels, episodes = steps["labels"].clone(), steps["episode"].clone()
     course = course_of_steps(ds)
     mu, recon, target = encode_steps(model, ds)
-    width = mu.shape[1]
-    result = {"reconstruction": {"all": reconstruction_metrics(recon, target)}, "probe": {}}
-    result["reconstruction"]["all"].update(rank_k_ratio=rank_k_ratio(target, width),
-                                           previous_window_ratio=previous_window_ratio(target, episodes))
+    def metrics(rows: torch.Tensor) -> dict:  # the reconstruction's numbers and both references on ``rows``
+        return {**reconstruction_metrics(recon[rows], target[rows]),
+                "rank_k_ratio": rank_k_ratio(target[rows], mu.shape[1]),
+                "previous_window_ratio": previous_window_ratio(target[rows], episodes[rows])}
+
+    result = {"reconstruction": {"all": metrics(torch.ones(len(course), dtype=torch.bool))}, "probe": {}}
     for c in dict.fromkeys(course):
-        rows = torch.tensor([k == c for k in course])
-        result["reconstruction"][c] = reconstruction_metrics(recon[rows], target[rows])
-        result["reconstruction"][c].update(rank_k_ratio=rank_k_ratio(target[rows], width),
-                                           previous_window_ratio=previous_window_ratio(target[rows], episodes[rows]))
+        result["reconstruction"][c] = metrics(torch.tensor([k == c for k in course]))
     result["probe"]["evae"] = latent_probe(mu, labels, episodes, ds.label_names, seed=seed, mlp=mlp)
     if random_model is not None:
         mu_r, _, _ = encode_steps(random_model, ds, decode=False)
