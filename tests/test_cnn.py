@@ -5,7 +5,7 @@ import pytest
 import torch
 from torch import nn
 
-from evrl.modules.cnn import ImageActorCriticNet, NatureCNN
+from evrl.modules.cnn import ImageActorCriticNet, ImageFeatures, NatureCNN
 
 
 def test_nature_cnn_layers_are_sb3s():
@@ -32,3 +32,15 @@ def test_extra_vector_enters_after_the_cnn():
 def test_too_small_images_are_refused():
     with pytest.raises(ValueError, match="at least 36 x 36"):
         NatureCNN(1, (32, 32))
+
+
+def test_image_features_are_the_cnns_with_the_extra_vector_appended():
+    torch.manual_seed(0)
+    trunk = ImageFeatures(3, (64, 64), extra_features=2)
+    img, extra = torch.rand(4, 3, 64, 64), torch.rand(4, 2)
+    out = trunk(img, extra)
+    assert trunk.out_features == 514 and out.shape == (4, 514)
+    torch.testing.assert_close(out[:, :512], trunk.cnn(img))
+    torch.testing.assert_close(out[:, 512:], extra)
+    with pytest.raises(ValueError, match=r"extra must be \[\*B, 2\]"):
+        trunk(img, torch.rand(4, 1))

@@ -262,6 +262,8 @@ def test_image_baselines_train_a_cnn_end_to_end(tmp_path, name, channels, events
     summary = json.loads((out / "summary.json").read_text())
     ckpt = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
     assert summary["representation"] == name and ckpt["evae"] is None and ckpt["obs_norm"] is None
+    assert ckpt["config"]["representation"]["shared_cnn"] is True  # one CNN for the policy and the value
+    assert not any(k.startswith("critic_network") and ".cnn." in k for k in ckpt["loss_module"])
     assert not (tmp_path / "cache").exists()
     actor, env, cfg = load_policy(out / "checkpoints" / "last.pt", num_envs=1)
     td = env.reset()

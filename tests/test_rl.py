@@ -8,6 +8,7 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from evrl.modules import EventVAE
+from evrl.modules.cnn import NatureCNN
 from evrl.rl import REPRESENTATIONS, EnvFactory, Representation, register, summarize, wilson_interval
 from evrl.rl.config import EnvConfig, RepresentationConfig
 
@@ -158,10 +159,77 @@ def test_image_representations_stack_frames_for_a_cnn(name, channels, simulates)
     if not simulates:  # the first frame fills the stack at reset: the three stacked frames are equal
         assert torch.equal(obs[:3], obs[6:])
     actor, critic = rep.make_models(cfg, env.observation_spec, env.action_spec)
+    assert actor.module[0] is critic.module[0]  # one CNN trunk (SB3 CnnPolicy's default)
+    assert sum(isinstance(m, NatureCNN) for m in {*actor.modules(), *critic.modules()}) == 1
     out = env.rollout(4, actor)
     assert out["next", "observation"].shape == (4, channels, 64, 64)
     assert critic(out)["state_value"].shape == (4, 1)
     env.close()
+
+
+def test_a_shared_cnn_trains_as_torchrls_loss_with_the_whole_critic_does():
+    """With one CNN for the policy and the value, the loss runs the value head on the actor's features (one trunk
+    pass): its losses and every gradient equal TorchRL's ClipPPOLoss given the whole critic (trunk + head), which
+    runs the trunk again; stale features in the batch (a rollout stores them) are not what the head reads."""
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+
+    from evrl.rl.config import PPOConfig
+    from evrl.rl.ppo import loss_critic, make_loss
+    from evrl.rl.representations import SHARED_FEATURES_KEY
+
+    cfg, p = RepresentationConfig(name="eip"), PPOConfig()
+    env = EnvFactory(EnvConfig(), cfg).make("heldout", seed=0)
+    torch.manual_seed(0)
+    actor, critic = REPRESENTATIONS["eip"].make_models(cfg, env.observation_spec, env.action_spec)
+    with torch.no_grad():
+        batch = env.rollout(16, actor)
+        GAE(gamma=p.gamma, lmbda=p.gae_lambda, value_network=critic, average_gae=False)(batch)
+    env.close()
+    assert loss_critic(actor, critic) is critic.module[1]
+    batch[SHARED_FEATURES_KEY] = torch.zeros_like(batch[SHARED_FEATURES_KEY])
+    ours = make_loss(p, actor, critic)
+    reference = ClipPPOLoss(actor, critic, clip_epsilon=p.clip_epsilon, entropy_coeff=p.entropy_coeff,
+                            critic_coeff=p.critic_coeff, loss_critic_type="smooth_l1", normalize_advantage=True,
+                            functional=False)
+    params = [*actor.parameters(), *critic.module[1].parameters()]
+
+    def losses_and_grads(loss):
+        loss.zero_grad()
+        out = loss(batch.clone())
+        (out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]).backward()
+        return {k: out[k].detach() for k in ("loss_objective", "loss_critic", "loss_entropy")}, \
+            [q.grad.clone() for q in params]
+
+    (a, grads_a), (b, grads_b) = losses_and_grads(ours), losses_and_grads(reference)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k])
+    trunk = list(actor.module[0].parameters())
+    assert float(trunk[0].grad.abs().sum()) > 0
+    for x, y in zip(grads_a, grads_b):
+        torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-7)
+    # the value loss alone reaches the trunk through the shared features
+    ours.zero_grad()
+    ours(batch.clone())["loss_critic"].backward()
+    assert float(trunk[0].grad.abs().sum()) > 0
+    # the trunk's weights are held once: by the actor in the loss, not again by its critic
+    assert not any(k.startswith("critic_network") and ".cnn." in k for k in ours.state_dict())
+
+
+def test_runs_from_before_the_shared_cnn_load_with_a_cnn_each():
+    from evrl.rl.config import PPOBRPConfig, as_dict, from_dict
+
+    saved = as_dict(PPOBRPConfig(representation=RepresentationConfig(name="eip")))
+    del saved["representation"]["shared_cnn"]
+    assert from_dict(PPOBRPConfig, saved).representation.shared_cnn is False
+    rep_cfg = RepresentationConfig(name="eip", shared_cnn=False)
+    env = EnvFactory(EnvConfig(), rep_cfg).make("heldout", seed=0)
+    actor, critic = REPRESENTATIONS["eip"].make_models(rep_cfg, env.observation_spec, env.action_spec)
+    env.close()
+    from evrl.rl.ppo import loss_critic
+
+    cnns = {id(m) for net in (actor, critic) for m in net.modules() if isinstance(m, NatureCNN)}
+    assert len(cnns) == 2 and loss_critic(actor, critic) is critic
 
 
 def test_policy_kl_is_zero_for_log_probs_one_rounding_apart():

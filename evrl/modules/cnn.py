@@ -1,4 +1,6 @@
-"""ImageActorCriticNet: the NatureCNN encoder of Stable-Baselines3's CnnPolicy, then an MLP head."""
+"""The NatureCNN encoder of Stable-Baselines3's CnnPolicy: :class:`ImageFeatures` (the CNN and an extra vector, the
+trunk a policy and a value head share, as CnnPolicy does) and :class:`ImageActorCriticNet` (a CNN and an MLP head of
+its own)."""
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -43,6 +45,37 @@ class NatureCNN(nn.Module):
         return out.reshape(*batch, self.out_features)
 
 
+def _append_extra(feats: torch.Tensor, extra: torch.Tensor | None, extra_features: int) -> torch.Tensor:
+    if not extra_features:
+        return feats
+    if extra is None or extra.shape[-1] != extra_features:
+        raise ValueError(f"extra must be [*B, {extra_features}], got {None if extra is None else tuple(extra.shape)}.")
+    return torch.cat([feats, extra.to(feats.dtype)], -1)
+
+
+class ImageFeatures(nn.Module):
+    """``image [*B, C, H, W]`` (and an optional vector ``extra [*B, E]``) -> ``[*B, features + E]``: the
+    :class:`NatureCNN` features with the extra vector appended. The trunk that Stable-Baselines3's ``CnnPolicy``
+    shares between its policy and value heads (``share_features_extractor=True``, its default).
+
+    Examples:
+        >>> import torch
+        >>> from evrl.modules.cnn import ImageFeatures
+        >>> trunk = ImageFeatures(3, (64, 64), extra_features=1)
+        >>> trunk.out_features, trunk(torch.zeros(2, 3, 64, 64), torch.zeros(2, 1)).shape
+        (513, torch.Size([2, 513]))
+    """
+
+    def __init__(self, in_channels: int, image_size: tuple[int, int], extra_features: int = 0, features: int = 512):
+        super().__init__()
+        self.cnn = NatureCNN(in_channels, image_size, features)
+        self.extra_features = int(extra_features)
+        self.out_features = int(features) + self.extra_features
+
+    def forward(self, image: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
+        return _append_extra(self.cnn(image), extra, self.extra_features)
+
+
 class ImageActorCriticNet(nn.Module):
     """``image [*B, C, H, W]`` (and an optional vector ``extra [*B, E]``, e.g. the lateral offset) -> ``[*B, out]``:
     :class:`NatureCNN` features, the extra vector appended, then a tanh MLP of ``hidden`` layers.
@@ -64,10 +97,4 @@ class ImageActorCriticNet(nn.Module):
                         num_cells=list(hidden), activation_class=nn.Tanh)
 
     def forward(self, image: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
-        feats = self.cnn(image)
-        if self.extra_features:
-            if extra is None or extra.shape[-1] != self.extra_features:
-                raise ValueError(f"extra must be [*B, {self.extra_features}], got "
-                                 f"{None if extra is None else tuple(extra.shape)}.")
-            feats = torch.cat([feats, extra.to(feats.dtype)], -1)
-        return self.head(feats)
+        return self.head(_append_extra(self.cnn(image), extra, self.extra_features))

@@ -227,6 +227,9 @@ class RepresentationConfig:
     lateral_obs: bool = True            # append the drone's lane offset (the lane walls are invisible geofences)
     obs_norm_steps: int = 2000          # random-policy steps for ObservationNorm's statistics (0: off)
     hidden: list[int] = field(default_factory=lambda: [64, 64])  # policy and value MLPs
+    # the image representations (eip, rgb): one NatureCNN whose features feed both the policy and the value head
+    # (Stable-Baselines3 CnnPolicy's default, the paper's baselines; one CNN pass per minibatch); false: a CNN each
+    shared_cnn: bool = True
 
     def __post_init__(self):
         from evrl.rl.representations import REPRESENTATIONS
@@ -533,7 +536,7 @@ def as_dict(cfg) -> dict:
 # default): a checkpoint that lacks them is read with these, exactly what it was trained with.
 IMPLIED_BEFORE_KEY = {"evae.use_time": True, "evae.context_norm": True, "evae.recon_loss": None,
                       "evae.target_mode": None, "evae.event_weight": 1.0, "evae.mixed_hz": [45.0, 400.0],
-                      "evae_source": "pretrain",
+                      "evae_source": "pretrain", "representation.shared_cnn": False,
                       "env.dead_pixel_redraw": "episode", "env.background_per_active": 0.0,
                       **{f"collector.{k}": v for k, v in as_dict(CollectorConfig()).items()},
                       **{f"eivae.{k}": v for k, v in dataclasses.asdict(EIVAEConfig()).items()}}

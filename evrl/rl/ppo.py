@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable
 
 import torch
+from tensordict.nn import TensorDictSequential
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 from torchrl.objectives import ClipPPOLoss
@@ -40,12 +41,27 @@ def make_loss(cfg: PPOConfig, actor, critic) -> ClipPPOLoss:
     into the modules on every call (24 ``_to_module`` calls per minibatch, 0.7 ms of a 3.5 ms loss forward here). The
     state dict then names the weights ``actor_network.*`` / ``critic_network.*``; checkpoints written in functional
     mode (``actor_network_params.*``) still load (:func:`_legacy_loss_keys`).
+
+    A critic that shares its first module with the actor (``ActorValueOperator``'s two operators: the image
+    representations' CNN) enters the loss as its value head alone: ClipPPOLoss runs the actor first, on the same
+    tensordict, so the head reads the features of that pass and both losses train the trunk through it (one trunk
+    pass per minibatch, as Stable-Baselines3 does, instead of two).
     """
-    loss = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff,
+    loss = ClipPPOLoss(actor, loss_critic(actor, critic), clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff,
                        critic_coeff=cfg.critic_coeff, loss_critic_type=value(cfg.critic_loss),
                        normalize_advantage=True, functional=False)
     loss.register_load_state_dict_pre_hook(_legacy_loss_keys)
     return loss
+
+
+def loss_critic(actor, critic):
+    """What the loss runs as the critic: the value head alone when ``critic`` is (shared trunk, value head) and the
+    actor starts with the same trunk (the same module object); else ``critic``."""
+    heads = getattr(critic, "module", None)
+    if (isinstance(critic, TensorDictSequential) and isinstance(actor, TensorDictSequential) and len(heads) == 2
+            and heads[0] is actor.module[0]):
+        return heads[1]
+    return critic
 
 
 def _legacy_loss_keys(module, state_dict, prefix, *args) -> None:

@@ -23,9 +23,11 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.envs import CatFrames, CatTensors, ExcludeTransform, Transform
-from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
+from torchrl.modules import MLP, ActorValueOperator, ProbabilisticActor, ValueOperator
 
 from evrl.rl.config import RepresentationConfig
+
+SHARED_FEATURES_KEY = "cnn_features"  # what a trunk shared by the policy and the value head writes
 
 
 @dataclass(frozen=True)
@@ -134,9 +136,12 @@ class ImageRepresentation(Representation):
     period's :class:`~evrl.transforms.EventsToFrame` image of ``frame_mode`` (EIP), or ``source="rgb"``, the
     camera's frames in [0, 1] (RGB); the ``frame_stack`` latest stacked on the channel axis (``CatFrames``,
     ``dim=-3``) as ``"observation"`` ``[C, H, W]``; the lateral offset, when observed, enters after the CNN.
-    Networks: :class:`~evrl.modules.cnn.ImageActorCriticNet` (NatureCNN, as Stable-Baselines3's ``CnnPolicy``),
-    one for the policy and one for the value (SB3 shares the CNN between them by default). No ObservationNorm:
-    event images lie in [-1, 1], frames in [0, 1]."""
+    Networks (NatureCNN, as Stable-Baselines3's ``CnnPolicy``): with ``representation.shared_cnn`` (the default, and
+    SB3's) one :class:`~evrl.modules.cnn.ImageFeatures` trunk writes ``"cnn_features"`` for a policy and a value head
+    of ``representation.hidden`` tanh layers (TorchRL's ``ActorValueOperator``; SB3's heads are linear:
+    ``representation.hidden=[]``), trained by the sum of both losses; without it, an
+    :class:`~evrl.modules.cnn.ImageActorCriticNet` each. No ObservationNorm: event images lie in [-1, 1], frames in
+    [0, 1]."""
 
     source: str = "events"
     frame_mode: str = "polarity"
@@ -168,13 +173,21 @@ class ImageRepresentation(Representation):
                 ExcludeTransform(*drop)]
 
     def make_models(self, cfg: RepresentationConfig, observation_spec, action_spec):
-        from evrl.modules.cnn import ImageActorCriticNet
+        from evrl.modules.cnn import ImageActorCriticNet, ImageFeatures
 
         c, h, w = observation_spec["observation"].shape[-3:]
         extra = observation_spec["lateral"].shape[-1] if cfg.lateral_obs else 0
         in_keys = ["observation", "lateral"] if cfg.lateral_obs else ["observation"]
-        nets = [ImageActorCriticNet(c, (h, w), n, extra, cfg.hidden) for n in (action_spec.space.n, 1)]
-        return _actor_critic(*nets, in_keys, action_spec)
+        if not cfg.shared_cnn:
+            nets = [ImageActorCriticNet(c, (h, w), n, extra, cfg.hidden) for n in (action_spec.space.n, 1)]
+            return _actor_critic(*nets, in_keys, action_spec)
+        trunk = ImageFeatures(c, (h, w), extra)
+        policy_head, value_head = (MLP(in_features=trunk.out_features, out_features=n, num_cells=list(cfg.hidden),
+                                       activation_class=nn.Tanh) for n in (action_spec.space.n, 1))
+        policy, value = _actor_critic(policy_head, value_head, [SHARED_FEATURES_KEY], action_spec)
+        shared = ActorValueOperator(TensorDictModule(trunk, in_keys=in_keys, out_keys=[SHARED_FEATURES_KEY]), policy,
+                                    value)
+        return shared.get_policy_operator(), shared.get_value_operator()
 
 
 @dataclass(frozen=True)

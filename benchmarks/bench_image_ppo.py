@@ -1,0 +1,91 @@
+"""The image baselines' PPO update (EIP, RGB): one NatureCNN shared by the policy and the value head (evrl's
+default, Stable-Baselines3 CnnPolicy's) against a CNN each (the reference: ``representation.shared_cnn=false``).
+
+Run: python benchmarks/bench_image_ppo.py [--steps 64] [--num-envs 8] [--threads 1] [--representations eip rgb]
+
+Collects ``--steps`` batched steps of ``--num-envs`` real courses with the representation's env (EnvFactory, as
+ppo_brp.py builds it) and a random-weight policy, then times what ppo_brp.py's trainer does with a rollout: GAE
+and 8 epochs of minibatch steps (KL check, loss, backward, gradient clipping, Adam; 64 frames each), with
+ppo_brp.py's loss module and optimiser for both networks. Prints ms per frame of the env and of the update, the
+update's ratio, and the env steps/s end to end that those give.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import torch
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+from torchrl.objectives.value import GAE
+
+from evrl.rl.config import EnvConfig, PPOConfig, RepresentationConfig
+from evrl.rl.env_factory import EnvFactory
+from evrl.rl.ppo import make_loss, make_optimizer, policy_kl
+from evrl.rl.representations import REPRESENTATIONS
+
+
+def update_ms_per_frame(rep_cfg: RepresentationConfig, data, env, epochs: int) -> float:
+    """ms per frame of the trainer's update (GAE + ``epochs`` epochs of minibatch steps) on ``data``."""
+    torch.manual_seed(0)
+    actor, critic = REPRESENTATIONS[rep_cfg.name].make_models(rep_cfg, env.observation_spec, env.action_spec)
+    p = PPOConfig()
+    with torch.no_grad():
+        actor(data[:1].clone())  # materialise
+    loss, gae = make_loss(p, actor, critic), GAE(gamma=p.gamma, lmbda=p.gae_lambda, value_network=critic,
+                                                  average_gae=False)
+    opt = make_optimizer(p, loss)
+    rb = ReplayBuffer(storage=LazyTensorStorage(data.numel()), sampler=SamplerWithoutReplacement(),
+                      batch_size=p.minibatch_size)
+    data = data.clone()
+    t0 = time.perf_counter()
+    for _ in range(epochs):
+        with torch.no_grad():
+            gae(data)
+        rb.extend(data.reshape(-1))
+        for batch in rb:
+            policy_kl(actor, batch, loss.tensor_keys)
+            lv = loss(batch)
+            opt.zero_grad()
+            (lv["loss_objective"] + lv["loss_critic"] + lv["loss_entropy"]).backward()
+            torch.nn.utils.clip_grad_norm_(loss.parameters(), p.max_grad_norm)
+            opt.step()
+    return (time.perf_counter() - t0) / data.numel() * 1e3
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=64, help="batched env steps collected")
+    ap.add_argument("--num-envs", type=int, default=8)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (ppo_brp.py runs side by side: 1)")
+    ap.add_argument("--epochs", type=int, default=PPOConfig().epochs)
+    ap.add_argument("--representations", nargs="+", default=["eip", "rgb"])
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    print(f"{'representation':<15} {'env ms/frame':>12} | {'update ms/frame: shared':>23} {'a CNN each':>11} "
+          f"{'ratio':>6} | {'steps/s: shared':>15} {'a CNN each':>11}")
+    print("-" * 104)
+    for name in args.representations:
+        rep_cfg = RepresentationConfig(name=name)
+        env = EnvFactory(EnvConfig(num_envs=args.num_envs), rep_cfg).make("train", seed=0, num_envs=args.num_envs)
+        actor, _ = REPRESENTATIONS[name].make_models(rep_cfg, env.observation_spec, env.action_spec)
+        with torch.no_grad():
+            env.rollout(2, actor)
+            t0 = time.perf_counter()
+            data = env.rollout(args.steps, actor, break_when_any_done=False)
+        env_ms = (time.perf_counter() - t0) / data.numel() * 1e3
+        data = data.reshape(-1)
+        shared = update_ms_per_frame(rep_cfg, data, env, args.epochs)
+        separate = update_ms_per_frame(RepresentationConfig(name=name, shared_cnn=False), data, env, args.epochs)
+        env.close()
+        print(f"{name:<15} {env_ms:>12.2f} | {shared:>23.2f} {separate:>11.2f} {separate / shared:>5.2f}x | "
+              f"{1e3 / (env_ms + shared):>15.1f} {1e3 / (env_ms + separate):>11.1f}")
+    print(f"({args.num_envs} envs x {args.steps} steps; torch threads {args.threads}; {args.epochs} epochs, minibatch "
+          f"{PPOConfig().minibatch_size}; no KL stop: every epoch runs)")
+
+
+if __name__ == "__main__":
+    main()
