@@ -7,6 +7,7 @@
     python recipes/robustness.py figure=4f runs=[...]                  # background activity
     python recipes/robustness.py figure=4f_paper runs=[...]            # noise on the paper code's axis
     python recipes/robustness.py figure=4e runs=[runs/fig4a]           # every run of a multirun (ppo_brp.py -m ...)
+    python recipes/robustness.py figure=4b runs=[outputs/a,outputs/b] "labels=[eVAE A,eVAE B]"  # name the series
 
 Method: (1) each run's delivered policy (``checkpoints/best.pt``) is rebuilt from its checkpoint alone; (2) for
 every condition of the figure (``evrl.rl.robustness.FIGURES``: env overrides such as ``dead_pixels=0.3``; the
@@ -47,7 +48,11 @@ def main(composed: DictConfig) -> dict:
             raise FileNotFoundError(f"runs: {str(run)!r} has no checkpoints/{cfg.checkpoint}; expected a ppo_brp.py "
                                     f"run directory.")
         checkpoints.append(path)
-    rows = run_sweep(figure, checkpoints, cfg.episodes, cfg.seed, cfg.num_envs, cfg.cache, cfg.progress)
+    if cfg.labels and len(cfg.labels) != len(checkpoints):
+        raise ValueError(f"labels must give one label per run; runs={list(cfg.runs)} hold {len(checkpoints)} runs, "
+                         f"labels={list(cfg.labels)!r}.")
+    rows = run_sweep(figure, checkpoints, cfg.episodes, cfg.seed, cfg.num_envs, cfg.cache, cfg.progress,
+                     list(cfg.labels) or None)
     out = pathlib.Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     command = "python recipes/robustness.py " + " ".join(sys.argv[1:])

@@ -376,3 +376,11 @@ def test_robustness_recipe_writes_the_figure_and_resumes_from_its_cache(ppo_run,
     rows = run_sweep(FIGURES["4c"], [run / "checkpoints" / "last.pt"], 1, 30_000, 1, tmp_path / "cache", False)
     assert [p.stat().st_mtime_ns for p in cached] == stamps and time.perf_counter() - t0 < 5
     assert sorted(r["key"] for r in rows) == sorted(c.key for c in FIGURES["4c"].conditions)
+    # labels name the series (read from the cache: the label is not part of a result)
+    run_recipe("robustness", "figure=4c", f"runs=[{run}]", "labels=[my eVAE]", "checkpoint=last.pt", "episodes=1",
+               "num_envs=1", "threads=1", f"cache={tmp_path / 'cache'}", f"out={tmp_path / 'docs'}", "progress=false")
+    assert "| my eVAE |" in (tmp_path / "docs" / "fig4c.md").read_text()
+    assert [p.stat().st_mtime_ns for p in cached] == stamps
+    bad = run_recipe("robustness", "figure=4c", f"runs=[{run}]", "labels=[a,b]", "checkpoint=last.pt",
+                     f"cache={tmp_path / 'cache'}", f"out={tmp_path / 'docs'}", check=False)
+    assert bad.returncode != 0 and "labels must give one label per run" in bad.stderr

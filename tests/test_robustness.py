@@ -45,3 +45,22 @@ def test_write_figure_writes_the_png_and_both_tables(tmp_path):
     assert (tmp_path / "f.png").stat().st_size > 10_000 and "| full |  | 0.3 | 2 | 0.60 |" in text
     assert text.count("| eip | 1 |") == 3 and "python recipes/robustness.py" in text
     assert set(res["series"]) == {"full|None", "eip|None"}
+
+
+def test_labelled_runs_form_their_own_series_and_equal_labels_pool():
+    """Two eVAEs under one representation: labels keep them apart; runs with one label pool as its seeds."""
+    rows = [{**_row("full_notime", s, 0.0, k, 10, 60.0), "series": label}
+            for s, k, label in ((0, 8, "shipped"), (1, 6, "shipped"), (0, 2, "mixed"))]
+    agg = aggregate(rows, FIGURES["4e"])
+    assert set(agg) == {("shipped", None), ("mixed", None)}
+    assert agg[("shipped", None)][0.0]["seeds"] == 2 and agg[("shipped", None)][0.0]["success"] == pytest.approx(0.7)
+    assert agg[("mixed", None)][0.0]["success"] == pytest.approx(0.2)
+    assert aggregate([{k: v for k, v in r.items() if k != "series"} for r in rows], FIGURES["4e"]).keys() == {
+        ("full_notime", None)}  # unlabelled: the representation's series
+
+
+def test_a_sweep_refuses_labels_that_do_not_match_the_runs(tmp_path):
+    from evrl.rl.robustness import run_sweep
+
+    with pytest.raises(ValueError, match=r"labels must give one label per run: 2 runs, labels=\['a'\]"):
+        run_sweep(FIGURES["4e"], [tmp_path / "a.pt", tmp_path / "b.pt"], 1, 0, 1, tmp_path, False, ["a"])

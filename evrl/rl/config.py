@@ -419,6 +419,9 @@ class RobustnessConfig:
     # 4b (control rate) | 4c (unseen obstacles) | 4d (threshold) | 4e | 4f | 4f_paper (noise, the paper code's axis)
     figure: str = "4e"
     runs: list[str] = field(default_factory=list)  # ppo_brp.py run directories (or multirun job directories)
+    # one per run (after multiruns expand): the series a run joins, runs with one label pooled as its seeds;
+    # default: the run's representation (so runs that differ otherwise, e.g. in their eVAE, need labels)
+    labels: list[str] = field(default_factory=list)
     checkpoint: str = "best.pt"         # which checkpoint of each run: best.pt (the delivered policy) or last.pt
     episodes: int = 40                  # per run and condition, on the held-out lane with fresh layouts
     seed: int = 30_000                  # start positions and layouts (none the validation or the test used)

@@ -133,15 +133,27 @@ def evaluate_condition(checkpoint: str | pathlib.Path, condition: Condition, epi
 
 
 def run_sweep(figure: Figure, checkpoints: Sequence[str | pathlib.Path], episodes: int, seed: int, num_envs: int,
-              cache: str | pathlib.Path, progress: bool = True) -> list[dict]:
-    """Every (checkpoint, condition) of ``figure``, cached ones read back; a tqdm bar counts them."""
+              cache: str | pathlib.Path, progress: bool = True, labels: Sequence[str] | None = None) -> list[dict]:
+    """Every (checkpoint, condition) of ``figure``, cached ones read back; a tqdm bar counts them.
+
+    ``labels`` (one per checkpoint) name the series each run's results join (runs with one label pool as its
+    seeds; e.g. two eVAEs under one representation); without them a run joins its representation's series.
+    """
     from tqdm.auto import tqdm
 
+    if labels is not None and len(labels) != len(checkpoints):
+        raise ValueError(f"labels must give one label per run: {len(checkpoints)} runs, labels={list(labels)!r}.")
+    label_of = dict(zip(map(str, checkpoints), labels)) if labels is not None else {}
     jobs = [(c, cond) for c in checkpoints for cond in figure.conditions]
     rows = []
     for ckpt, cond in tqdm(jobs, desc=f"fig {figure.name}", unit="condition", disable=not progress):
-        rows.append(evaluate_condition(ckpt, cond, episodes, seed, num_envs, cache))
+        row = evaluate_condition(ckpt, cond, episodes, seed, num_envs, cache)
+        rows.append({**row, "series": label_of.get(str(ckpt), row["representation"])})
     return rows
+
+
+def _series(row: dict) -> str:
+    return row.get("series") or row["representation"]
 
 
 @dataclass
@@ -171,7 +183,7 @@ def aggregate(rows: Sequence[dict], figure: Figure) -> dict[tuple[str, str | Non
     error across seeds (across episodes when there is one seed)."""
     points: dict = {}
     for r in rows:
-        series = (r["representation"], r["condition"].get(figure.group) if figure.group else None)
+        series = (_series(r), r["condition"].get(figure.group) if figure.group else None)
         p = points.setdefault(series, {}).setdefault(r["condition"][figure.axis], SeriesPoint())
         p.successes.append(round(r["success_rate"] * r["episodes"]))
         p.episodes.append(r["episodes"])
@@ -234,9 +246,9 @@ def write_figure(rows: Sequence[dict], figure: Figure, png: str | pathlib.Path, 
                              f"{p['distance_se']:.1f} |")
     lines += ["", "## Per run", "", "| representation | train seed | condition | episodes | success | 95% CI | "
               "distance (m) | wall (s) |", "|---|---|---|---|---|---|---|---|"]
-    for r in sorted(rows, key=lambda r: (r["representation"], r["train_seed"], r["key"])):
+    for r in sorted(rows, key=lambda r: (_series(r), r["train_seed"], r["key"])):
         lo, hi = r["success_ci95"]
-        lines.append(f"| {r['representation']} | {r['train_seed']} | {r['key']} | {r['episodes']} | "
+        lines.append(f"| {_series(r)} | {r['train_seed']} | {r['key']} | {r['episodes']} | "
                      f"{r['success_rate']:.2f} | {lo:.2f}-{hi:.2f} | {r['mean_distance']:.1f} +- "
                      f"{r['mean_distance_se']:.1f} | {r['wall_s']:.0f} |")
     atomic_write_bytes(("\n".join(lines) + "\n").encode(), md)
