@@ -6,6 +6,7 @@
     python recipes/ppo_brp.py representation=xy seed=1     # BRP-xy
     python recipes/ppo_brp.py representation=eivae         # the baselines: eip, rgb, eivae (and controls none, random_evae)
     python recipes/ppo_brp.py representation.evae=PATH     # a pretrained eVAE
+    python recipes/ppo_brp.py representation=full_notime representation.evae=shipped:evae_full_notime_mixed  # by name
     python recipes/ppo_brp.py resume=outputs/ppo_brp/checkpoints/last.pt   # continue a stopped run, its config
     python recipes/ppo_brp.py --help                       # every key (typed in evrl/rl/config.py)
 

@@ -274,6 +274,19 @@ def test_image_baselines_train_a_cnn_end_to_end(tmp_path, name, channels, events
 
 
 @pytest.mark.slow
+def test_a_policy_trains_at_45_hz_on_the_shipped_mixed_window_evae_named_on_the_command_line(tmp_path):
+    from evrl.rl.shipped_evae import shipped_evae
+
+    out = tmp_path / "mixed45"
+    run_recipe("ppo_brp", *PPO_TINY, "representation=full_notime", "representation.evae=shipped:evae_full_notime_mixed",
+               "env.control_hz=45", "ppo.total_frames=128", "eval.final_eval_episodes=1", "logger.wandb_mode=disabled",
+               f"out={out}", f"evae_cache={tmp_path / 'cache'}")
+    ckpt = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
+    assert ckpt["evae"]["sha256"] == shipped_evae("evae_full_notime_mixed").sha256
+    assert ckpt["config"]["env"]["control_hz"] == 45.0 and not (tmp_path / "cache").exists()  # nothing pretrained
+
+
+@pytest.mark.slow
 def test_faithful_brp_xy_pretrains_an_evae_without_time_code(tmp_path):
     out = tmp_path / "xy"
     run_recipe("ppo_brp", *PPO_TINY, *TINY_EVAE[:-2], "representation=xy_notime", "ppo.total_frames=128",

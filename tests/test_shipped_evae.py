@@ -64,3 +64,52 @@ def test_choose_evae_takes_the_shipped_one_unless_told_to_pretrain(tmp_path):
     with pytest.raises(ValueError, match="evae_source must be"):
         choose_evae(EVAEConfig(), "sometimes", tmp_path, LoggerConfig())
     assert not any(tmp_path.iterdir())  # nothing was pretrained
+
+
+def test_the_mixed_window_evae_serves_every_rate_its_windows_cover():
+    """evae_full_notime_mixed (windows of 2.5-22 ms): a run asking for mixed windows gets it at any rate in
+    45-400 Hz, a run asking for one rate's windows gets the 200 Hz one, and its policies fly 45-400 Hz only."""
+    from evrl.rl.config import EnvConfig
+    from evrl.rl.encoders import check_encoder_fits, evae_payload
+    from evrl.rl.representations import REPRESENTATIONS
+    from evrl.rl.shipped_evae import shipped_evae
+
+    mixed = shipped_evae("evae_full_notime_mixed")
+    path = mixed.verified_path()
+    assert EventVAE.load(path).config.extra == {"threshold": 0.2, "control_hz": 200.0,
+                                                "control_hz_range": [45.0, 400.0]}
+    for hz in (45.0, 200.0, 400.0):
+        assert find_shipped_evae(EVAEConfig(use_time=False, window="mixed", control_hz=hz)) == path
+    assert find_shipped_evae(EVAEConfig(use_time=False)).name == "evae_full_notime_200hz.pt"
+    with pytest.raises(ValueError, match=r"evae_full_notime_mixed \(control_hz: shipped '45-400 Hz', run 30.0"):
+        find_shipped_evae(EVAEConfig(use_time=False, window="mixed", control_hz=30.0), require=True)
+    with pytest.raises(ValueError, match="window: shipped 'step', run 'mixed'"):
+        find_shipped_evae(EVAEConfig(use_time=True, window="mixed"), require=True)
+
+    payload = evae_payload("shipped:evae_full_notime_mixed")
+    assert payload["sha256"] == mixed.sha256 and payload["source"] == str(path)
+    with pytest.raises(ValueError, match=r"no shipped eVAE is called 'nope'; expected one of \['evae_full_200hz'"):
+        evae_payload("shipped:nope")
+    rep = REPRESENTATIONS["full_notime"]
+    for hz in (45.0, 100.0, 400.0):
+        check_encoder_fits(payload, EnvConfig(control_hz=hz), rep)
+    with pytest.raises(ValueError, match="outside the 45-400 Hz"):
+        check_encoder_fits(payload, EnvConfig(control_hz=500.0), rep)
+    with pytest.raises(ValueError, match="differs from the control_hz=200.0"):  # a one-rate eVAE: its rate only
+        check_encoder_fits(evae_payload("shipped:evae_full_notime_200hz"), EnvConfig(control_hz=45.0), rep)
+
+
+def test_export_records_the_rates_of_an_evae_trained_before_its_config_did(tmp_path):
+    vae = EventVAE(sensor_size=(16, 16), widths=(4, 8, 8), extra={"threshold": 0.2, "control_hz": 200.0})
+    vae.save(tmp_path / "last.pt", step=1, train_config={"window": "mixed", "mixed_hz": [400.0, 45.0]})
+    export_evae(tmp_path / "last.pt", tmp_path / "out.pt")
+    assert EventVAE.load(tmp_path / "out.pt").config.extra["control_hz_range"] == [45.0, 400.0]
+
+
+def test_a_mixed_window_pretraining_records_the_rates_it_covers():
+    from evrl.rl.evae_training import build_model
+
+    assert build_model(EVAEConfig(window="mixed", mixed_hz=[400.0, 45.0], widths=[4, 8, 8]),
+                       (16, 16)).config.extra == {"threshold": 0.2, "control_hz": 200.0,
+                                                  "control_hz_range": [45.0, 400.0]}
+    assert "control_hz_range" not in build_model(EVAEConfig(widths=[4, 8, 8]), (16, 16)).config.extra

@@ -222,7 +222,9 @@ class RepresentationConfig:
     """What the policy observes: a name from :data:`evrl.rl.representations.REPRESENTATIONS` and its options."""
 
     name: str = "full"
-    evae: str | None = None             # a pretrained eVAE checkpoint; None: pretrain one (cached by its config)
+    # a pretrained eVAE checkpoint, or shipped:NAME (evrl.rl.shipped_evae); None: the shipped eVAE that fits the run,
+    # else pretrain one (cached by its config; evae_source)
+    evae: str | None = None
     frame_stack: int = 3                # the latest latents stacked (torchrl's CatFrames)
     lateral_obs: bool = True            # append the drone's lane offset (the lane walls are invisible geofences)
     obs_norm_steps: int = 2000          # random-policy steps for ObservationNorm's statistics (0: off)

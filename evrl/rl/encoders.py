@@ -23,7 +23,13 @@ CAMERA_KEYS = ("threshold", "control_hz")
 
 
 def evae_payload(path: str | pathlib.Path) -> dict:
-    """An eVAE checkpoint's config and weights, with the file's SHA-256 and path (what policy checkpoints embed)."""
+    """An eVAE checkpoint's config and weights, with the file's SHA-256 and path (what policy checkpoints embed).
+    ``path`` may name a shipped eVAE, ``"shipped:NAME"`` (:data:`~evrl.rl.shipped_evae.SHIPPED_EVAES`; its SHA-256
+    verified)."""
+    from evrl.rl.shipped_evae import SHIPPED_PREFIX, shipped_evae
+
+    if isinstance(path, str) and path.startswith(SHIPPED_PREFIX):
+        path = shipped_evae(path[len(SHIPPED_PREFIX):]).verified_path()
     return encoder_payload(path, "evae")
 
 
@@ -43,6 +49,13 @@ def check_encoder_fits(evae: dict, env: EnvConfig, rep: Representation, allow: t
     trained = config.get("extra", {})
     for key in CAMERA_KEYS:
         if key in allow or key not in trained:
+            continue
+        if key == "control_hz" and "control_hz_range" in trained:  # mixed windows: any rate they cover
+            lo, hi = (float(hz) for hz in trained["control_hz_range"])
+            if not lo <= float(env.control_hz) <= hi:
+                raise ValueError(f"env.control_hz={env.control_hz} is outside the {lo:g}-{hi:g} Hz the eVAE "
+                                 f"({evae.get('source', 'embedded')}) was trained for (its mixed windows); use an eVAE "
+                                 f"trained for it, or allow the mismatch on purpose.")
             continue
         if float(trained[key]) != float(getattr(env, key)):
             raise ValueError(f"env.{key}={getattr(env, key)} differs from the {key}={trained[key]} the eVAE "

@@ -49,13 +49,17 @@ def make_sampler(cfg: EVAEConfig, ds: EventDataset, batch_size: int, target_mode
 
 
 def build_model(cfg: EVAEConfig, sensor_size) -> EventVAE:
-    """The eVAE of ``cfg``; the camera it learnt from (threshold, control rate) travels in its config's extra."""
+    """The eVAE of ``cfg``; the camera it learnt from (threshold, control rate) travels in its config's extra, and
+    for mixed windows the control rates they cover (``control_hz_range``: the rates a policy may run it at)."""
+    extra = {"threshold": cfg.threshold, "control_hz": cfg.control_hz}
+    if cfg.window == "mixed":
+        extra["control_hz_range"] = sorted(float(hz) for hz in cfg.mixed_hz)
     return EventVAE(EventVAEConfig(
         sensor_size=sensor_size, use_polarity=cfg.use_polarity, widths=tuple(cfg.widths), latent_dim=cfg.latent_dim,
         use_time=cfg.use_time, context_norm=cfg.context_norm, recon_loss=cfg.recon_loss, target_mode=cfg.target_mode,
         event_weight=cfg.event_weight,
         kl_warmup_steps=cfg.kl_warmup_steps, kl_anneal_steps=cfg.kl_anneal_steps, kl_max_weight=cfg.kl_max_weight,
-        extra={"threshold": cfg.threshold, "control_hz": cfg.control_hz}))
+        extra=extra))
 
 
 def write_figures(model: EventVAE, ds: EventDataset, cfg: EVAEConfig, out: pathlib.Path) -> dict:

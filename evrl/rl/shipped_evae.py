@@ -79,7 +79,30 @@ SHIPPED_EVAES: tuple[ShippedEVAE, ...] = (
                 "evae.window=step evae.use_time=false evae.target_mode=recency evae.event_weight=5 evae.seed=0 "
                 "threads=1 out=outputs/evae_full_notime_200hz",
     ),
+    ShippedEVAE(
+        name="evae_full_notime_mixed",
+        file="evae_full_notime_mixed.pt",
+        sha256="e0268bd9f1cd011b778dbed4765270c6ded6daecdb53d60ac586ddd40d78226f",
+        # full_notime's recipe on windows of 2.5-22 ms (log-uniform: one eVAE for 45-400 Hz control); a run gets it
+        # with evae.window=mixed or representation.evae=shipped:evae_full_notime_mixed (docs/results/evae.md)
+        command="python recipes/train_evae.py evae.collect_steps=30000 evae.steps=3000 evae.batch_size=64 "
+                "evae.window=mixed evae.mixed_hz=[45,400] evae.use_time=false evae.target_mode=recency "
+                "evae.event_weight=5 evae.seed=0 threads=1 out=outputs/evae_full_notime_mixed",
+    ),
 )
+
+
+SHIPPED_PREFIX = "shipped:"  # representation.evae=shipped:NAME names a shipped eVAE
+
+
+def shipped_evae(name: str, shipped_evaes: tuple[ShippedEVAE, ...] | None = None) -> ShippedEVAE:
+    """The shipped eVAE called ``name`` (``ValueError`` listing the names otherwise)."""
+    for shipped in SHIPPED_EVAES if shipped_evaes is None else shipped_evaes:
+        if shipped.name == name:
+            return shipped
+    names = [s.name for s in (SHIPPED_EVAES if shipped_evaes is None else shipped_evaes)]
+    raise ValueError(f"representation.evae={SHIPPED_PREFIX}{name}: no shipped eVAE is called {name!r}; expected "
+                     f"one of {names}.")
 
 
 def export_evae(src: str | pathlib.Path, dst: str | pathlib.Path, **extra) -> str:
@@ -95,7 +118,11 @@ def export_evae(src: str | pathlib.Path, dst: str | pathlib.Path, **extra) -> st
     for key, v in IMPLIED_BEFORE_KEY.items():  # a config saved before a key existed: the value it trained with
         if key.startswith("evae."):
             train.setdefault(key[len("evae."):], v)
-    atomic_save({"kind": "evae", "format": ckpt.get("format", 1), "config": ckpt["config"],
+    config = dict(ckpt["config"])
+    if train.get("window") == "mixed" and "control_hz_range" not in config.get("extra", {}):
+        # trained before its config recorded the rates its windows cover: they are its training config's mixed_hz
+        config["extra"] = {**config.get("extra", {}), "control_hz_range": sorted(map(float, train["mixed_hz"]))}
+    atomic_save({"kind": "evae", "format": ckpt.get("format", 1), "config": config,
                  "state_dict": ckpt["state_dict"], "step": ckpt["step"], "train_config": train, **extra}, dst)
     return file_sha256(dst)
 
@@ -105,7 +132,13 @@ def _mismatch(shipped: dict, cfg: EVAEConfig, camera_size: int, sensor_size) -> 
               "latent_dim": cfg.latent_dim, "threshold": float(cfg.threshold), "control_hz": float(cfg.control_hz)}
     got = {k: (list(shipped[k]) if k == "widths" else float(shipped[k]) if k in ("threshold", "control_hz")
                else shipped[k]) for k in MATCH_KEYS}
+    mixed = shipped.get("window") == "mixed"
+    if mixed:  # mixed windows serve every control rate they cover
+        lo, hi = sorted(map(float, shipped["mixed_hz"]))
+        got["control_hz"] = wanted["control_hz"] if lo <= wanted["control_hz"] <= hi else f"{lo:g}-{hi:g} Hz"
     diff = [f"{k}: shipped {got[k]!r}, run {wanted[k]!r}" for k in MATCH_KEYS if got[k] != wanted[k]]
+    if mixed != (cfg.window == "mixed"):  # a run asks for mixed windows (evae.window=mixed) or for one rate's
+        diff.append(f"window: shipped {shipped.get('window')!r}, run {getattr(cfg.window, 'value', cfg.window)!r}")
     if tuple(sensor_size) != (camera_size, camera_size):
         diff.append(f"sensor: shipped {tuple(sensor_size)}, run {(camera_size, camera_size)}")
     return diff
