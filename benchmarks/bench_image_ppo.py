@@ -18,13 +18,12 @@ import time
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
-from torchrl.data import LazyTensorStorage, ReplayBuffer
-from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+from _ppo_update import time_update
 from torchrl.objectives.value import GAE
 
 from evrl.rl.config import EnvConfig, PPOConfig, RepresentationConfig
 from evrl.rl.env_factory import EnvFactory
-from evrl.rl.ppo import make_loss, make_optimizer, policy_kl
+from evrl.rl.ppo import make_loss, make_optimizer
 from evrl.rl.representations import REPRESENTATIONS
 
 
@@ -37,23 +36,9 @@ def update_ms_per_frame(rep_cfg: RepresentationConfig, data, env, epochs: int) -
         actor(data[:1].clone())  # materialise
     loss, gae = make_loss(p, actor, critic), GAE(gamma=p.gamma, lmbda=p.gae_lambda, value_network=critic,
                                                   average_gae=False)
-    opt = make_optimizer(p, loss)
-    rb = ReplayBuffer(storage=LazyTensorStorage(data.numel()), sampler=SamplerWithoutReplacement(),
-                      batch_size=p.minibatch_size)
-    data = data.clone()
-    t0 = time.perf_counter()
-    for _ in range(epochs):
-        with torch.no_grad():
-            gae(data)
-        rb.extend(data.reshape(-1))
-        for batch in rb:
-            policy_kl(actor, batch, loss.tensor_keys)
-            lv = loss(batch)
-            opt.zero_grad()
-            (lv["loss_objective"] + lv["loss_critic"] + lv["loss_entropy"]).backward()
-            torch.nn.utils.clip_grad_norm_(loss.parameters(), p.max_grad_norm)
-            opt.step()
-    return (time.perf_counter() - t0) / data.numel() * 1e3
+    seconds = time_update(actor, loss, make_optimizer(p, loss), gae, data.clone(), p.minibatch_size, epochs,
+                          p.max_grad_norm)
+    return seconds / data.numel() * 1e3
 
 
 def main() -> None:

@@ -23,17 +23,16 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
-from torchrl.data import LazyTensorStorage, ReplayBuffer
-from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 from torchrl.envs import CatFrames, Compose, ExcludeTransform, SerialEnv, TransformedEnv
 from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
 from torchrl.objectives import ClipPPOLoss
+from _ppo_update import time_update
 from torchrl.objectives.value import GAE
 
 from evrl.envs import make_drone_env
 from evrl.modules import EventVAE
 from evrl.rl.config import PPOConfig
-from evrl.rl.ppo import make_loss, make_optimizer, policy_kl
+from evrl.rl.ppo import make_loss, make_optimizer
 from evrl.transforms import EventEncoder, EventSimulator
 
 TIMES: dict[str, float] = defaultdict(float)
@@ -124,20 +123,8 @@ def profile(args, reference: bool) -> dict:
     else:  # what ppo_brp.py's trainer builds
         loss = make_loss(ppo_cfg, actor, critic)
         opt = make_optimizer(ppo_cfg, loss)
-    rb = ReplayBuffer(storage=LazyTensorStorage(n), sampler=SamplerWithoutReplacement(), batch_size=args.minibatch)
-    t0 = time.perf_counter()
-    for _ in range(8):  # the trainer's minibatch step: KL check, loss, backward, clipped gradients, Adam
-        with torch.no_grad():
-            adv(data)
-        rb.extend(data.reshape(-1))
-        for batch in rb:
-            policy_kl(actor, batch, loss.tensor_keys)
-            lv = loss(batch)
-            opt.zero_grad()
-            (lv["loss_objective"] + lv["loss_critic"] + lv["loss_entropy"]).backward()
-            torch.nn.utils.clip_grad_norm_(loss.parameters(), ppo_cfg.max_grad_norm)
-            opt.step()
-    update = time.perf_counter() - t0
+    # the trainer's minibatch step, 8 epochs: KL check, loss, backward, clipped gradients, Adam
+    update = time_update(actor, loss, opt, adv, data, args.minibatch, 8, ppo_cfg.max_grad_norm)
 
     parts = dict(TIMES)
     parts["TorchRL env + transforms bookkeeping"] = total_env - sum(parts.values())
