@@ -10,7 +10,8 @@ interval, the selected step, wall time, env steps/s) and ``evaluate_brp.py layou
 (2) runs are grouped by representation; per group, the training return and the validation success are put on
 one grid of env steps and drawn as the mean across seeds with a standard-error band, on shared axes
 (``{out}.png``); (3) the table, per representation and seed and then mean +- standard error per representation,
-is printed and written to ``{out}.md``.
+is printed and written to ``{out}.md`` under a header naming the figure and this command. A rerun rewrites the
+tables and keeps whatever text stands above their marker line, so the page's own discussion survives new seeds.
 """
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ from omegaconf import DictConfig
 
 from evrl.checkpoints import atomic_write_bytes
 from evrl.rl.comparison import (expand_runs, group_by_representation, load_run, representations_figure,
-                                representations_table)
+                                representations_table, results_page)
 from evrl.rl.config import register_configs, to_config
 
 register_configs()
@@ -33,9 +34,12 @@ def main(composed: DictConfig) -> dict:
     groups = group_by_representation([load_run(r) for r in expand_runs(cfg.runs)])
     out = pathlib.Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    representations_figure(groups, out.with_suffix(".png"), cfg.smooth, cfg.title or "")
+    title = cfg.title or "representations: mean across seeds +- standard error"
+    representations_figure(groups, out.with_suffix(".png"), cfg.smooth, title)
     text = representations_table(groups)
-    atomic_write_bytes((text + "\n").encode(), out.with_suffix(".md"))
+    md = out.with_suffix(".md")
+    atomic_write_bytes(results_page(text, md, title, out.with_suffix(".png"), "compare_representations.py").encode(),
+                       md)
     print(text)
     return {"table": text, "figure": out.with_suffix(".png"), "groups": {k: len(v) for k, v in groups.items()}}
 

@@ -16,15 +16,13 @@ table and keeps whatever text stands above its marker line, so a results page's 
 from __future__ import annotations
 
 import pathlib
-import shlex
-import sys
 
 import hydra
 from omegaconf import DictConfig
 
 from evrl.checkpoints import atomic_write_bytes
 from evrl.plots import curves
-from evrl.rl.comparison import expand_runs, load_run, running_mean
+from evrl.rl.comparison import expand_runs, load_run, results_page, running_mean
 from evrl.rl.config import register_configs, to_config
 
 register_configs()
@@ -78,31 +76,6 @@ def table(runs: dict[str, dict]) -> str:
     return "\n".join(rows)
 
 
-TABLE_MARK = "<!-- compare_runs.py rewrites what is below this line; the text above it is kept -->"
-
-
-def _shell_word(arg: str) -> str:
-    """``arg`` as a shell reads it back, written as a person would: bare, in double quotes (Hydra's lists of
-    quoted strings), or shell-quoted where neither will do."""
-    if shlex.quote(arg) == arg:
-        return arg
-    if not any(c in arg for c in '"$`\\!'):
-        return f'"{arg}"'
-    return shlex.quote(arg)
-
-
-def document(text: str, md: pathlib.Path, title: str, figure: pathlib.Path) -> str:
-    """The markdown page: the kept text above :data:`TABLE_MARK` of an existing ``md`` (else a header: title,
-    figure, the command), the mark, then the table ``text``."""
-    old = md.read_text() if md.is_file() else ""
-    if TABLE_MARK in old:
-        head = old.split(TABLE_MARK, 1)[0].rstrip("\n")
-    else:
-        command = " ".join(_shell_word(a) for a in ["python", "recipes/compare_runs.py", *sys.argv[1:]])
-        head = f"# {title}\n\n![{title}]({figure.name})\n\nMade by `{command}`."
-    return f"{head}\n\n{TABLE_MARK}\n\n{text}\n"
-
-
 @hydra.main(version_base="1.3", config_path="config/compare_runs", config_name="config")
 def main(composed: DictConfig) -> dict:
     cfg = to_config(composed)
@@ -128,7 +101,7 @@ def main(composed: DictConfig) -> dict:
            out, "env steps", title, ylim={"periodic success rate": (-0.03, 1.03)})
     text = table(runs)
     md = out.with_suffix(".md")
-    atomic_write_bytes(document(text, md, title, out).encode(), md)
+    atomic_write_bytes(results_page(text, md, title, out, "compare_runs.py").encode(), md)
     print(text)
     return {"table": text, "figure": out, "runs": runs}
 

@@ -180,6 +180,12 @@ def test_ppo_brp_resume_continues_with_the_saved_config(ppo_run, tmp_path):
                        f"{summary['final_mean_distance']:.1f}"]
     assert row[5] == f"{summary['wall_s'] / 60:.0f}"  # both runs' minutes
     assert (tmp_path / "cmp" / "seeds.png").stat().st_size > 5000 and (tmp_path / "cmp" / "seeds.md").is_file()
+    # compare_representations.py (Fig. 4a): the run under its representation, its page headed by the command
+    proc = run_recipe("compare_representations", f"runs=[{out}]", f"out={tmp_path / 'cmp' / 'fig4a'}")
+    row = next(line for line in proc.stdout.splitlines() if line.startswith("| full | ")).split(" | ")
+    assert row[1:4] == [str(summary["seed"]), "384", f"{summary['final_success_rate']:.2f} ({low:.2f}-{high:.2f})"]
+    page = (tmp_path / "cmp" / "fig4a.md").read_text()
+    assert "![" in page and "recipes/compare_representations.py" in page and (tmp_path / "cmp" / "fig4a.png").is_file()
 
 
 @pytest.mark.parametrize("arg, key", [("ppo.total_frames=abc", "ppo.total_frames"), ("lr=fast", "lr")])

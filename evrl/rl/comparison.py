@@ -12,6 +12,8 @@ from __future__ import annotations
 import json
 import math
 import pathlib
+import shlex
+import sys
 from collections.abc import Sequence
 
 import numpy as np
@@ -159,3 +161,32 @@ def representations_table(groups: dict[str, list[dict]]) -> str:
                      f"{_mean_se([get(r['eval_fresh'], 'success_rate') for r in runs])} | "
                      f"{_mean_se([r['summary'].get('final_mean_distance') for r in runs])} |")
     return "\n".join(lines)
+
+
+def table_mark(script: str) -> str:
+    """The line of a results page above which ``script`` keeps the text, and below which it rewrites the table."""
+    return f"<!-- {script} rewrites what is below this line; the text above it is kept -->"
+
+
+def _shell_word(arg: str) -> str:
+    """``arg`` as a shell reads it back, written as a person would: bare, in double quotes (Hydra's lists of
+    quoted strings), or shell-quoted where neither will do."""
+    if shlex.quote(arg) == arg:
+        return arg
+    if not any(c in arg for c in '"$`\\!'):
+        return f'"{arg}"'
+    return shlex.quote(arg)
+
+
+def results_page(text: str, md: str | pathlib.Path, title: str, figure: str | pathlib.Path, script: str) -> str:
+    """The markdown page ``md`` that ``recipes/{script}`` writes: the text above :func:`table_mark` of an existing
+    page, kept as it stands (its discussion survives a rerun), else a header (the title, the figure, the command
+    that made it, as typed: ``sys.argv``); then the mark and the table ``text``."""
+    md, mark = pathlib.Path(md), table_mark(script)
+    old = md.read_text() if md.is_file() else ""
+    if mark in old:
+        head = old.split(mark, 1)[0].rstrip("\n")
+    else:
+        command = " ".join(_shell_word(a) for a in ["python", f"recipes/{script}", *sys.argv[1:]])
+        head = f"# {title}\n\n![{title}]({pathlib.Path(figure).name})\n\nMade by `{command}`."
+    return f"{head}\n\n{mark}\n\n{text}\n"

@@ -1,0 +1,61 @@
+"""evrl.rl.comparison: runs grouped by representation, their mean +- standard error, the results page it writes."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from evrl.rl.comparison import group_by_representation, mean_band, representations_table, results_page, table_mark
+
+
+def _run(name: str, seed: int, success: float | None, fresh: float | None = None) -> dict:
+    """A loaded run as :func:`evrl.rl.comparison.load_run` returns it, with the fields the table reads."""
+    summary = {} if success is None else {
+        "final_success_rate": success, "final_success_ci95": [max(0.0, success - 0.1), min(1.0, success + 0.1)],
+        "final_mean_distance": 90.0 + 10 * success, "selected_frames": 1000 * (seed + 1), "wall_s": 600.0 * (seed + 1),
+        "env_steps_per_s": 100.0}
+    return {"config": {"representation": {"name": name}, "seed": seed}, "frames": 4096, "summary": summary,
+            "history": {"frames": [0], "train_return": [0.0], "eval_frames": [0], "success": [0.0]},
+            "eval_fresh": None if fresh is None else {"success_rate": fresh}, "eval_train": None}
+
+
+def test_runs_are_grouped_by_representation_in_first_seen_order_and_sorted_by_seed():
+    runs = [_run("eip", 2, 0.1), _run("full", 1, 0.5), _run("eip", 0, 0.3)]
+    groups = group_by_representation(runs)
+    assert list(groups) == ["eip", "full"]
+    assert [r["config"]["seed"] for r in groups["eip"]] == [0, 2]
+
+
+def test_the_table_gives_each_seed_and_the_mean_with_its_standard_error():
+    groups = group_by_representation([_run("full", 0, 0.5, fresh=0.6), _run("full", 1, 1.0, fresh=0.9),
+                                      _run("none", 0, 0.0), _run("eip", 0, None)])
+    lines = representations_table(groups).splitlines()
+    seeds = [line for line in lines if line.count(" | ") == 8][1:]  # the per-seed rows, under their header
+    assert seeds[0] == "| full | 0 | 4,096 | 0.50 (0.40-0.60) | 0.60 | 95.0 | 1000 | 10 | 100 |"
+    assert seeds[3] == "| eip | 0 | 4,096 | - | - | - | - | - | - |"  # a run still going: no summary yet
+    means = {line.split(" | ")[0][2:]: line for line in lines if line.count(" | ") == 4}
+    # two seeds at 0.5 and 1.0: mean 0.75, standard error sd/sqrt(2) = 0.3536/1.4142 = 0.25; fresh: 0.75 +- 0.15
+    assert means["full"] == "| full | 2 | 0.75 +- 0.25 | 0.75 +- 0.15 | 97.50 +- 2.50 |"
+    assert means["none"] == "| none | 1 | 0.00 | - | 90.00 |"  # one seed: no error to give
+    assert means["eip"] == "| eip | 1 | - | - | - |"
+
+
+def test_the_band_averages_seeds_on_the_span_they_all_cover():
+    grid, mean, se = mean_band([([0, 10, 20], [0.0, 1.0, 1.0]), ([5, 15], [0.0, 0.0])], points=3)
+    assert grid.tolist() == [5.0, 10.0, 15.0]
+    assert mean.tolist() == [0.25, 0.5, 0.5]
+    assert np.allclose(se, [0.25, 0.5, 0.5])  # two curves: |a - b| / 2
+    _, _, one = mean_band([([0, 1], [0.0, 1.0])], points=2)
+    assert all(math.isnan(v) for v in one)
+
+
+def test_a_rerun_keeps_the_pages_own_text_and_rewrites_the_table(tmp_path):
+    md, mark = tmp_path / "fig.md", table_mark("compare_representations.py")
+    first = results_page("| table 1 |", md, "Fig. 4a", tmp_path / "fig.png", "compare_representations.py")
+    assert first.startswith("# Fig. 4a\n\n![Fig. 4a](fig.png)\n\nMade by `python recipes/compare_representations.py")
+    assert first.endswith(f"\n\n{mark}\n\n| table 1 |\n")
+    md.write_text("# my reading\n\nBRP leads.\n\n" + mark + "\n\n| table 1 |\n")
+    again = results_page("| table 2 |", md, "ignored", tmp_path / "fig.png", "compare_representations.py")
+    assert again == f"# my reading\n\nBRP leads.\n\n{mark}\n\n| table 2 |\n"
+    # another script's mark is not this one's: its page gets a header of its own
+    assert results_page("| t |", md, "runs", tmp_path / "fig.png", "compare_runs.py").startswith("# runs\n")
