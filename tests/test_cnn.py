@@ -44,3 +44,25 @@ def test_image_features_are_the_cnns_with_the_extra_vector_appended():
     torch.testing.assert_close(out[:, 512:], extra)
     with pytest.raises(ValueError, match=r"extra must be \[\*B, 2\]"):
         trunk(img, torch.rand(4, 1))
+
+
+def test_channels_last_filters_compute_the_plain_convolutions_and_survive_a_checkpoint():
+    torch.manual_seed(0)
+    cnn = NatureCNN(9, (64, 64))
+    convs = [m for m in cnn.modules() if isinstance(m, nn.Conv2d)]
+    assert all(c.weight.is_contiguous(memory_format=torch.channels_last) for c in convs)
+    img = torch.rand(3, 9, 64, 64)
+    x = img  # the reference: the same filters as plain NCHW tensors, layer by layer with torch.nn.functional
+    for c in convs:
+        x = torch.relu(nn.functional.conv2d(x, c.weight.contiguous(), c.bias, c.stride))
+    linear = next(m for m in cnn.modules() if isinstance(m, nn.Linear))
+    torch.testing.assert_close(cnn(img), torch.relu(linear(x.flatten(1))), rtol=1e-5, atol=1e-6)
+    # a state dict loads into a fresh model to the same function and layout; Adam's moments keep the layout
+    fresh = NatureCNN(9, (64, 64))
+    fresh.load_state_dict(cnn.state_dict())
+    assert torch.equal(fresh(img), cnn(img))
+    assert fresh.conv[0].weight.is_contiguous(memory_format=torch.channels_last)
+    opt = torch.optim.Adam(cnn.parameters())
+    cnn(img).sum().backward()
+    opt.step()
+    assert opt.state[convs[0].weight]["exp_avg"].is_contiguous(memory_format=torch.channels_last)

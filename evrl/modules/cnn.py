@@ -34,6 +34,12 @@ class NatureCNN(nn.Module):
             raise ValueError(f"image_size must be at least 36 x 36 for NatureCNN's convolutions, got {(h, w)}.")
         self.conv = ConvNet(in_features=int(in_channels), num_cells=[32, 64, 64], kernel_sizes=[8, 4, 3],
                             strides=[4, 2, 1], activation_class=nn.ReLU)
+        # Filters stored channels-last (NHWC): oneDNN then runs the convolutions in that layout whatever the input's
+        # (which stays NCHW, as TorchRL's vmap-ed value estimators need). On this 2-core CPU the forward + backward
+        # of RGB's 9 input channels takes 1.33x less thread time so, EIP's 3 the same (benchmarks/bench_image_ppo.py,
+        # docs/benchmarks.md). The same function: outputs equal the NCHW filters' to float rounding (tested);
+        # load_state_dict and Adam's moments keep the layout.
+        self.conv.to(memory_format=torch.channels_last)
         with torch.no_grad():
             flat = self.conv(torch.zeros(1, int(in_channels), h, w)).shape[-1]
         self.linear = nn.Sequential(nn.Linear(flat, int(features)), nn.ReLU())
