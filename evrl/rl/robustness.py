@@ -214,9 +214,11 @@ def write_figure(rows: Sequence[dict], figure: Figure, png: str | pathlib.Path, 
             s = [pts[x]["success"] for x in xs]
             lo = [pts[x]["success"] - pts[x]["success_ci95"][0] for x in xs]
             hi = [pts[x]["success_ci95"][1] - pts[x]["success"] for x in xs]
-            axes[0, j].errorbar(pos, s, yerr=[lo, hi], marker="o", capsize=3, label=rep)
+            n = max(pts[x]["seeds"] for x in xs)
+            label = f"{rep} ({n} seed{'s' if n > 1 else ''})"
+            axes[0, j].errorbar(pos, s, yerr=[lo, hi], marker="o", capsize=3, label=label)
             axes[1, j].errorbar(pos, [pts[x]["distance"] for x in xs], yerr=[pts[x]["distance_se"] for x in xs],
-                                marker="o", capsize=3, label=rep)
+                                marker="o", capsize=3, label=label)
         axes[0, j].set_ylim(-0.03, 1.03)
         axes[0, j].set_ylabel("success rate (95% Wilson)")
         axes[1, j].set_ylabel("distance (m, +- SE)")
