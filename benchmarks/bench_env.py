@@ -3,8 +3,9 @@
 Run: python benchmarks/bench_env.py [--steps 600]
 
 Rows: each course single-process (render + pixels), the same with the EventSimulator composed (the BRP
-input path), SerialEnv / ParallelEnv of 2 (events included), and the physics-only floor (rendering
-off: kinematics + collision detection only). Actions are random; episodes reset on termination.
+input path), SerialEnv / ParallelEnv of 2 (events included), and the physics-only floor (``camera=False``, as
+the blind control's courses run: kinematics + collision detection only). Actions are random; episodes reset on
+termination.
 """
 from __future__ import annotations
 
@@ -24,9 +25,7 @@ from evrl.transforms import EventSimulator
 
 
 def gym_steps_per_s(course: str, steps: int, render: bool) -> float:
-    env = DroneObstacleEnv(course=course, control_hz=200)
-    if not render:  # the physics-only floor: no rendering at all
-        env._observe = lambda: {"pixels": None, "time": None}  # noqa: E731
+    env = DroneObstacleEnv(course=course, control_hz=200, camera=render)  # camera=False: the physics-only floor
     rng = np.random.default_rng(0)
     env.reset(seed=0)
     t0 = time.perf_counter()
@@ -57,7 +56,7 @@ def main() -> None:
     torch.set_num_threads(1)
     rows = []
     for course in ("poles", "cones", "gates"):
-        rows.append((course, "gymnasium, physics only (floor)", gym_steps_per_s(course, args.steps, render=False)))
+        rows.append((course, "gymnasium, camera=False (floor)", gym_steps_per_s(course, args.steps, render=False)))
         rows.append((course, "gymnasium, render 64x64", gym_steps_per_s(course, args.steps, render=True)))
         rows.append((course, "TorchRL + EventSimulator", torchrl_steps_per_s(events_env(course), args.steps)))
     make = functools.partial(events_env, "poles")

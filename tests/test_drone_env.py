@@ -351,3 +351,30 @@ def test_a_moving_texture_is_refused_where_the_shape_would_turn():
         CourseSpec(course="gates", variant="moving_texture")
     cones = gym.make("evrl/DroneConesMovingTexture-v1", camera_size=16).unwrapped
     assert cones.course_spec.spinning and "evrl/DroneGatesMovingTexture-v1" not in gym.registry
+
+
+def test_without_a_camera_the_same_episodes_fly_with_no_image():
+    """camera=False (the blind control's courses): nothing rendered, no "pixels", every other number the same."""
+    def fly(camera, **kw):
+        env = DroneObstacleEnv(course="poles", camera=camera, randomize_layout=True, **SMALL, **kw)
+        rows, rng = [], np.random.default_rng(3)
+        for seed in (1, 2):  # two episodes, fresh layouts: the reset seeds place the same obstacles either way
+            obs, info = env.reset(seed=seed)
+            for _ in range(400):
+                obs, reward, term, trunc, info = env.step(int(rng.integers(3)))
+                rows.append((float(obs["time"][0]), float(obs["lateral"][0]), reward, term, trunc,
+                             float(info["distance"]), bool(info["collision"])))
+                if term or trunc:
+                    break
+        return rows, sorted(obs), env
+    seen, keys_seen, _ = fly(True)
+    blind, keys_blind, env = fly(False)
+    assert blind == seen and any(r[3] for r in blind)  # an episode ended on an obstacle or the goal
+    assert keys_seen == ["lateral", "pixels", "time"] and keys_blind == ["lateral", "time"]
+    assert "pixels" not in env.observation_space.spaces and env._renderer is None
+    check_env(env, skip_render_check=True)
+    for num_envs in (None, 2):
+        tenv = make_drone_env(course="poles", camera=False, num_envs=num_envs, **SMALL)
+        assert "pixels" not in tenv.observation_spec.keys()
+        check_env_specs(tenv, seed=0)
+        tenv.close()

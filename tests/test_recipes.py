@@ -254,6 +254,7 @@ def test_the_blind_control_trains_on_the_lateral_offset_alone(tmp_path):
     assert ckpt["obs_norm"][0].shape == (1,) and not (tmp_path / "cache").exists()  # no eVAE was pretrained
     actor, env, cfg = load_policy(out / "checkpoints" / "last.pt", num_envs=1)
     assert env.reset()["observation"].shape == (1,) and "EventSimulator" not in [type(t).__name__ for t in env.transform]
+    assert "pixels" not in env.base_env.observation_spec.keys()  # its courses render nothing (camera=False)
     env.close()
 
 

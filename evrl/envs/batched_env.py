@@ -58,8 +58,9 @@ class DroneBatchEnv(EnvBase):
     def _batch(self) -> TensorDict:
         obs, info = zip(*self._last)
         dev = self.device
+        pixels = {"pixels": torch.from_numpy(np.stack([o["pixels"] for o in obs]))} if "pixels" in obs[0] else {}
         return TensorDict(
-            pixels=torch.from_numpy(np.stack([o["pixels"] for o in obs])),
+            **pixels,
             time=torch.from_numpy(np.stack([o["time"] for o in obs])),
             lateral=torch.from_numpy(np.stack([o["lateral"] for o in obs])),
             distance=torch.from_numpy(np.array([[i["distance"]] for i in info], dtype=np.float64)),

@@ -60,6 +60,8 @@ class DroneObstacleEnv(gym.Env):
             heart. With ``lane="train"`` (or a training lane's index) every training lane moves and the held-out
             lane keeps its layout; with ``lane="heldout"`` every evaluation episode gets a held-out-lane layout of
             its own and the training lanes keep theirs.
+        camera: ``False``: no forward camera, nothing rendered, no ``"pixels"`` in the observation (a policy that
+            sees no image, e.g. the blind control, flies the same episodes without the rendering cost).
 
     Version History:
         * v0: the first versioned env (2026-12-16): swept-capsule collisions, ``"lateral"`` in the observation,
@@ -102,6 +104,7 @@ class DroneObstacleEnv(gym.Env):
         render_size: int = 256,
         course_kwargs: dict | None = None,
         randomize_layout: bool = False,
+        camera: bool = True,
     ):
         super().__init__()
         if not control_hz > 0 or not speed > 0:
@@ -151,17 +154,20 @@ class DroneObstacleEnv(gym.Env):
         self._ob_pos0 = m.geom_pos[self._ob_ids].copy() if self._ob_ids.size else np.zeros((0, 3))
         self._ob_quat0 = m.geom_quat[self._ob_ids].copy() if self._ob_ids.size else np.zeros((0, 4))
         self._ob_xy0 = self.layout.obstacle_xy.copy()
-        self._renderer = make_renderer(m, self.height, self.width)
+        self.camera = bool(camera)
+        self._renderer = make_renderer(m, self.height, self.width) if self.camera else None
         self._scene_option = mujoco.MjvOption()
         self._scene_option.geomgroup[_HIDDEN_GROUP] = 0
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
                      mujoco.mjtRndFlag.mjRND_POST_PROCESSING, mujoco.mjtRndFlag.mjRND_HAZE):
-            self._renderer.scene.flags[flag] = 0
+            if self._renderer is not None:
+                self._renderer.scene.flags[flag] = 0
         self._chase: mujoco.Renderer | None = None
 
         shape = (self.height, self.width) if grayscale else (self.height, self.width, 3)
+        spaces = dict(pixels=gym.spaces.Box(0, 255, shape=shape, dtype=np.uint8)) if self.camera else {}
         self.observation_space = gym.spaces.Dict(
-            pixels=gym.spaces.Box(0, 255, shape=shape, dtype=np.uint8),
+            **spaces,
             time=gym.spaces.Box(0.0, np.inf, shape=(1,), dtype=np.float64),
             lateral=gym.spaces.Box(-np.inf, np.inf, shape=(1,), dtype=np.float32),
         )
@@ -227,13 +233,16 @@ class DroneObstacleEnv(gym.Env):
 
     def _observe(self) -> dict:
         self._cull()
+        lateral = (self._pos[1] - self.layout.lane_y[self._lane_idx]) / (self.course_spec.lane_width / 2)
+        obs = {"time": np.array([self._steps / self.control_hz], dtype=np.float64),
+               "lateral": np.array([lateral], dtype=np.float32)}
+        if self._renderer is None:
+            return obs
         self._renderer.update_scene(self.data, camera="fpv", scene_option=self._scene_option)
         rgb = self._renderer.render()
         if self.grayscale:
             rgb = np.rint(rgb @ np.array([0.299, 0.587, 0.114])).astype(np.uint8)
-        lateral = (self._pos[1] - self.layout.lane_y[self._lane_idx]) / (self.course_spec.lane_width / 2)
-        return {"pixels": rgb, "time": np.array([self._steps / self.control_hz], dtype=np.float64),
-                "lateral": np.array([lateral], dtype=np.float32)}
+        return {"pixels": rgb, **obs}
 
     def _info(self, success=False, collision=False) -> dict:
         return {"distance": np.float64(self._pos[0] - self._x0), "success": np.bool_(success),

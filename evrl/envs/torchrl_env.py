@@ -15,9 +15,11 @@ INFO_KEYS = ("distance", "success", "collision")
 def drone_specs(gym_env: DroneObstacleEnv, device: str | torch.device = "cpu"
                 ) -> tuple[Composite, Categorical | Bounded, Unbounded, Composite]:
     """One course's observation, action, reward and done specs (unbatched), as :class:`DroneTorchEnv` has them."""
-    pix_shape = gym_env.observation_space["pixels"].shape
+    space = gym_env.observation_space
+    pixels = {"pixels": Bounded(0, 255, shape=space["pixels"].shape, dtype=torch.uint8, device=device)} \
+        if "pixels" in space.spaces else {}  # a course built with camera=False has no image
     observation = Composite(
-        pixels=Bounded(0, 255, shape=pix_shape, dtype=torch.uint8, device=device),
+        **pixels,
         time=Unbounded(shape=(1,), dtype=torch.float64, device=device),
         lateral=Unbounded(shape=(1,), dtype=torch.float32, device=device),
         distance=Unbounded(shape=(1,), dtype=torch.float64, device=device),
@@ -69,8 +71,9 @@ class DroneTorchEnv(EnvBase):
 
     def _obs_td(self, obs: dict, info: dict) -> TensorDict:
         dev = self.device
+        pixels = {"pixels": torch.from_numpy(np.ascontiguousarray(obs["pixels"])).to(dev)} if "pixels" in obs else {}
         return TensorDict(
-            pixels=torch.from_numpy(np.ascontiguousarray(obs["pixels"])).to(dev),
+            **pixels,
             time=torch.from_numpy(obs["time"]).to(dev),
             lateral=torch.from_numpy(obs["lateral"]).to(dev),
             distance=torch.tensor([float(info["distance"])], dtype=torch.float64, device=dev),

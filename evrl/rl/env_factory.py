@@ -64,13 +64,14 @@ class EnvFactory:
             check_encoder_fits(self.evae, self.env, self.rep, self.allow_mismatch)
 
     def base(self, lane: str, fresh_layouts: bool, num_envs: int | None = None) -> EnvBase:
-        """The drone course(s) as a TorchRL env (``"pixels"``, ``"time"``, ``"lateral"``...): one course
-        (``num_envs=None``) or ``num_envs`` in one batched env (:class:`~evrl.envs.DroneBatchEnv`)."""
+        """The drone course(s) as a TorchRL env (``"pixels"`` where the representation uses the camera, ``"time"``,
+        ``"lateral"``...): one course (``num_envs=None``) or ``num_envs`` in one batched env
+        (:class:`~evrl.envs.DroneBatchEnv`)."""
         e = self.env
         lane_arg = e.train_lane if lane == "train" and e.train_lane is not None else lane
         return make_drone_env(course=value(e.course), variant=value(e.variant), control_hz=e.control_hz,
                               speed=e.speed, lane=lane_arg, randomize_layout=fresh_layouts, device="cpu",
-                              num_envs=num_envs)
+                              num_envs=num_envs, camera=self.rep.uses_camera)
 
     def make(self, lane: str = "train", seed: int = 0, num_envs: int = 1,
              fresh_layouts: bool | None = None) -> TransformedEnv:

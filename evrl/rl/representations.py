@@ -60,6 +60,11 @@ class Representation:
         return True
 
     @property
+    def uses_camera(self) -> bool:
+        """Whether the env must render its forward camera (``"pixels"``) for this representation."""
+        return True
+
+    @property
     def label(self) -> str:
         """The short name of figures and summaries: the description up to its colon ("BRP-full")."""
         return self.description.split(":")[0]
@@ -123,11 +128,15 @@ class Blind(Representation):
     def uses_events(self) -> bool:
         return False
 
+    @property
+    def uses_camera(self) -> bool:
+        return False  # its courses render nothing (DroneObstacleEnv(camera=False)): the same episodes, cheaper
+
     def observation_transforms(self, cfg: RepresentationConfig, evae: dict | None) -> list[Transform]:
         if not cfg.lateral_obs:
             raise ValueError(f"representation {self.name!r} observes the lateral offset alone: "
                              f"representation.lateral_obs must be true.")
-        return [ExcludeTransform("pixels"), CatTensors(in_keys=["lateral"], out_key="observation", del_keys=False)]
+        return [CatTensors(in_keys=["lateral"], out_key="observation", del_keys=False)]
 
 
 @dataclass(frozen=True)
