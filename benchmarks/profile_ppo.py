@@ -21,12 +21,12 @@ from collections import defaultdict
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
+from _ppo_update import time_update
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.envs import CatFrames, Compose, ExcludeTransform, SerialEnv, TransformedEnv
 from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
 from torchrl.objectives import ClipPPOLoss
-from _ppo_update import time_update
 from torchrl.objectives.value import GAE
 
 from evrl.envs import make_drone_env

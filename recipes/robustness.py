@@ -21,14 +21,13 @@ from __future__ import annotations
 
 import os
 import pathlib
-import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before torchrl / mujoco are imported
 
 import hydra
 from omegaconf import DictConfig
 
-from evrl.rl.comparison import expand_runs
+from evrl.rl.comparison import command_line, expand_runs
 from evrl.rl.config import register_configs, to_config
 from evrl.rl.robustness import FIGURES, run_sweep, write_figure
 from evrl.rl.threads import set_threads
@@ -55,8 +54,8 @@ def main(composed: DictConfig) -> dict:
                      list(cfg.labels) or None)
     out = pathlib.Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    command = "python recipes/robustness.py " + " ".join(sys.argv[1:])
-    result = write_figure(rows, figure, out / f"fig{cfg.figure}.png", out / f"fig{cfg.figure}.md", command)
+    result = write_figure(rows, figure, out / f"fig{cfg.figure}.png", out / f"fig{cfg.figure}.md",
+                          command_line("robustness.py"))
     print(f"Fig. {cfg.figure} ({figure.title}): {len(rows)} evaluations of {len(checkpoints)} run(s); "
           f"{result['png']}, {result['md']}")
     return result

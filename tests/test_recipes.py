@@ -400,6 +400,8 @@ def test_robustness_recipe_writes_the_figure_and_resumes_from_its_cache(ppo_run,
     run_recipe("robustness", "figure=4c", f"runs=[{run}]", "labels=[my eVAE]", "checkpoint=last.pt", "episodes=1",
                "num_envs=1", "threads=1", f"cache={tmp_path / 'cache'}", f"out={tmp_path / 'docs'}", "progress=false")
     assert "| my eVAE |" in (tmp_path / "docs" / "fig4c.md").read_text()
+    # the page's command runs again as pasted: the label with a space keeps its quotes
+    assert '"labels=[my eVAE]"' in (tmp_path / "docs" / "fig4c.md").read_text()
     assert [p.stat().st_mtime_ns for p in cached] == stamps
     bad = run_recipe("robustness", "figure=4c", f"runs=[{run}]", "labels=[a,b]", "checkpoint=last.pt",
                      f"cache={tmp_path / 'cache'}", f"out={tmp_path / 'docs'}", check=False)

@@ -178,6 +178,12 @@ def _shell_word(arg: str) -> str:
     return shlex.quote(arg)
 
 
+def command_line(script: str) -> str:
+    """The command that is running ``recipes/{script}``, as a person would type it again (``sys.argv``, each
+    argument quoted where a shell needs it: Hydra lists with spaces, quoted strings)."""
+    return " ".join(_shell_word(a) for a in ["python", f"recipes/{script}", *sys.argv[1:]])
+
+
 def results_page(text: str, md: str | pathlib.Path, title: str, figure: str | pathlib.Path, script: str) -> str:
     """The markdown page ``md`` that ``recipes/{script}`` writes: the text above :func:`table_mark` of an existing
     page, kept as it stands (its discussion survives a rerun), else a header (the title, the figure, the command
@@ -187,6 +193,5 @@ def results_page(text: str, md: str | pathlib.Path, title: str, figure: str | pa
     if mark in old:
         head = old.split(mark, 1)[0].rstrip("\n")
     else:
-        command = " ".join(_shell_word(a) for a in ["python", f"recipes/{script}", *sys.argv[1:]])
-        head = f"# {title}\n\n![{title}]({pathlib.Path(figure).name})\n\nMade by `{command}`."
+        head = f"# {title}\n\n![{title}]({pathlib.Path(figure).name})\n\nMade by `{command_line(script)}`."
     return f"{head}\n\n{mark}\n\n{text}\n"
