@@ -4,7 +4,8 @@
     python recipes/compare_runs.py runs=[outputs/a,outputs/b] "labels=[lr 3e-4,lr 1e-4]" out=cmp.png
     python recipes/compare_runs.py runs=[outputs/ppo_brp]      # every job of a multirun (ppo_brp.py -m seed=0,1,2)
 
-Method: (1) each run directory's ``checkpoints/last.pt`` gives its config and history (training returns, the
+Method: (1) each run directory's ``checkpoints/last.pt`` (or a run record, ``*.run.json``:
+``evrl.rl.run_record``) gives its config and history (training returns, the
 periodic validations); its ``summary.json`` (written when a run finishes) the final test of the delivered policy
 with its 95% interval (and the last policy's), wall time and env steps/s; the delivered checkpoint's
 ``eval_heldout_fresh[_best].json`` / ``eval_train[_best].json`` (``evaluate_brp.py layouts=fresh`` /
@@ -72,7 +73,7 @@ def table(runs: dict[str, dict]) -> str:
             f"{base['success_rate']:.2f}, {base['mean_distance']:.1f}" if base else "-",
             _wall(s), cell(s.get("env_steps_per_s"), ".0f"),
             cell(f.get("success_rate"), ".2f"), cell(t.get("success_rate"), ".2f"), _selected(s),
-            " ".join(_rate(v) for v in r["history"]["success"]) + " |"]))
+            " ".join(_rate(v) for v in r["history"]["success"]) + " |" if r["history"] else "- |"]))
     return "\n".join(rows)
 
 
@@ -87,17 +88,18 @@ def main(composed: DictConfig) -> dict:
     if len(set(labels)) != len(labels):
         raise ValueError(f"labels must be distinct (pass labels=[...]), got {labels!r}.")
     runs = dict(zip(labels, loaded))
+    # a record of a run known by its summary alone has no history: a row in the table, no curves
+    none = {"frames": [], "train_return": [], "eval_frames": [], "success": [], "distance": []}
+    hist = {k: r["history"] or none for k, r in runs.items()}
     out = pathlib.Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     first = loaded[0]["config"]
     smooth = cfg.smooth
-    title = cfg.title or f"{first['representation']['name']} PPO on {first['env']['course']}"
+    title = cfg.title or f"{first['representation']['name']} PPO on {first.get('env', {}).get('course', '?')}"
     curves({f"training episode return (mean of {smooth} rollouts)" if smooth > 1 else "training episode return":
-            {k: running_mean(r["history"]["frames"], r["history"]["train_return"], smooth) for k, r in runs.items()},
-            "periodic success rate": {k: (r["history"]["eval_frames"], r["history"]["success"])
-                                      for k, r in runs.items()},
-            "periodic mean distance (m)": {k: (r["history"]["eval_frames"], r["history"]["distance"])
-                                           for k, r in runs.items()}},
+            {k: running_mean(h["frames"], h["train_return"], smooth) for k, h in hist.items()},
+            "periodic success rate": {k: (h["eval_frames"], h["success"]) for k, h in hist.items()},
+            "periodic mean distance (m)": {k: (h["eval_frames"], h["distance"]) for k, h in hist.items()}},
            out, "env steps", title, ylim={"periodic success rate": (-0.03, 1.03)})
     text = table(runs)
     md = out.with_suffix(".md")

@@ -186,6 +186,20 @@ def test_ppo_brp_resume_continues_with_the_saved_config(ppo_run, tmp_path):
     assert row[1:4] == [str(summary["seed"]), "384", f"{summary['final_success_rate']:.2f} ({low:.2f}-{high:.2f})"]
     page = (tmp_path / "cmp" / "fig4a.md").read_text()
     assert "![" in page and "recipes/compare_representations.py" in page and (tmp_path / "cmp" / "fig4a.png").is_file()
+    # archive_runs.py keeps the run's record; the figure and table regenerate from it with the run directory gone
+    run_recipe("archive_runs", f"runs=[{out}]", f"out={tmp_path / 'archive'}", "names=[full_s0]")
+    record = json.loads((tmp_path / "archive" / "full_s0.run.json").read_text())
+    assert record["history"] == ckpt["history"] and record["summary"] == summary and record["frames"] == 384
+    moved = tmp_path / "gone"
+    out.rename(moved)  # the run directory is no longer where it was
+    try:
+        again = run_recipe("compare_representations", f"runs=[{tmp_path / 'archive'}]",
+                           f"out={tmp_path / 'cmp2' / 'fig4a'}")
+    finally:
+        moved.rename(out)
+    table = [line for line in proc.stdout.splitlines() if line.startswith("|")]
+    assert table and [line for line in again.stdout.splitlines() if line.startswith("|")] == table
+    assert (tmp_path / "cmp2" / "fig4a.png").stat().st_size > 5000
 
 
 @pytest.mark.parametrize("arg, key", [("ppo.total_frames=abc", "ppo.total_frames"), ("lr=fast", "lr")])

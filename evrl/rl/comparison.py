@@ -1,5 +1,6 @@
-"""Runs compared: a run directory's config, history and results (:func:`load_run`), and the representations
-figure and table (the paper's Fig. 4a): seeds of each representation averaged, with standard-error bands.
+"""Runs compared: a run directory's (or run record's) config, history and results (:func:`load_run`), and the
+representations figure and table (the paper's Fig. 4a): seeds of each representation averaged, with
+standard-error bands.
 
 Examples:
     >>> import numpy as np
@@ -22,30 +23,40 @@ from evrl.rl.evaluation import result_name
 
 
 def expand_runs(paths: Sequence[str | pathlib.Path]) -> list[pathlib.Path]:
-    """Run directories from run directories and sweep directories (a Hydra multirun's ``out``), in the given order.
+    """Runs from run directories, run records and directories of either (a Hydra multirun's ``out``, an archive
+    of records), in the given order.
 
-    A path with ``checkpoints/last.pt`` is a run; any other directory stands for every run below it (sorted; a
-    multirun's job directories, ``evrl.rl.sweeps``); a path that is neither, or a sweep with no run yet, is an
-    error naming it.
+    A path with ``checkpoints/last.pt`` is a run; a ``*.run.json`` file is a run record (:mod:`evrl.rl.run_record`);
+    any other directory stands for every run and record below it (sorted; a multirun's job directories,
+    ``evrl.rl.sweeps``); a path that is none of these, or a directory with neither below it, is an error naming it.
     """
+    from evrl.rl.run_record import RECORD_SUFFIX, is_record
+
     runs = []
     for path in map(pathlib.Path, paths):
-        if (path / "checkpoints" / "last.pt").is_file():
+        if (path / "checkpoints" / "last.pt").is_file() or (is_record(path) and path.is_file()):
             runs.append(path)
             continue
-        found = sorted(p.parent.parent for p in path.glob("**/checkpoints/last.pt")) if path.is_dir() else []
+        found = sorted([p.parent.parent for p in path.glob("**/checkpoints/last.pt")]
+                       + list(path.glob(f"**/*{RECORD_SUFFIX}"))) if path.is_dir() else []
         if not found:
             raise FileNotFoundError(f"runs: {str(path)!r} is neither a ppo_brp.py run directory (with "
-                                    f"checkpoints/last.pt) nor a directory of runs (a multirun's out).")
+                                    f"checkpoints/last.pt), a run record (*{RECORD_SUFFIX}) nor a directory of "
+                                    f"them (a multirun's out, an archive).")
         runs.extend(found)
     return runs
 
 
 def load_run(run: str | pathlib.Path) -> dict:
-    """A ``ppo_brp.py`` run's config, history and (when present) its summary and unseen-layout evaluations."""
+    """A ``ppo_brp.py`` run's config, history and (when present) its summary and unseen-layout evaluations, from
+    its directory or its record (:mod:`evrl.rl.run_record`; a record of a run known only by its summary has
+    ``history`` None)."""
+    from evrl.rl.run_record import is_record, read_record
     from evrl.rl.runs import load_ppo_checkpoint, untrained_baseline
 
     run = pathlib.Path(run)
+    if is_record(run):
+        return read_record(run)
     ckpt_path = run / "checkpoints" / "last.pt"
     if not ckpt_path.is_file():
         raise FileNotFoundError(f"runs: {str(run)!r} has no checkpoints/last.pt; expected a ppo_brp.py run directory.")
@@ -91,13 +102,17 @@ def group_by_representation(runs: Sequence[dict]) -> dict[str, list[dict]]:
 def representations_figure(groups: dict[str, list[dict]], path: str | pathlib.Path, smooth: int = 10,
                            title: str = "") -> None:
     """Training return and validation success against env steps: per representation the mean across seeds with
-    a standard-error band, shared axes."""
+    a standard-error band, shared axes. Runs without a history (records of runs known by their summary alone) are
+    in the table, not in the curves; each legend entry counts the seeds its curves average."""
     from evrl.plots import _plt
     from evrl.rl.representations import REPRESENTATIONS
 
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharex=True)
     for name, runs in groups.items():
+        runs = [r for r in runs if r["history"] is not None]
+        if not runs:
+            continue
         label = f"{REPRESENTATIONS[name].label if name in REPRESENTATIONS else name} ({len(runs)} seed" \
                 f"{'s' if len(runs) > 1 else ''})"
         panels = ([running_mean(r["history"]["frames"], r["history"]["train_return"], smooth) for r in runs],
@@ -115,7 +130,8 @@ def representations_figure(groups: dict[str, list[dict]], path: str | pathlib.Pa
     for ax in axes:
         ax.set_xlabel("env steps")
         ax.grid(alpha=0.3)
-    axes[1].legend(fontsize=8)
+    if axes[1].get_legend_handles_labels()[0]:
+        axes[1].legend(fontsize=8)
     fig.suptitle(title or "representations: mean across seeds +- standard error", fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

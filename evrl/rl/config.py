@@ -451,7 +451,7 @@ class RobustnessConfig:
 class CompareRepresentationsConfig:
     """``recipes/compare_representations.py``: the representations figure (Fig. 4a) and table of many runs."""
 
-    runs: list[str] = field(default_factory=list)  # ppo_brp.py run or multirun directories, any representations/seeds
+    runs: list[str] = field(default_factory=list)  # run or multirun directories, or run records (archive_runs.py)
     out: str = "docs/results/fig4a"     # {out}.png and {out}.md
     title: str | None = None
     smooth: int = 10                    # the training-return panel's running mean, in rollouts
@@ -476,6 +476,19 @@ class CompareRunsConfig:
         if not self.runs:
             raise ValueError("runs must list ppo_brp.py run directories, e.g. runs=[outputs/a,outputs/b]; got [].")
         _positive("smooth", self.smooth)
+
+
+@dataclass
+class ArchiveRunsConfig:
+    """``recipes/archive_runs.py``: each run's record (config, history, summary, evaluations) into a directory."""
+
+    runs: list[str] = field(default_factory=list)  # run directories, or sweep directories (every run below them)
+    names: list[str] = field(default_factory=list)  # one per run (after sweeps expand); default: the run's dir name
+    out: str = "docs/results/runs"      # {out}/{name}.run.json
+
+    def __post_init__(self):
+        if not self.runs:
+            raise ValueError("runs must list ppo_brp.py run directories, e.g. runs=[outputs/a,outputs/b]; got [].")
 
 
 def value(x) -> str:
@@ -523,7 +536,8 @@ def register_configs() -> None:
     for name, node in (("ppo_brp_schema", PPOBRPConfig), ("train_evae_schema", TrainEVAEConfig),
                        ("evaluate_schema", EvaluateConfig), ("compare_runs_schema", CompareRunsConfig),
                        ("evaluate_evae_schema", EvaluateEVAEConfig), ("robustness_schema", RobustnessConfig),
-                       ("compare_representations_schema", CompareRepresentationsConfig)):
+                       ("compare_representations_schema", CompareRepresentationsConfig),
+                       ("archive_runs_schema", ArchiveRunsConfig)):
         cs.store(name=name, node=node)
 
 
