@@ -8,14 +8,16 @@
     python recipes/robustness.py figure=4f_paper runs=[...]            # noise on the paper code's axis
     python recipes/robustness.py figure=4e runs=[runs/fig4a]           # every run of a multirun (ppo_brp.py -m ...)
     python recipes/robustness.py figure=4b runs=[outputs/a,outputs/b] "labels=[eVAE A,eVAE B]"  # name the series
+    python recipes/robustness.py figure=4b runs=[results/runs/a.run.json]  # redrawn from the cache, no checkpoint
 
 Method: (1) each run's delivered policy (``checkpoints/best.pt``) is rebuilt from its checkpoint alone; (2) for
 every condition of the figure (``evrl.rl.robustness.FIGURES``: env overrides such as ``dead_pixels=0.3``; the
 camera keys a condition changes on purpose are allowed to differ from the encoder's training) it flies
 ``episodes`` episodes on the held-out lane, a fresh layout each, from ``seed``; each result is cached under the
-checkpoint's SHA-256, so an interrupted sweep resumes; (3) per representation, the mean success across its seeds
-with the Wilson 95% interval of the pooled episodes, and the distance with its standard error, are drawn against
-the condition into ``{out}/fig{figure}.png``, with the tables in ``{out}/fig{figure}.md``.
+checkpoint's SHA-256, so an interrupted sweep resumes, and a run record (``archive_runs.py``: it keeps the
+hashes) redraws the figure from the cache once its run directory is gone; (3) per representation, the mean
+success across its seeds with the Wilson 95% interval of the pooled episodes, and the distance with its standard
+error, are drawn against the condition into ``{out}/fig{figure}.png``, with the tables in ``{out}/fig{figure}.md``.
 """
 from __future__ import annotations
 
@@ -29,7 +31,8 @@ from omegaconf import DictConfig
 
 from evrl.rl.comparison import command_line, expand_runs
 from evrl.rl.config import register_configs, to_config
-from evrl.rl.robustness import FIGURES, run_sweep, write_figure
+from evrl.rl.robustness import FIGURES, SweptPolicy, run_sweep, write_figure
+from evrl.rl.run_record import is_record, read_record
 from evrl.rl.threads import set_threads
 
 register_configs()
@@ -41,7 +44,15 @@ def main(composed: DictConfig) -> dict:
     set_threads(cfg.threads)
     figure = FIGURES[cfg.figure]
     checkpoints = []
-    for run in expand_runs(cfg.runs):  # run directories, or a multirun's out (every run below it)
+    for run in expand_runs(cfg.runs):  # run directories, run records, or a multirun's out (every run below it)
+        if is_record(run):  # its results come from the cache, under its checkpoint's hash
+            sha = read_record(run)["checkpoints"].get(cfg.checkpoint)
+            if sha is None:
+                raise ValueError(f"runs: the record {str(run)!r} keeps no SHA-256 of checkpoints/{cfg.checkpoint}; "
+                                 f"pass the run directory (archive_runs.py records the hashes of the checkpoints "
+                                 f"it finds).")
+            checkpoints.append(SweptPolicy(f"the record {str(run)!r}", None, sha))
+            continue
         path = run / "checkpoints" / cfg.checkpoint
         if not path.is_file():
             raise FileNotFoundError(f"runs: {str(run)!r} has no checkpoints/{cfg.checkpoint}; expected a ppo_brp.py "

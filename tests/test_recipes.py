@@ -417,6 +417,14 @@ def test_robustness_recipe_writes_the_figure_and_resumes_from_its_cache(ppo_run,
     # the page's command runs again as pasted: the label with a space keeps its quotes
     assert '"labels=[my eVAE]"' in (tmp_path / "docs" / "fig4c.md").read_text()
     assert [p.stat().st_mtime_ns for p in cached] == stamps
+    # the run's record keeps its checkpoints' hashes: it redraws the figure from the cache, flying nothing
+    run_recipe("archive_runs", f"runs=[{run}]", f"out={tmp_path / 'archive'}", "names=[quick]")
+    run_recipe("robustness", "figure=4c", f"runs=[{tmp_path / 'archive' / 'quick.run.json'}]", "labels=[my eVAE]",
+               "checkpoint=last.pt", "episodes=1", "num_envs=1", "threads=1", f"cache={tmp_path / 'cache'}",
+               f"out={tmp_path / 'from_record'}", "progress=false")
+    tables = [[line for line in (tmp_path / d / "fig4c.md").read_text().splitlines() if line.startswith("|")]
+              for d in ("docs", "from_record")]
+    assert tables[0] and tables[1] == tables[0] and [p.stat().st_mtime_ns for p in cached] == stamps
     bad = run_recipe("robustness", "figure=4c", f"runs=[{run}]", "labels=[a,b]", "checkpoint=last.pt",
                      f"cache={tmp_path / 'cache'}", f"out={tmp_path / 'docs'}", check=False)
     assert bad.returncode != 0 and "labels must give one label per run" in bad.stderr

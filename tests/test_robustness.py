@@ -64,3 +64,25 @@ def test_a_sweep_refuses_labels_that_do_not_match_the_runs(tmp_path):
 
     with pytest.raises(ValueError, match=r"labels must give one label per run: 2 runs, labels=\['a'\]"):
         run_sweep(FIGURES["4e"], [tmp_path / "a.pt", tmp_path / "b.pt"], 1, 0, 1, tmp_path, False, ["a"])
+
+
+def test_a_policy_known_by_its_hash_alone_is_read_from_the_cache_and_a_missing_result_is_named(tmp_path):
+    """A run record's policy (no checkpoint here) flies nothing: every result comes from the cache under its hash."""
+    import json
+
+    from evrl.rl.robustness import SweptPolicy, run_sweep
+
+    sha = "ab" * 32
+    figure = FIGURES["4e"]
+    for i, cond in enumerate(figure.conditions):
+        row = {**_row("eip", 1, cond.env["dead_pixels"], 10 - i, 10, 80.0), "condition": cond.env, "key": cond.key}
+        path = tmp_path / sha[:16] / f"{cond.key}__n10_s30000_greedy.json"
+        path.parent.mkdir(exist_ok=True)
+        path.write_text(json.dumps(row))
+    policy = SweptPolicy("the record 'eip_s1.run.json'", None, sha)
+    rows = run_sweep(figure, [policy], 10, 30_000, 1, tmp_path, False, ["EIP"])
+    assert [r["key"] for r in rows] == [c.key for c in figure.conditions] and {r["series"] for r in rows} == {"EIP"}
+    assert [r["success_rate"] for r in rows] == [(10 - i) / 10 for i in range(len(figure.conditions))]
+    with pytest.raises(FileNotFoundError, match=r"eip_s1\.run\.json' has no checkpoint here.*SHA-256 abababababababab"
+                                                 r".*dead_pixels=0 \(episodes=20, seed=30000, greedy\)"):
+        run_sweep(figure, [policy], 20, 30_000, 1, tmp_path, False)  # 20 episodes were never flown

@@ -104,19 +104,44 @@ FIGURES: dict[str, Figure] = {f.name: f for f in (
 )}
 
 
-def evaluate_condition(checkpoint: str | pathlib.Path, condition: Condition, episodes: int, seed: int,
+@dataclass(frozen=True)
+class SweptPolicy:
+    """A policy a sweep flies: its checkpoint file (None for a run record, whose checkpoint is elsewhere), the
+    SHA-256 its cached results are kept under, and the name errors give it."""
+
+    name: str
+    checkpoint: pathlib.Path | None
+    sha256: str
+
+    @classmethod
+    def of(cls, policy: SweptPolicy | str | pathlib.Path) -> SweptPolicy:
+        """``policy`` as it stands, or the checkpoint file at that path (hashed)."""
+        if isinstance(policy, SweptPolicy):
+            return policy
+        return cls(str(policy), pathlib.Path(policy), file_sha256(policy))
+
+
+def evaluate_condition(checkpoint: SweptPolicy | str | pathlib.Path, condition: Condition, episodes: int, seed: int,
                        num_envs: int, cache: str | pathlib.Path, policy: str = "greedy") -> dict:
     """Success (with its Wilson 95% interval) and distance (mean +- SE) of ``checkpoint``'s policy over
     ``episodes`` held-out episodes (a fresh layout each) under ``condition``; read from ``cache`` when it was
-    flown before (same checkpoint bytes, condition, episodes, seed and policy), written there otherwise."""
+    flown before (same checkpoint bytes, condition, episodes, seed and policy), written there otherwise. A
+    :class:`SweptPolicy` without a checkpoint (a run record's) is read from the cache alone: a result missing there
+    is an error naming the policy and the condition."""
     from evrl.rl.evaluation import evaluate
     from evrl.rl.policy import load_policy
 
-    checkpoint = pathlib.Path(checkpoint)
-    digest = file_sha256(checkpoint)
+    swept = SweptPolicy.of(checkpoint)
+    digest = swept.sha256
     path = pathlib.Path(cache) / digest[:16] / f"{condition.key}__n{episodes}_s{seed}_{policy}.json"
     if path.is_file():
         return json.loads(path.read_text())
+    if swept.checkpoint is None:
+        raise FileNotFoundError(
+            f"runs: {swept.name} has no checkpoint here, and its policy (SHA-256 {digest[:16]}) has no result for "
+            f"{condition.key} (episodes={episodes}, seed={seed}, {policy}) in cache={str(cache)!r}: pass the run "
+            f"directory, which holds the checkpoint, to fly it.")
+    checkpoint = swept.checkpoint
     t0 = time.perf_counter()
     actor, env, cfg = load_policy(checkpoint, "heldout", seed=seed, num_envs=min(num_envs, episodes),
                                   env_overrides={"heldout_layouts": "fresh", **condition.env},
@@ -132,8 +157,9 @@ def evaluate_condition(checkpoint: str | pathlib.Path, condition: Condition, epi
     return result
 
 
-def run_sweep(figure: Figure, checkpoints: Sequence[str | pathlib.Path], episodes: int, seed: int, num_envs: int,
-              cache: str | pathlib.Path, progress: bool = True, labels: Sequence[str] | None = None) -> list[dict]:
+def run_sweep(figure: Figure, checkpoints: Sequence[SweptPolicy | str | pathlib.Path], episodes: int, seed: int,
+              num_envs: int, cache: str | pathlib.Path, progress: bool = True,
+              labels: Sequence[str] | None = None) -> list[dict]:
     """Every (checkpoint, condition) of ``figure``, cached ones read back; a tqdm bar counts them.
 
     ``labels`` (one per checkpoint) name the series each run's results join (runs with one label pool as its
@@ -143,12 +169,12 @@ def run_sweep(figure: Figure, checkpoints: Sequence[str | pathlib.Path], episode
 
     if labels is not None and len(labels) != len(checkpoints):
         raise ValueError(f"labels must give one label per run: {len(checkpoints)} runs, labels={list(labels)!r}.")
-    label_of = dict(zip(map(str, checkpoints), labels)) if labels is not None else {}
-    jobs = [(c, cond) for c in checkpoints for cond in figure.conditions]
+    policies = [SweptPolicy.of(c) for c in checkpoints]
+    jobs = [(i, cond) for i in range(len(policies)) for cond in figure.conditions]
     rows = []
-    for ckpt, cond in tqdm(jobs, desc=f"fig {figure.name}", unit="condition", disable=not progress):
-        row = evaluate_condition(ckpt, cond, episodes, seed, num_envs, cache)
-        rows.append({**row, "series": label_of.get(str(ckpt), row["representation"])})
+    for i, cond in tqdm(jobs, desc=f"fig {figure.name}", unit="condition", disable=not progress):
+        row = evaluate_condition(policies[i], cond, episodes, seed, num_envs, cache)
+        rows.append({**row, "series": labels[i] if labels is not None else row["representation"]})
     return rows
 
 

@@ -6,7 +6,9 @@ directory, a machine that is reset). The figures and tables of ``compare_represe
 summary (the held-out test of the delivered policy, the selected step, wall time) and its fresh-layout
 evaluations. A **run record** is exactly that, written atomically as ``<name>.run.json``; the comparison recipes
 read records wherever they read run directories, so a figure regenerates from a results directory under version
-control. The policy itself is not in a record: a robustness sweep (``robustness.py``) needs the run's checkpoint.
+control. The policy itself is not in a record, only its checkpoints' SHA-256: a robustness sweep
+(``robustness.py``) flies the run's checkpoint, and redraws a figure from a record where every condition's result
+is in its cache (kept under that hash).
 
 Runs whose directories are already gone, and only their ``summary.json`` survives, make a record without a
 history (:func:`record_from_summary`): their table rows regenerate, their curves cannot.
@@ -28,12 +30,12 @@ from __future__ import annotations
 import json
 import pathlib
 
-from evrl.checkpoints import atomic_write_bytes
+from evrl.checkpoints import atomic_write_bytes, file_sha256
 
 RECORD_FORMAT = "evrl-run-record/1"
 RECORD_SUFFIX = ".run.json"
 # the fields of a loaded run (evrl.rl.comparison.load_run) that a record keeps
-FIELDS = ("config", "frames", "history", "summary", "eval_train", "eval_fresh")
+FIELDS = ("config", "frames", "history", "summary", "eval_train", "eval_fresh", "checkpoints")
 
 
 def is_record(path: str | pathlib.Path) -> bool:
@@ -41,15 +43,24 @@ def is_record(path: str | pathlib.Path) -> bool:
     return pathlib.Path(path).name.endswith(RECORD_SUFFIX)
 
 
+def checkpoint_hashes(run_dir: str | pathlib.Path) -> dict[str, str]:
+    """``{"best.pt": sha256, "last.pt": sha256}`` of a run directory's checkpoints, those present."""
+    ckpts = pathlib.Path(run_dir) / "checkpoints"
+    return {name: file_sha256(ckpts / name) for name in ("best.pt", "last.pt") if (ckpts / name).is_file()}
+
+
 def record_of(run: dict) -> dict:
     """The record of a loaded run (:func:`evrl.rl.comparison.load_run`): its config, frames, history, summary and
-    evaluations, and the directory it was read from."""
-    return {"format": RECORD_FORMAT, "source": str(run["dir"]), **{k: run[k] for k in FIELDS}}
+    evaluations, its checkpoints' SHA-256 and the directory it was read from."""
+    checkpoints = run.get("checkpoints") or checkpoint_hashes(run["dir"])
+    return {"format": RECORD_FORMAT, "source": str(run["dir"]), **{k: run.get(k) for k in FIELDS},
+            "checkpoints": checkpoints}
 
 
 def record_from_summary(summary: dict, eval_fresh: dict | None = None, eval_train: dict | None = None,
-                        source: str | None = None) -> dict:
-    """The record of a run known only by its ``summary.json`` (and ``evaluate_brp.py`` results): no history.
+                        source: str | None = None, checkpoints: dict[str, str] | None = None) -> dict:
+    """The record of a run known only by its ``summary.json`` (and ``evaluate_brp.py`` results, and the SHA-256 of
+    its checkpoints where known, ``{"best.pt": ...}``): no history.
 
     The summary names the representation, seed and env steps the comparisons group and count by; a summary without
     them is an error naming the missing keys.
@@ -61,7 +72,7 @@ def record_from_summary(summary: dict, eval_fresh: dict | None = None, eval_trai
     return {"format": RECORD_FORMAT, "source": source or summary.get("checkpoint"),
             "config": {"representation": {"name": summary["representation"]}, "seed": int(summary["seed"])},
             "frames": int(summary["frames"]), "history": None, "summary": summary, "eval_train": eval_train,
-            "eval_fresh": eval_fresh}
+            "eval_fresh": eval_fresh, "checkpoints": dict(checkpoints or {})}
 
 
 def write_record(record: dict, path: str | pathlib.Path) -> None:
@@ -86,4 +97,4 @@ def read_record(path: str | pathlib.Path) -> dict:
         got = record.get("format") if isinstance(record, dict) else type(record).__name__
         raise ValueError(f"runs: {str(path)!r} has format {got!r}; expected a run record of format "
                          f"{RECORD_FORMAT!r} (recipes/archive_runs.py writes them).")
-    return {"dir": path, **{k: record.get(k) for k in FIELDS}}
+    return {"dir": path, **{k: record.get(k) for k in FIELDS}, "checkpoints": record.get("checkpoints") or {}}
