@@ -166,9 +166,9 @@ def test_lanes_and_heldout():
 
 def test_gymnasium_check_env_and_ids():
     check_env(DroneObstacleEnv(course="poles", **SMALL), skip_render_check=True)
-    env = gym.make("evrl/DroneConesTexture-v1", camera_size=16)
+    env = gym.make("evrl/DroneConesTexture-v2", camera_size=16)
     assert env.unwrapped.course_spec.course == "cones" and env.unwrapped.course_spec.variant == "texture"
-    env = gym.make("evrl/DroneObstacles-v1", course="gates", variant="shape", control_hz=100, camera_size=16)
+    env = gym.make("evrl/DroneObstacles-v2", course="gates", variant="shape", control_hz=100, camera_size=16)
     assert env.unwrapped.step_length == pytest.approx(0.2)
 
 
@@ -233,7 +233,7 @@ def test_randomize_layout_moves_the_lanes_obstacles_and_their_collisions():
     assert np.allclose(xy3[heldout], fixed.layout.obstacle_xy[heldout])  # the held-out lane never moves
     gaps = np.hypot(*(xy3[lane0, None] - xy3[None, lane0]).transpose(2, 0, 1))
     assert gaps[~np.eye(len(lane0), dtype=bool)].min() >= 3.0  # the placement rules hold
-    assert np.abs(xy3[lane0, 1] - env.layout.lane_y[0]).max() <= 5.0 - 1.2
+    assert env.course_spec.wall_margin == 0.0 and np.abs(xy3[lane0, 1] - env.layout.lane_y[0]).max() <= 5.0
     env.reset(seed=4)
     assert not np.allclose(env.layout.obstacle_xy[lane0], xy3[lane0])
     env.reset(seed=3)
@@ -245,6 +245,34 @@ def test_randomize_layout_moves_the_lanes_obstacles_and_their_collisions():
     _, _, _, term, info = _fly(env, 0)
     assert term and info["collision"]
     assert float(info["distance"]) == pytest.approx(2.5 - r - 0.2, abs=0.1)
+
+
+def _straight_line_passes(wall_margin: float | None, episodes: int = 30) -> np.ndarray:
+    """Per lateral offset y (a grid across the held-out lane), the fraction of fresh layouts that a straight flight
+    at y clears: no obstacle within its radius plus the drone's (0.2 m) of the line (geometry, no flying)."""
+    kwargs = {} if wall_margin is None else {"course_kwargs": {"wall_margin": wall_margin}}
+    env = DroneObstacleEnv(course="poles", lane="heldout", randomize_layout=True, camera=False, **kwargs)
+    held = np.flatnonzero(env.layout.obstacle_lane == env.course_spec.num_lanes - 1)
+    ys = np.linspace(-4.75, 4.75, 96)  # inside the walls by the drone's radius and a margin
+    clear = np.zeros(len(ys))
+    for k in range(episodes):
+        env.reset(seed=1000 + k)
+        xy = env.layout.obstacle_xy[held] - [0.0, env.layout.lane_y[-1]]
+        reach = env.model.geom_size[np.asarray(env._ob_ids)[held], 0] + 0.2
+        clear += (np.abs(ys[:, None] - xy[None, :, 1]) >= reach[None, :]).all(1)
+    env.close()
+    return clear / episodes
+
+
+def test_no_straight_line_clears_the_lane_blind_as_v1_walls_let_it():
+    """v1's 1.2 m obstacle-free band along each wall was a corridor: a straight line in it cleared every layout,
+    and a blind policy (the lateral offset alone) learnt to fly it. v2 places poles up to the walls."""
+    v1 = _straight_line_passes(1.2)
+    assert v1.max() == 1.0  # v1: some straight line clears every fresh layout
+    v2 = _straight_line_passes(None)
+    # 17 poles of 0.25-0.45 m (+0.2 m) across 10 m: a line clears one pole with p ~ 1 - 1.1/10, all 17 with
+    # ~0.14; the best of 96 lines over 30 layouts stays far from certain
+    assert v2.max() < 0.5 and v2.mean() < 0.3
 
 
 def test_randomize_layout_on_the_heldout_lane_gives_each_episode_its_own_layout():
@@ -349,7 +377,7 @@ def test_a_moving_texture_moves_while_the_poles_stay_where_they_are():
 def test_a_moving_texture_is_refused_where_the_shape_would_turn():
     with pytest.raises(ValueError, match="variant='moving_texture' turns each obstacle.*course='gates'"):
         CourseSpec(course="gates", variant="moving_texture")
-    cones = gym.make("evrl/DroneConesMovingTexture-v1", camera_size=16).unwrapped
+    cones = gym.make("evrl/DroneConesMovingTexture-v2", camera_size=16).unwrapped
     assert cones.course_spec.spinning and "evrl/DroneGatesMovingTexture-v1" not in gym.registry
 
 

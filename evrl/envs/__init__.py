@@ -1,9 +1,9 @@
 """Environments: MuJoCo drone obstacle courses (gymnasium ids registered on import) and a synthetic camera env.
 
-Registered ids: ``evrl/DroneObstacles-v1`` (course, variant, lane... as kwargs) and named courses:
-``evrl/DronePoles-v1``, ``evrl/DroneCones-v1``, ``evrl/DroneGates-v1`` (training variants), and for
-evaluation ``evrl/DronePolesTexture-v1``, ``evrl/DronePolesShape-v1``, ``evrl/DronePolesTextureShape-v1``
-(and the same for cones and gates), ``evrl/DronePolesMovingTexture-v1`` and ``evrl/DroneConesMovingTexture-v1``.
+Registered ids: ``evrl/DroneObstacles-v2`` (course, variant, lane... as kwargs) and named courses:
+``evrl/DronePoles-v2``, ``evrl/DroneCones-v2``, ``evrl/DroneGates-v2`` (training variants), and for
+evaluation ``evrl/DronePolesTexture-v2``, ``evrl/DronePolesShape-v2``, ``evrl/DronePolesTextureShape-v2``
+(and the same for cones and gates), ``evrl/DronePolesMovingTexture-v2`` and ``evrl/DroneConesMovingTexture-v2``.
 """
 from __future__ import annotations
 

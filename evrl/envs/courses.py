@@ -23,6 +23,11 @@ VARIANTS = ("train", "texture", "shape", "texture_shape", "moving_texture")
 #: obstacles per training lane (100 m x 10 m), by course; the held-out lane uses ``HELDOUT_DENSITY``.
 LANE_DENSITY = {"poles": (8, 14, 20, 26), "cones": (6, 10, 14, 18), "gates": (4, 7, 10, 13), "empty": (0, 0, 0, 0)}
 HELDOUT_DENSITY = {"poles": 17, "cones": 12, "gates": 8, "empty": 0}
+#: the band along each lane wall (m) that no obstacle centre is placed in, by course. Env v1 kept 1.2 m for every
+#: course, which left poles and cones an obstacle-free corridor along each wall: the blind control (the lateral
+#: offset alone, no camera) learnt to fly it and scored like the camera policies (docs/results/blind_corridor.md).
+#: Gates keep 1.2 m: a gate's posts stand 1.3 m either side of its centre, so gates always reached the walls.
+WALL_MARGIN = {"poles": 0.0, "cones": 0.0, "gates": 1.2, "empty": 0.0}
 
 OBSTACLE_RGBA = (0.85, 0.35, 0.2, 1.0)
 WALL_RGBA = (0.55, 0.55, 0.6, 1.0)
@@ -58,6 +63,8 @@ class CourseSpec:
         density: obstacles per training lane (defaults to ``LANE_DENSITY[course]``).
         heldout_density: obstacles in the held-out lane.
         extra_obstacles: ``(x, y, radius)`` poles added to lane 0 (tests, custom layouts).
+        wall_margin: the band (m) along each wall that no obstacle centre is placed in (defaults to
+            ``WALL_MARGIN[course]``; ``1.2`` gives env v1's layouts, whose walls had obstacle-free corridors).
         spin_hz: turns per second of the ``"moving_texture"`` obstacles (1: a 0.35 m pole's surface moves at
             2.2 m/s, a tenth of the drone's default speed).
     """
@@ -73,6 +80,7 @@ class CourseSpec:
     heldout_density: int | None = None
     extra_obstacles: tuple[tuple[float, float, float], ...] = ()
     spin_hz: float = 1.0
+    wall_margin: float | None = None
 
     def __post_init__(self):
         if self.course not in COURSES:
@@ -94,6 +102,11 @@ class CourseSpec:
             self.density = LANE_DENSITY[self.course]
         if self.heldout_density is None:
             self.heldout_density = HELDOUT_DENSITY[self.course]
+        if self.wall_margin is None:
+            self.wall_margin = WALL_MARGIN[self.course]
+        if not 0 <= self.wall_margin < self.lane_width / 2:
+            raise ValueError(f"wall_margin must be in [0, lane_width / 2 = {self.lane_width / 2}) m, got "
+                             f"{self.wall_margin!r}.")
         if any(int(n) < 0 for n in self.density):
             raise ValueError(f"density must hold non-negative counts per lane, got {self.density}.")
 
@@ -129,7 +142,8 @@ def _polygon(n: int, rx: float, ry: float, phase: float = 0.0) -> np.ndarray:
 
 def place_obstacles(cs: CourseSpec, rng: np.random.Generator, n: int) -> np.ndarray:
     """Centres (lane frame: ``y`` from the lane's centre line) for ``n`` of the course's obstacles in one lane."""
-    return _place(rng, int(n), cs.length, cs.lane_width / 2 - 1.2, min_gap=3.0 if cs.course != "gates" else 5.0)
+    return _place(rng, int(n), cs.length, cs.lane_width / 2 - cs.wall_margin,
+                  min_gap=3.0 if cs.course != "gates" else 5.0)
 
 
 def _place(rng: np.random.Generator, n: int, length: float, half_width: float, min_gap: float) -> np.ndarray:

@@ -71,6 +71,10 @@ class DroneObstacleEnv(gym.Env):
           (v0 moved only the lane about to be flown, so the neighbouring lanes in view kept earlier episodes'
           layouts and two envs reset with one seed after different histories saw different worlds). What the
           camera sees after ``reset(seed=s)`` is now a function of ``s`` alone.
+        * v2 (2026-12-18): poles and cones are placed across the whole lane, up to the walls
+          (:data:`~evrl.envs.courses.WALL_MARGIN`); v1 kept every obstacle centre 1.2 m from the walls, which left
+          an obstacle-free corridor along each wall that a blind policy found (``course_kwargs={"wall_margin":
+          1.2}`` builds v1's layouts).
 
     Examples:
         >>> from evrl.envs.drone import DroneObstacleEnv
@@ -84,7 +88,7 @@ class DroneObstacleEnv(gym.Env):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
-    VERSION = 1  # the ids' -vN: bumped (and written in the version history) whenever a behaviour changes
+    VERSION = 2  # the ids' -vN: bumped (and written in the version history) whenever a behaviour changes
 
     def __init__(
         self,
