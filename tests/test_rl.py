@@ -29,6 +29,29 @@ def test_wilson_interval_matches_its_closed_form():
             assert 0.0 <= low <= k / n <= high <= 1.0, (k, n)
 
 
+def test_evaluation_says_where_the_policy_flew():
+    """A straight flight keeps its start's offset: the mean |lateral| is the starts' mean; the near-wall share is
+    the share of episodes that start in the wall band; a policy steering into a wall spends its last steps there."""
+    from evrl.envs import make_drone_env
+    from evrl.rl import evaluate
+    from evrl.rl.evaluation import NEAR_WALL
+
+    env = make_drone_env(course="empty", control_hz=50, camera_size=8, camera=False)
+    straight = (lambda td: td.set("action", torch.zeros(td.batch_size, dtype=torch.long)))
+    res = evaluate(env, straight, 4, seed=7)
+    starts = []
+    for r in range(4):  # the episodes evaluate flew: one round per episode, seeded seed + r
+        env.set_seed(7 + r)
+        starts.append(float(env.reset()["lateral"].abs()))
+    assert res["success_rate"] == 1.0 and res["mean_abs_lateral"] == pytest.approx(sum(starts) / 4, rel=1e-6)
+    assert res["near_wall_fraction"] == sum(s >= NEAR_WALL for s in starts) / 4
+    left = evaluate(env, lambda td: td.set("action", torch.ones(td.batch_size, dtype=torch.long)), 1, seed=7)
+    # 45 deg left at 0.4 m a step: the wall band (1.2 m wide less the drone's 0.2 m) is crossed in ~2-3 steps of
+    # the flight's ~(5 - y0) / 0.28 steps
+    assert left["success_rate"] == 0.0 and 0.0 < left["near_wall_fraction"] < 1.0
+    env.close()
+
+
 def test_summarize_gives_the_standard_error_of_the_mean_distance():
     s = summarize([True, False, False, True], [100.0, 20.0, 60.0, 100.0])
     assert s["success_rate"] == 0.5 and s["mean_distance"] == 70.0 and s["episodes"] == 4

@@ -22,6 +22,8 @@ from evrl.envs import DroneBatchEnv
 # a lane's layouts when none are asked for: the held-out lane's own layout; the training lanes' moved afresh
 DEFAULT_LAYOUTS = {"heldout": "fixed", "train": "fresh"}
 # how evaluation episodes choose actions: the most likely one, or drawn from the policy as in training
+# |lateral| from which a step counts as near a wall: within 1.2 m of a 10 m lane's walls (env v1's obstacle-free band)
+NEAR_WALL = 1.0 - 1.2 / 5.0
 EVAL_POLICIES = {"greedy": ExplorationType.DETERMINISTIC, "sampled": ExplorationType.RANDOM}
 
 
@@ -64,13 +66,18 @@ def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None,
     On a ``DroneBatchEnv`` (under its transforms) the courses whose kept episode is over are parked
     (:meth:`~evrl.envs.DroneBatchEnv.hold`) until the round ends: the same episodes, without flying the ones
     that would be thrown away.
+
+    Where the env reports ``"lateral"`` (the offset from the lane's centre in half lane widths), the result also
+    says where the policy flew: ``mean_abs_lateral`` (per episode, over its steps, then over episodes) and
+    ``near_wall_fraction``, the share of steps within 1.2 m of a 10 m lane's walls (``|lateral| >= 0.76``: env v1's
+    obstacle-free band, where a blind policy flew).
     """
     if policy not in EVAL_POLICIES:
         raise ValueError(f"policy must be one of {sorted(EVAL_POLICIES)}, got {policy!r}.")
     n = env.batch_size.numel() if env.batch_size else 1
     base = env.base_env if isinstance(env, TransformedEnv) else env
     hold = base.hold if isinstance(base, DroneBatchEnv) else None
-    success, distance = [], []
+    success, distance, abs_lateral, near_wall = [], [], [], []
     sampled = policy == "sampled"  # greedy episodes draw nothing from torch's RNG: a training run's stays as it was
     with torch.random.fork_rng(enabled=sampled), set_exploration_type(EVAL_POLICIES[policy]):
         if sampled:
@@ -80,7 +87,15 @@ def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None,
             td = env.reset()
             finished = torch.zeros(n, dtype=torch.bool)
             ok, dist = torch.zeros(n, dtype=torch.bool), torch.zeros(n)
+            lat_sum, wall_steps, steps = torch.zeros(n, dtype=torch.float64), torch.zeros(n), torch.zeros(n)
+            lateral = "lateral" in td.keys()
             for _ in range(max_steps) if max_steps else itertools.count():
+                if lateral:  # where each kept episode flies this step
+                    lat = td["lateral"].reshape(n).abs().double()
+                    live = ~finished
+                    lat_sum += torch.where(live, lat, 0.0)
+                    wall_steps += (live & (lat >= NEAR_WALL)).float()
+                    steps += live.float()
                 td, td_next = env.step_and_maybe_reset(actor(td))
                 done = td["next", "done"].reshape(n)
                 new = done & ~finished
@@ -94,7 +109,14 @@ def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None,
                 td = td_next
             success += ok.tolist()
             distance += dist.tolist()
-    return summarize(success[:episodes], distance[:episodes])
+            if lateral:
+                abs_lateral += (lat_sum / steps.clamp(min=1)).tolist()
+                near_wall += (wall_steps / steps.clamp(min=1)).tolist()
+    result = summarize(success[:episodes], distance[:episodes])
+    if abs_lateral:
+        result.update(mean_abs_lateral=sum(abs_lateral[:episodes]) / episodes,
+                      near_wall_fraction=sum(near_wall[:episodes]) / episodes)
+    return result
 
 
 def result_name(lane: str, layouts: str, checkpoint: str | pathlib.Path, policy: str = "greedy") -> str:
