@@ -16,7 +16,8 @@ def _run(name: str, seed: int, success: float | None, fresh: float | None = None
         "env_steps_per_s": 100.0}
     return {"config": {"representation": {"name": name}, "seed": seed}, "frames": 4096, "summary": summary,
             "history": {"frames": [0], "train_return": [0.0], "eval_frames": [0], "success": [0.0]},
-            "eval_fresh": None if fresh is None else {"success_rate": fresh}, "eval_train": None}
+            "eval_fresh": None if fresh is None else {"success_rate": fresh, "near_wall_fraction": 0.25},
+            "eval_train": None}
 
 
 def test_runs_are_grouped_by_representation_in_first_seen_order_and_sorted_by_seed():
@@ -30,9 +31,9 @@ def test_the_table_gives_each_seed_and_the_mean_with_its_standard_error():
     groups = group_by_representation([_run("full", 0, 0.5, fresh=0.6), _run("full", 1, 1.0, fresh=0.9),
                                       _run("none", 0, 0.0), _run("eip", 0, None)])
     lines = representations_table(groups).splitlines()
-    seeds = [line for line in lines if line.count(" | ") == 8][1:]  # the per-seed rows, under their header
-    assert seeds[0] == "| full | 0 | 4,096 | 0.50 (0.40-0.60) | 0.60 | 95.0 | 1000 | 10 | 100 |"
-    assert seeds[3] == "| eip | 0 | 4,096 | - | - | - | - | - | - |"  # a run still going: no summary yet
+    seeds = [line for line in lines if line.count(" | ") == 9][1:]  # the per-seed rows, under their header
+    assert seeds[0] == "| full | 0 | 4,096 | 0.50 (0.40-0.60) | 0.60 | 95.0 | 1000 | 10 | 100 | 0.25 |"
+    assert seeds[3] == "| eip | 0 | 4,096 | - | - | - | - | - | - | - |"  # a run still going: no summary yet
     means = {line.split(" | ")[0][2:]: line for line in lines if line.count(" | ") == 4}
     # two seeds at 0.5 and 1.0: mean 0.75, standard error sd/sqrt(2) = 0.3536/1.4142 = 0.25; fresh: 0.75 +- 0.15
     assert means["full"] == "| full | 2 | 0.75 +- 0.25 | 0.75 +- 0.15 | 97.50 +- 2.50 |"

@@ -154,12 +154,16 @@ def _mean_se(values: Sequence[float]) -> str:
 
 
 def representations_table(groups: dict[str, list[dict]]) -> str:
-    """Markdown: per representation and seed, then per representation (mean +- standard error across seeds)."""
+    """Markdown: per representation and seed, then per representation (mean +- standard error across seeds).
+
+    "fresh: steps near a wall" is the share of the fresh-layout test's steps flown within 1.2 m of a wall
+    (:func:`evrl.rl.evaluation.evaluate`; env v1's obstacle-free band, where a blind policy flew)."""
     def get(d, k):
         return None if d is None else d.get(k)
 
     lines = ["| representation | seed | env steps | test success (95% CI) | fresh layouts success | test distance (m) | "
-             "selected at step | wall (min) | env steps/s |", "|---|---|---|---|---|---|---|---|---|"]
+             "selected at step | wall (min) | env steps/s | fresh: steps near a wall |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, runs in groups.items():
         for r in runs:
             s = r["summary"]
@@ -169,7 +173,8 @@ def representations_table(groups: dict[str, list[dict]]) -> str:
                 f"| {name}", str(r["config"]["seed"]), f"{r['frames']:,}", test,
                 _cell(get(r["eval_fresh"], "success_rate"), ".2f"), _cell(s.get("final_mean_distance"), ".1f"),
                 str(s.get("selected_frames", "-")), _cell(s.get("wall_s") and s["wall_s"] / 60, ".0f"),
-                _cell(s.get("env_steps_per_s"), ".0f")]) + " |")
+                _cell(s.get("env_steps_per_s"), ".0f"), _cell(get(r["eval_fresh"], "near_wall_fraction"), ".2f")])
+                + " |")
     lines += ["", "| representation | seeds | test success | fresh layouts success | test distance (m) |",
               "|---|---|---|---|---|"]
     for name, runs in groups.items():
