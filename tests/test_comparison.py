@@ -27,6 +27,12 @@ def test_runs_are_grouped_by_representation_in_first_seen_order_and_sorted_by_se
     assert [r["config"]["seed"] for r in groups["eip"]] == [0, 2]
 
 
+def test_runs_on_two_env_versions_are_kept_apart():
+    v1, v2 = ({**_run("full", 0, 0.5), "env_id": f"evrl/DroneObstacles-v{n}"} for n in (1, 2))
+    assert list(group_by_representation([v1, v2])) == ["full (v1)", "full (v2)"]
+    assert list(group_by_representation([v2, {**v2, "config": {**v2["config"], "seed": 1}}])) == ["full"]
+
+
 def test_the_table_gives_each_seed_and_the_mean_with_its_standard_error():
     groups = group_by_representation([_run("full", 0, 0.5, fresh=0.6), _run("full", 1, 1.0, fresh=0.9),
                                       _run("none", 0, 0.0), _run("eip", 0, None)])

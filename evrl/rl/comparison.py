@@ -51,8 +51,10 @@ def load_run(run: str | pathlib.Path) -> dict:
     """A ``ppo_brp.py`` run's config, history and (when present) its summary and unseen-layout evaluations, from
     its directory or its record (:mod:`evrl.rl.run_record`; a record of a run known only by its summary has
     ``history`` None)."""
+    from evrl.checkpoints import load_checkpoint
+    from evrl.rl.ppo import CHECKPOINT_FORMAT
     from evrl.rl.run_record import is_record, read_record
-    from evrl.rl.runs import load_ppo_checkpoint, untrained_baseline
+    from evrl.rl.runs import untrained_baseline
 
     run = pathlib.Path(run)
     if is_record(run):
@@ -60,13 +62,14 @@ def load_run(run: str | pathlib.Path) -> dict:
     ckpt_path = run / "checkpoints" / "last.pt"
     if not ckpt_path.is_file():
         raise FileNotFoundError(f"runs: {str(run)!r} has no checkpoints/last.pt; expected a ppo_brp.py run directory.")
-    ckpt = load_ppo_checkpoint(ckpt_path)
+    # read, not flown: a run on another env version is compared (under its env id), not refused
+    ckpt = load_checkpoint(ckpt_path, "ppo", formats=(CHECKPOINT_FORMAT,))
     read = (lambda p: json.loads(p.read_text()) if p.is_file() else None)
     summary = read(run / "summary.json") or {"untrained": untrained_baseline(ckpt["history"])}
     delivered = summary.get("checkpoint", "last.pt")  # the unseen-layout evaluations of the policy the run delivered
     return {"dir": run, "config": ckpt["config"], "frames": int(ckpt["frames"]), "history": ckpt["history"],
             "summary": summary, "eval_train": read(run / result_name("train", "fresh", delivered)),
-            "eval_fresh": read(run / result_name("heldout", "fresh", delivered))}
+            "eval_fresh": read(run / result_name("heldout", "fresh", delivered)), "env_id": ckpt.get("env_id")}
 
 
 def running_mean(x: Sequence, y: Sequence, n: int) -> tuple[list, list]:
@@ -92,10 +95,15 @@ def mean_band(curves: Sequence[tuple[Sequence, Sequence]], points: int = 60):
 
 
 def group_by_representation(runs: Sequence[dict]) -> dict[str, list[dict]]:
-    """Loaded runs keyed by their ``representation.name``, each group sorted by seed."""
+    """Loaded runs keyed by their ``representation.name``, each group sorted by seed. Runs on more than one env
+    version are kept apart: each key then carries its env's version (``full (v1)``, ``full (v2)``)."""
+    envs = {r.get("env_id") for r in runs}
     groups: dict[str, list[dict]] = {}
     for r in runs:
-        groups.setdefault(r["config"]["representation"]["name"], []).append(r)
+        name = r["config"]["representation"]["name"]
+        if len(envs) > 1:
+            name = f"{name} ({str(r.get('env_id')).rsplit('-', 1)[-1]})"
+        groups.setdefault(name, []).append(r)
     return {k: sorted(v, key=lambda r: r["config"]["seed"]) for k, v in groups.items()}
 
 

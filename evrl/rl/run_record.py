@@ -35,7 +35,7 @@ from evrl.checkpoints import atomic_write_bytes, file_sha256
 RECORD_FORMAT = "evrl-run-record/1"
 RECORD_SUFFIX = ".run.json"
 # the fields of a loaded run (evrl.rl.comparison.load_run) that a record keeps
-FIELDS = ("config", "frames", "history", "summary", "eval_train", "eval_fresh", "checkpoints")
+FIELDS = ("config", "frames", "history", "summary", "eval_train", "eval_fresh", "checkpoints", "env_id")
 
 
 def is_record(path: str | pathlib.Path) -> bool:
@@ -51,16 +51,17 @@ def checkpoint_hashes(run_dir: str | pathlib.Path) -> dict[str, str]:
 
 def record_of(run: dict) -> dict:
     """The record of a loaded run (:func:`evrl.rl.comparison.load_run`): its config, frames, history, summary and
-    evaluations, its checkpoints' SHA-256 and the directory it was read from."""
+    evaluations, the env it was trained on, its checkpoints' SHA-256 and the directory it was read from."""
     checkpoints = run.get("checkpoints") or checkpoint_hashes(run["dir"])
     return {"format": RECORD_FORMAT, "source": str(run["dir"]), **{k: run.get(k) for k in FIELDS},
             "checkpoints": checkpoints}
 
 
 def record_from_summary(summary: dict, eval_fresh: dict | None = None, eval_train: dict | None = None,
-                        source: str | None = None, checkpoints: dict[str, str] | None = None) -> dict:
-    """The record of a run known only by its ``summary.json`` (and ``evaluate_brp.py`` results, and the SHA-256 of
-    its checkpoints where known, ``{"best.pt": ...}``): no history.
+                        source: str | None = None, checkpoints: dict[str, str] | None = None,
+                        env_id: str | None = None) -> dict:
+    """The record of a run known only by its ``summary.json`` (and ``evaluate_brp.py`` results, the SHA-256 of its
+    checkpoints where known, ``{"best.pt": ...}``, and the env id it was trained on): no history.
 
     The summary names the representation, seed and env steps the comparisons group and count by; a summary without
     them is an error naming the missing keys.
@@ -72,7 +73,7 @@ def record_from_summary(summary: dict, eval_fresh: dict | None = None, eval_trai
     return {"format": RECORD_FORMAT, "source": source or summary.get("checkpoint"),
             "config": {"representation": {"name": summary["representation"]}, "seed": int(summary["seed"])},
             "frames": int(summary["frames"]), "history": None, "summary": summary, "eval_train": eval_train,
-            "eval_fresh": eval_fresh, "checkpoints": dict(checkpoints or {})}
+            "eval_fresh": eval_fresh, "checkpoints": dict(checkpoints or {}), "env_id": env_id}
 
 
 def write_record(record: dict, path: str | pathlib.Path) -> None:
