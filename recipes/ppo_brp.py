@@ -18,7 +18,9 @@ latest, joined by the drone's offset in its lane (the lane walls are invisible g
 ObservationNorm (statistics from a random-policy flight); ``env.num_envs`` courses step together; (3) PPO (TorchRL's
 Collector, GAE, ClipPPOLoss) trains policy and value MLPs; (4) periodic greedy validation on the held-out lane's
 fresh layouts (never the test's) keeps the best policy (checkpoints/best.pt); (5) the test flies it on the held-out
-lane: success rate with its 95% interval and distance, in summary.json, beside the last policy's; learning_curve.png.
+lane: success rate with its 95% interval and distance, in summary.json, beside the last policy's, and on 40 fresh
+held-out layouts (the test of seeing: ``eval_heldout_fresh_best.json``, as evaluate_brp.py layouts=fresh writes
+it); learning_curve.png.
 """
 from __future__ import annotations
 
@@ -51,9 +53,13 @@ from evrl.rl import (
     start_run,
     untrained_baseline,
 )
-from evrl.rl.config import register_configs, value
+from evrl.rl.config import FRESH_TEST_SEED, register_configs, value
+from evrl.rl.evaluation import result_name
 
 register_configs()
+# what summary.json keeps of the fresh-layout test (its file keeps the rest)
+FRESH_KEYS = ("success_rate", "success_ci95", "mean_distance", "mean_distance_se", "episodes", "near_wall_fraction",
+              "mean_abs_lateral")
 
 
 @hydra.main(version_base="1.3", config_path="config/ppo_brp", config_name="config")
@@ -114,6 +120,15 @@ def main(composed: DictConfig) -> dict:
         final = test()
     else:
         final = last
+    # 5b. the test of seeing: the delivered policy on fresh held-out layouts, as evaluate_brp.py layouts=fresh
+    # flies them (the fixed lane's one layout has straight gaps a blind policy flies through)
+    fresh = None
+    if cfg.eval.fresh_test_episodes:
+        fresh_env = validation_env if validation_env is not test_env else \
+            factory.make("heldout", seed=10_000 + cfg.seed, num_envs=cfg.env.num_envs, fresh_layouts=True)
+        fresh = evaluate(fresh_env, actor, cfg.eval.fresh_test_episodes, FRESH_TEST_SEED)
+        fresh.update(lane="heldout", layouts="fresh", policy="greedy", seed=FRESH_TEST_SEED, checkpoint=str(selected))
+        atomic_write_bytes(json.dumps(fresh, indent=2).encode(), out / result_name("heldout", "fresh", selected))
 
     # 6. report: curves, scalars, summary.json (what recipes/compare_runs.py tabulates)
     history, frames = trainer.history, trainer.frames
@@ -136,14 +151,17 @@ def main(composed: DictConfig) -> dict:
                "selected_frames": best["frames"] if best else frames, "selected_validation": best,
                **{f"last_{k}": v for k, v in last.items()}, "checkpoint": str(selected),
                "last_checkpoint": str(trainer.checkpoints / "last.pt"),
-               "evae_sha256": evae and evae["sha256"], "evae_source": evae and evae["source"]}
+               "evae_sha256": evae and evae["sha256"], "evae_source": evae and evae["source"],
+               **{f"fresh_{k}": v for k, v in (fresh or {}).items() if k in FRESH_KEYS}}
     atomic_write_bytes(json.dumps(summary, indent=2).encode(), out / "summary.json")
     low, high = final["success_ci95"]
     print(f"{rep.label} seed {cfg.seed}: {frames} env steps in {wall / 60:.1f} min "
           f"({summary['env_steps_per_s']:.0f} steps/s this run); held-out success {final['success_rate']:.2f} "
           f"(95% CI {low:.2f}-{high:.2f}) over {final['episodes']} episodes, distance {final['mean_distance']:.1f} "
           f"+- {final['mean_distance_se']:.1f} m (policy of step {summary['selected_frames']}; the last policy: "
-          f"{last['success_rate']:.2f}, {last['mean_distance']:.1f} m); {out / 'summary.json'}")
+          f"{last['success_rate']:.2f}, {last['mean_distance']:.1f} m)"
+          + (f"; fresh held-out layouts {fresh['success_rate']:.2f} ({fresh['success_ci95'][0]:.2f}-"
+             f"{fresh['success_ci95'][1]:.2f}) over {fresh['episodes']}" if fresh else "") + f"; {out / 'summary.json'}")
     return summary
 
 

@@ -55,7 +55,10 @@ def test_wrong_types_and_unknown_keys_fail_at_composition(arg, key):
                                         ("representation.name=dvs_cnn", "representation.name"),
                                         ("threads=two", "threads must be 'auto' or a positive integer"),
                                         ("threads=0", "threads"),
-                                        ("evae.mixed_hz=[45]", r"evae.mixed_hz must be two positive control rates")])
+                                        ("evae.mixed_hz=[45]", r"evae.mixed_hz must be two positive control rates"),
+                                        ("eval.fresh_test_episodes=-1", "eval.fresh_test_episodes must be >= 0"),
+                                        ("seed=20", r"validation episodes \(reset seeds 20000-20007\) would be the "
+                                                    r"fresh-layout test's")])
 def test_ranges_are_checked_before_any_work(arg, match):
     with pytest.raises(ValueError, match=match):
         to_config(composed(arg))

@@ -78,7 +78,7 @@ def test_train_evae_resume_continues_the_run(evae_run, tmp_path):
 PPO_TINY = ["preset=quick", "ppo.total_frames=256", "ppo.frames_per_batch=128", "ppo.minibatch_size=64",
             "ppo.epochs=2", "eval.eval_every=2", "eval.eval_episodes=1", "eval.final_eval_episodes=3", "env.num_envs=2",
             "env.speed=80", "representation.obs_norm_steps=64", "logger.progress=false", "logger.wandb_mode=offline",
-            "threads=1"]
+            "threads=1", "eval.fresh_test_episodes=2"]
 
 
 @pytest.fixture(scope="module")
@@ -146,6 +146,16 @@ def test_ppo_brp_quick_iterations(ppo_run, tmp_path):
     assert ev["success_rate"] == summary["final_success_rate"] and ev["episodes"] == 3
     assert ev["mean_distance"] == pytest.approx(summary["final_mean_distance"], rel=1e-6)
     assert ev["success_ci95"] == pytest.approx(summary["final_success_ci95"])
+    # the run's fresh-layout test is evaluate_brp.py layouts=fresh's, episode for episode, at the run's num_envs
+    # (a batch seeds its courses along TorchRL's seed chain: another num_envs flies other episodes)
+    fresh = json.loads((out / "eval_heldout_fresh_best.json").read_text())
+    assert summary["fresh_episodes"] == fresh["episodes"] == 2 and summary["fresh_success_rate"] == fresh["success_rate"]
+    assert 0.0 <= summary["fresh_near_wall_fraction"] <= 1.0
+    run_recipe("evaluate_brp", f"checkpoint={summary['checkpoint']}", "layouts=fresh", "episodes=2", "num_envs=2",
+               f"out={tmp_path / 'eval'}", "threads=1")
+    again = json.loads((tmp_path / "eval" / "eval_heldout_fresh_best.json").read_text())
+    assert (again["success_rate"], again["mean_distance"]) == pytest.approx((fresh["success_rate"],
+                                                                              fresh["mean_distance"]), rel=1e-6)
 
 
 @pytest.mark.slow

@@ -279,6 +279,8 @@ class PPOConfig:
 
 # periodic evaluations reset from seeds seed * 1000 + [0, eval_episodes), the final test from seed * 1000 + 500 + ...
 VALIDATION_EPISODES_MAX = 500
+# the first reset seed of the fresh-layout test, in the run (eval.fresh_test_episodes) and in evaluate_brp.py
+FRESH_TEST_SEED = 20_000
 
 
 @dataclass
@@ -289,10 +291,17 @@ class EvalConfig:
     eval_every: int = 10                # collector iterations between validations
     eval_episodes: int = 8
     final_eval_episodes: int = 40
+    # the test of seeing: the delivered policy on this many fresh held-out layouts (from FRESH_TEST_SEED, as
+    # evaluate_brp.py layouts=fresh num_envs=<env.num_envs> flies them); 0: none. The fixed lane's one layout has straight gaps a blind
+    # policy flies through (docs/results/blind_corridor.md)
+    fresh_test_episodes: int = 40
 
     def __post_init__(self):
         _positive("eval.eval_every", self.eval_every)
         _positive("eval.final_eval_episodes", self.final_eval_episodes)
+        if not 0 <= self.fresh_test_episodes:
+            raise ValueError(f"eval.fresh_test_episodes must be >= 0 (0: no fresh-layout test), got "
+                             f"{self.fresh_test_episodes!r}.")
         if not 0 < self.eval_episodes <= VALIDATION_EPISODES_MAX:
             raise ValueError(f"eval.eval_episodes must be in [1, {VALIDATION_EPISODES_MAX}] (its reset seeds must not "
                              f"reach the final test's), got {self.eval_episodes!r}.")
@@ -355,6 +364,14 @@ class PPOBRPConfig:
 
     def __post_init__(self):
         _threads("threads", self.threads)
+        # validation resets from seed * 1000 + [0, eval_episodes): it must not fly the fresh-layout test's episodes
+        first, n = int(self.seed) * 1000, self.eval.eval_episodes
+        if self.eval.fresh_test_episodes and first < FRESH_TEST_SEED + self.eval.fresh_test_episodes \
+                and FRESH_TEST_SEED < first + n:
+            raise ValueError(f"seed={self.seed}: its validation episodes (reset seeds {first}-{first + n - 1}) would "
+                             f"be the fresh-layout test's ({FRESH_TEST_SEED}-"
+                             f"{FRESH_TEST_SEED + self.eval.fresh_test_episodes - 1}); pick another seed or set "
+                             f"eval.fresh_test_episodes=0.")
 
 
 @dataclass
@@ -380,7 +397,7 @@ class EvaluateConfig:
     layouts: Layouts | None = None      # None: fixed on the held-out lane, fresh on the training lanes
     episodes: int = 40
     policy: EvalPolicy = EvalPolicy.greedy
-    seed: int = 20_000                  # start positions (and fresh layouts) are drawn from seed + episode
+    seed: int = FRESH_TEST_SEED         # start positions (and fresh layouts) are drawn from seed + episode
     num_envs: int = 8
     threads: str = "auto"              # intra-op threads: auto (the idle cores, evrl.rl.threads) or a count
     out: str | None = None              # where the result JSON goes; None: the checkpoint's run directory
@@ -557,6 +574,7 @@ IMPLIED_BEFORE_KEY = {"evae.use_time": True, "evae.context_norm": True, "evae.re
                       "evae.target_mode": None, "evae.event_weight": 1.0, "evae.mixed_hz": [45.0, 400.0],
                       "evae_source": "pretrain", "representation.shared_cnn": False,
                       "env.dead_pixel_redraw": "episode", "env.background_per_active": 0.0,
+                      "eval.fresh_test_episodes": 0,
                       **{f"collector.{k}": v for k, v in as_dict(CollectorConfig()).items()},
                       **{f"eivae.{k}": v for k, v in dataclasses.asdict(EIVAEConfig()).items()}}
 

@@ -106,7 +106,9 @@ def _stack_latents(cfg: RepresentationConfig, encode: list[Transform], drop: lis
     transforms = [*encode, CatFrames(N=cfg.frame_stack, dim=-1, in_keys=["latent"], out_keys=[stack_key]),
                   ExcludeTransform(*drop, "latent")]
     if cfg.lateral_obs:
-        transforms.append(CatTensors(in_keys=["latent_stack", "lateral"], out_key="observation"))
+        # "lateral" stays in the tensordict beside the observation: evaluate() reports where the policy flew
+        transforms += [CatTensors(in_keys=["latent_stack", "lateral"], out_key="observation", del_keys=False),
+                       ExcludeTransform("latent_stack")]
     return transforms
 
 
