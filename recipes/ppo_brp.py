@@ -161,7 +161,8 @@ def main(composed: DictConfig) -> dict:
           f"+- {final['mean_distance_se']:.1f} m (policy of step {summary['selected_frames']}; the last policy: "
           f"{last['success_rate']:.2f}, {last['mean_distance']:.1f} m)"
           + (f"; fresh held-out layouts {fresh['success_rate']:.2f} ({fresh['success_ci95'][0]:.2f}-"
-             f"{fresh['success_ci95'][1]:.2f}) over {fresh['episodes']}" if fresh else "") + f"; {out / 'summary.json'}")
+             f"{fresh['success_ci95'][1]:.2f}) over {fresh['episodes']}" if fresh else "")
+          + f"; {out / 'summary.json'}")
     return summary
 
 

@@ -149,7 +149,8 @@ def test_ppo_brp_quick_iterations(ppo_run, tmp_path):
     # the run's fresh-layout test is evaluate_brp.py layouts=fresh's, episode for episode, at the run's num_envs
     # (a batch seeds its courses along TorchRL's seed chain: another num_envs flies other episodes)
     fresh = json.loads((out / "eval_heldout_fresh_best.json").read_text())
-    assert summary["fresh_episodes"] == fresh["episodes"] == 2 and summary["fresh_success_rate"] == fresh["success_rate"]
+    assert summary["fresh_episodes"] == fresh["episodes"] == 2
+    assert summary["fresh_success_rate"] == fresh["success_rate"]
     assert 0.0 <= summary["fresh_near_wall_fraction"] <= 1.0
     run_recipe("evaluate_brp", f"checkpoint={summary['checkpoint']}", "layouts=fresh", "episodes=2", "num_envs=2",
                f"out={tmp_path / 'eval'}", "threads=1")

@@ -292,8 +292,8 @@ class EvalConfig:
     eval_episodes: int = 8
     final_eval_episodes: int = 40
     # the test of seeing: the delivered policy on this many fresh held-out layouts (from FRESH_TEST_SEED, as
-    # evaluate_brp.py layouts=fresh num_envs=<env.num_envs> flies them); 0: none. The fixed lane's one layout has straight gaps a blind
-    # policy flies through (docs/results/blind_corridor.md)
+    # evaluate_brp.py layouts=fresh num_envs=<env.num_envs> flies them); 0: none. The fixed lane's one layout has
+    # straight gaps a blind policy flies through (docs/results/blind_corridor.md)
     fresh_test_episodes: int = 40
 
     def __post_init__(self):
