@@ -9,7 +9,8 @@ history; ``summary.json``; the delivered policy's ``evaluate_brp.py`` results); 
 (``evrl.rl.run_record``: those fields, no weights) is written atomically to ``{out}/{name}.run.json``, ``name``
 the run directory's name unless ``names`` gives one per run. A rerun rewrites a run's record (a run that has since
 finished, or gained an evaluation), and a run that has not finished is archived as it stands: its record has no
-summary. Checkpoints stay in the run directory: a robustness sweep needs them.
+summary. Checkpoints stay in the run directory; the record keeps their SHA-256, so ``robustness.py`` redraws a
+figure from a record and its cache, and only a condition never flown needs the checkpoint.
 """
 from __future__ import annotations
 

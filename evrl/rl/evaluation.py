@@ -21,9 +21,9 @@ from evrl.envs import DroneBatchEnv
 
 # a lane's layouts when none are asked for: the held-out lane's own layout; the training lanes' moved afresh
 DEFAULT_LAYOUTS = {"heldout": "fixed", "train": "fresh"}
-# how evaluation episodes choose actions: the most likely one, or drawn from the policy as in training
 # |lateral| from which a step counts as near a wall: within 1.2 m of a 10 m lane's walls (env v1's obstacle-free band)
 NEAR_WALL = 1.0 - 1.2 / 5.0
+# how evaluation episodes choose actions: the most likely one, or drawn from the policy as in training
 EVAL_POLICIES = {"greedy": ExplorationType.DETERMINISTIC, "sampled": ExplorationType.RANDOM}
 
 
