@@ -13,7 +13,7 @@ Examples:
     (True, True, False)
     >>> vae = EventVAE(sensor_size=(16, 16), widths=(8, 16, 32))
     >>> [type(t).__name__ for t in rep.observation_transforms(RepresentationConfig(), vae.payload())]
-    ['EventEncoder', 'CatFrames', 'ExcludeTransform', 'CatTensors']
+    ['EventEncoder', 'CatFrames', 'ExcludeTransform', 'CatTensors', 'ExcludeTransform']
 """
 from __future__ import annotations
 
