@@ -127,6 +127,8 @@ def main(composed: DictConfig) -> dict:
         fresh_env = validation_env if validation_env is not test_env else \
             factory.make("heldout", seed=10_000 + cfg.seed, num_envs=cfg.env.num_envs, fresh_layouts=True)
         fresh = evaluate(fresh_env, actor, cfg.eval.fresh_test_episodes, FRESH_TEST_SEED)
+        if fresh_env is not validation_env:
+            fresh_env.close()
         fresh.update(lane="heldout", layouts="fresh", policy="greedy", seed=FRESH_TEST_SEED, checkpoint=str(selected))
         atomic_write_bytes(json.dumps(fresh, indent=2).encode(), out / result_name("heldout", "fresh", selected))
 

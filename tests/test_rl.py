@@ -116,6 +116,10 @@ def test_policy_checkpoints_of_another_format_or_env_version_are_refused(tmp_pat
     torch.save({"kind": "ppo", "format": CHECKPOINT_FORMAT, "env_id": "evrl/DroneObstacles-v99"}, tmp_path / "new.pt")
     with pytest.raises(ValueError, match=f"trained on 'evrl/DroneObstacles-v99'; this evrl builds '{ENV_ID}'"):
         load_ppo_checkpoint(tmp_path / "new.pt")
+    # read to be compared (not flown), another env version is accepted; another format still is not
+    assert load_ppo_checkpoint(tmp_path / "new.pt", any_env=True)["env_id"] == "evrl/DroneObstacles-v99"
+    with pytest.raises(ValueError, match="predates evrl's checkpoint format"):
+        load_ppo_checkpoint(tmp_path / "v1.pt", any_env=True)
 
 
 @pytest.mark.slow

@@ -51,10 +51,8 @@ def load_run(run: str | pathlib.Path) -> dict:
     """A ``ppo_brp.py`` run's config, history and (when present) its summary and unseen-layout evaluations, from
     its directory or its record (:mod:`evrl.rl.run_record`; a record of a run known only by its summary has
     ``history`` None)."""
-    from evrl.checkpoints import load_checkpoint
-    from evrl.rl.ppo import CHECKPOINT_FORMAT
     from evrl.rl.run_record import is_record, read_record
-    from evrl.rl.runs import untrained_baseline
+    from evrl.rl.runs import load_ppo_checkpoint, untrained_baseline
 
     run = pathlib.Path(run)
     if is_record(run):
@@ -63,7 +61,7 @@ def load_run(run: str | pathlib.Path) -> dict:
     if not ckpt_path.is_file():
         raise FileNotFoundError(f"runs: {str(run)!r} has no checkpoints/last.pt; expected a ppo_brp.py run directory.")
     # read, not flown: a run on another env version is compared (under its env id), not refused
-    ckpt = load_checkpoint(ckpt_path, "ppo", formats=(CHECKPOINT_FORMAT,))
+    ckpt = load_ppo_checkpoint(ckpt_path, any_env=True)
     read = (lambda p: json.loads(p.read_text()) if p.is_file() else None)
     summary = read(run / "summary.json") or {"untrained": untrained_baseline(ckpt["history"])}
     delivered = summary.get("checkpoint", "last.pt")  # the unseen-layout evaluations of the policy the run delivered

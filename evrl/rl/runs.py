@@ -55,10 +55,13 @@ def resolve_ppo_config(composed: DictConfig, task_overrides: list[str]) -> tuple
     return from_dict(PPOBRPConfig, ckpt["config"], overrides), ckpt
 
 
-def load_ppo_checkpoint(path: str | pathlib.Path) -> dict:
-    """A policy checkpoint of this evrl's format, or an error naming the file and what it should be."""
+def load_ppo_checkpoint(path: str | pathlib.Path, any_env: bool = False) -> dict:
+    """A policy checkpoint of this evrl's format, or an error naming the file and what it should be.
+
+    ``any_env=True`` reads a checkpoint of another env version too (its history and config are compared, not
+    flown); otherwise one trained on another version is refused."""
     ckpt = load_checkpoint(path, "ppo", formats=(CHECKPOINT_FORMAT,))
-    if ckpt.get("env_id") != ENV_ID:
+    if not any_env and ckpt.get("env_id") != ENV_ID:
         raise ValueError(f"{path} was trained on {ckpt.get('env_id')!r}; this evrl builds {ENV_ID!r} (see the "
                          f"version history of evrl.envs.DroneObstacleEnv): retrain the policy on it.")
     return ckpt
