@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from evrl.rl.comparison import table_mark
 from evrl.rl.config import EnvConfig
 from evrl.rl.evaluation import wilson_interval
 from evrl.rl.robustness import FIGURES, Condition, aggregate, write_figure
@@ -45,6 +46,14 @@ def test_write_figure_writes_the_png_and_both_tables(tmp_path):
     assert (tmp_path / "f.png").stat().st_size > 10_000 and "| full |  | 0.3 | 2 | 0.60 |" in text
     assert text.count("| eip | 1 |") == 3 and "python recipes/robustness.py" in text
     assert set(res["series"]) == {"full|None", "eip|None"}
+    # a reading written above the mark survives a rerun; the command and the tables below it are rewritten
+    mark = table_mark("robustness.py")
+    assert text.startswith("# Fig. 4e") and text.count(mark) == 1
+    (tmp_path / "f.md").write_text("# my reading\n\nEIP falls off.\n\n" + mark + text.split(mark, 1)[1])
+    write_figure(rows[:6], FIGURES["4e"], tmp_path / "f.png", tmp_path / "f.md", "python recipes/robustness.py x=1")
+    again = (tmp_path / "f.md").read_text()
+    assert again.startswith("# my reading\n\nEIP falls off.\n\n" + mark)
+    assert "recipes/robustness.py x=1`" in again and "| eip |" not in again
 
 
 def test_labelled_runs_form_their_own_series_and_equal_labels_pool():

@@ -211,14 +211,15 @@ def command_line(script: str) -> str:
     return " ".join(_shell_word(a) for a in ["python", f"recipes/{script}", *sys.argv[1:]])
 
 
-def results_page(text: str, md: str | pathlib.Path, title: str, figure: str | pathlib.Path, script: str) -> str:
+def results_page(text: str, md: str | pathlib.Path, title: str, figure: str | pathlib.Path, script: str,
+                 head: str | None = None) -> str:
     """The markdown page ``md`` that ``recipes/{script}`` writes: the text above :func:`table_mark` of an existing
-    page, kept as it stands (its discussion survives a rerun), else a header (the title, the figure, the command
-    that made it, as typed: ``sys.argv``); then the mark and the table ``text``."""
+    page, kept as it stands (its discussion survives a rerun), else ``head`` (default: the title, the figure, the
+    command that made it, as typed: ``sys.argv``); then the mark and the table ``text``."""
     md, mark = pathlib.Path(md), table_mark(script)
     old = md.read_text() if md.is_file() else ""
     if mark in old:
         head = old.split(mark, 1)[0].rstrip("\n")
-    else:
+    elif head is None:
         head = f"# {title}\n\n![{title}]({pathlib.Path(figure).name})\n\nMade by `{command_line(script)}`."
     return f"{head}\n\n{mark}\n\n{text}\n"

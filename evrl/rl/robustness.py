@@ -37,6 +37,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from evrl.checkpoints import atomic_write_bytes, file_sha256
+from evrl.rl.comparison import results_page
 from evrl.rl.evaluation import wilson_interval
 
 log = logging.getLogger(__name__)
@@ -221,7 +222,9 @@ def aggregate(rows: Sequence[dict], figure: Figure) -> dict[tuple[str, str | Non
 def write_figure(rows: Sequence[dict], figure: Figure, png: str | pathlib.Path, md: str | pathlib.Path,
                  command: str = "") -> dict:
     """The figure (success rate with its interval, and distance, against the condition; one line per
-    representation, panels per group) and its markdown table (per representation and seed, and aggregated)."""
+    representation, panels per group) and its markdown page: a header (the title, the figure, the paper's claim),
+    then the command and the tables (per representation and seed, and aggregated). A rerun rewrites what is below
+    the page's :func:`~evrl.rl.comparison.table_mark` and keeps the text above it (a reading of the figure)."""
     from evrl.plots import _plt
 
     agg = aggregate(rows, figure)
@@ -258,9 +261,9 @@ def write_figure(rows: Sequence[dict], figure: Figure, png: str | pathlib.Path, 
     fig.savefig(png, dpi=110)
     plt.close(fig)
 
-    lines = [f"# Fig. {figure.name}: {figure.title}", "", f"![fig{figure.name}]({pathlib.Path(png).name})", "",
-             f"The paper's claim: {figure.claim}.", "",
-             f"Regenerate: `{command}`" if command else "", "",
+    head = (f"# Fig. {figure.name}: {figure.title}\n\n![fig{figure.name}]({pathlib.Path(png).name})\n\n"
+            f"The paper's claim: {figure.claim}.")
+    lines = [f"Regenerate: `{command}`" if command else "", "",
              "## Per representation (mean across seeds; success: Wilson 95% interval of the pooled episodes; "
              "distance: standard error across seeds, across episodes where there is one seed)", "",
              f"| representation | {figure.group or ''} | {figure.axis} | seeds | success | 95% CI | distance (m) |",
@@ -279,5 +282,6 @@ def write_figure(rows: Sequence[dict], figure: Figure, png: str | pathlib.Path, 
         lines.append(f"| {_series(r)} | {r['train_seed']} | {r['key']} | {r['episodes']} | "
                      f"{r['success_rate']:.2f} | {lo:.2f}-{hi:.2f} | {r['mean_distance']:.1f} +- "
                      f"{r['mean_distance_se']:.1f} | {r['wall_s']:.0f} |")
-    atomic_write_bytes(("\n".join(lines) + "\n").encode(), md)
+    text = results_page("\n".join(lines), md, figure.title, png, "robustness.py", head=head)
+    atomic_write_bytes(text.encode(), md)
     return {"png": str(png), "md": str(md), "series": {f"{k[0]}|{k[1]}": v for k, v in agg.items()}}
