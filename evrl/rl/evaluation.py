@@ -67,6 +67,11 @@ def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None,
     (:meth:`~evrl.envs.DroneBatchEnv.hold`) until the round ends: the same episodes, without flying the ones
     that would be thrown away.
 
+    Round ``r`` seeds the batch with ``seed + r * n`` along the env's seed chain (TorchRL's: course 0 gets the
+    seed, each next course a seed derived from the previous one), so which layouts the episodes fly depends on
+    ``n``, the number of envs side by side: compare results flown with the same ``n`` (the recipes fly validation
+    and the fresh-layout test on ``env.num_envs`` = 8 courses, the robustness sweeps on ``num_envs`` = 10).
+
     Where the env reports ``"lateral"`` (the offset from the lane's centre in half lane widths), the result also
     says where the policy flew: ``mean_abs_lateral`` (per episode, over its steps, then over episodes) and
     ``near_wall_fraction``, the share of steps within 1.2 m of a 10 m lane's walls (``|lateral| >= 0.76``: env v1's
