@@ -5,7 +5,8 @@ import math
 
 import numpy as np
 
-from evrl.rl.comparison import group_by_representation, mean_band, representations_table, results_page, table_mark
+from evrl.rl.comparison import (group_by_representation, mean_band, representations_table, results_page, table_mark,
+                                welch_difference)
 
 
 def _run(name: str, seed: int, success: float | None, fresh: float | None = None) -> dict:
@@ -40,11 +41,30 @@ def test_the_table_gives_each_seed_and_the_mean_with_its_standard_error():
     seeds = [line for line in lines if line.count(" | ") == 9][1:]  # the per-seed rows, under their header
     assert seeds[0] == "| full | 0 | 4,096 | 0.50 (0.40-0.60) | 0.60 | 95.0 | 1000 | 10 | 100 | 0.25 |"
     assert seeds[3] == "| eip | 0 | 4,096 | - | - | - | - | - | - | - |"  # a run still going: no summary yet
-    means = {line.split(" | ")[0][2:]: line for line in lines if line.count(" | ") == 4}
+    means = {line.split(" | ")[0][2:]: line for line in lines if line.count(" | ") == 5}
     # two seeds at 0.5 and 1.0: mean 0.75, standard error sd/sqrt(2) = 0.3536/1.4142 = 0.25; fresh: 0.75 +- 0.15
-    assert means["full"] == "| full | 2 | 0.75 +- 0.25 | 0.75 +- 0.15 | 97.50 +- 2.50 |"
-    assert means["none"] == "| none | 1 | 0.00 | - | 90.00 |"  # one seed: no error to give
-    assert means["eip"] == "| eip | 1 | - | - | - |"
+    assert means["full"] == "| full | 2 | 0.75 +- 0.25 | 0.75 +- 0.15 | 97.50 +- 2.50 | - |"
+    assert means["none"] == "| none | 1 | 0.00 | - | 90.00 | - |"  # one seed: no error to give
+    assert means["eip"] == "| eip | 1 | - | - | - | - |"
+    assert "| fresh: minus full |" in lines[lines.index(means["full"]) - 2]
+
+
+def test_each_representation_is_set_against_the_reference_by_welchs_t():
+    # a = 0.5, 0.7: mean 0.6, s^2/n = 0.02/2 = 0.01; b = 0.6, 0.7, 0.8: mean 0.7, s^2/n = 0.01/3;
+    # difference -0.1, its standard error sqrt(0.01 + 0.00333) = 0.11547, t = -0.866
+    d, se, t = welch_difference([0.5, 0.7], [0.6, 0.7, 0.8])
+    assert math.isclose(d, -0.1) and math.isclose(se, 0.115470, rel_tol=1e-5)
+    assert math.isclose(t, -0.866025, rel_tol=1e-5)
+    d, se, t = welch_difference([0.5], [0.6, 0.8])
+    assert math.isclose(d, -0.2) and se is None and t is None  # one seed: a difference, no error
+    assert welch_difference([0.5, 0.5], [0.6, 0.6])[1:] == (None, None)  # no spread: no t to give
+    groups = group_by_representation([_run("full", 0, 0.5, fresh=0.6), _run("full", 1, 1.0, fresh=0.9),
+                                      _run("eip", 0, 0.5, fresh=0.5), _run("eip", 1, 0.5, fresh=0.7)])
+    # eip 0.6 +- 0.1 against full 0.75 +- 0.15: -0.15 +- sqrt(0.01 + 0.0225) = 0.18028, t = -0.83
+    eip = [line for line in representations_table(groups).splitlines() if line.startswith("| eip | 2 |")]
+    assert eip == ["| eip | 2 | 0.50 +- 0.00 | 0.60 +- 0.10 | 95.00 +- 0.00 | -0.15 +- 0.18 (t = -0.8) |"]
+    without = representations_table(group_by_representation([_run("eip", 0, 0.5, fresh=0.5)]))
+    assert "minus" not in without  # no reference among the runs: no column
 
 
 def test_the_band_averages_seeds_on_the_span_they_all_cover():

@@ -159,11 +159,36 @@ def _mean_se(values: Sequence[float]) -> str:
     return f"{m:.2f} +- {se:.2f}"
 
 
-def representations_table(groups: dict[str, list[dict]]) -> str:
+def welch_difference(a: Sequence[float], b: Sequence[float]) -> tuple[float, float | None, float | None]:
+    """The difference of the means of ``a`` and ``b`` (seeds of two representations), its standard error
+    ``sqrt(s_a^2/n_a + s_b^2/n_b)`` and Welch's t (their ratio); the error and t are None unless each side has at
+    least two values and the error is above zero."""
+    if not a or not b:
+        raise ValueError(f"welch_difference needs values on both sides, got a={list(a)}, b={list(b)}.")
+    ma, mb = sum(a) / len(a), sum(b) / len(b)
+    if len(a) < 2 or len(b) < 2:
+        return ma - mb, None, None
+    var = sum((x - ma) ** 2 for x in a) / (len(a) - 1) / len(a) + sum((x - mb) ** 2 for x in b) / (len(b) - 1) / len(b)
+    se = math.sqrt(var)
+    return ma - mb, (se if se > 0 else None), ((ma - mb) / se if se > 0 else None)
+
+
+def _versus(values: Sequence[float | None], reference: Sequence[float | None]) -> str:
+    a, b = [x for x in values if x is not None], [x for x in reference if x is not None]
+    if not a or not b:
+        return "-"
+    d, se, t = welch_difference(a, b)
+    return f"{d:+.2f}" if se is None else f"{d:+.2f} +- {se:.2f} (t = {t:.1f})"
+
+
+def representations_table(groups: dict[str, list[dict]], reference: str = "full") -> str:
     """Markdown: per representation and seed, then per representation (mean +- standard error across seeds).
 
     "fresh: steps near a wall" is the share of the fresh-layout test's steps flown within 1.2 m of a wall
-    (:func:`evrl.rl.evaluation.evaluate`; env v1's obstacle-free band, where a blind policy flew)."""
+    (:func:`evrl.rl.evaluation.evaluate`; env v1's obstacle-free band, where a blind policy flew). Where the
+    ``reference`` representation is among the groups, the second table also gives each one's fresh-layout success
+    minus the reference's: the difference of the means +- its standard error, and Welch's t
+    (:func:`welch_difference`; |t| near 2 or more with 3 seeds a side is where a difference starts to show)."""
     def get(d, k):
         return None if d is None else d.get(k)
 
@@ -181,12 +206,18 @@ def representations_table(groups: dict[str, list[dict]]) -> str:
                 str(s.get("selected_frames", "-")), _cell(s.get("wall_s") and s["wall_s"] / 60, ".0f"),
                 _cell(s.get("env_steps_per_s"), ".0f"), _cell(get(r["eval_fresh"], "near_wall_fraction"), ".2f")])
                 + " |")
-    lines += ["", "| representation | seeds | test success | fresh layouts success | test distance (m) |",
-              "|---|---|---|---|---|"]
+    def fresh(runs):
+        return [get(r["eval_fresh"], "success_rate") for r in runs]
+
+    versus = reference in groups
+    lines += ["", "| representation | seeds | test success | fresh layouts success | test distance (m) |"
+              + (f" fresh: minus {reference} |" if versus else ""),
+              "|---|---|---|---|---|" + ("---|" if versus else "")]
     for name, runs in groups.items():
         lines.append(f"| {name} | {len(runs)} | {_mean_se([r['summary'].get('final_success_rate') for r in runs])} | "
-                     f"{_mean_se([get(r['eval_fresh'], 'success_rate') for r in runs])} | "
-                     f"{_mean_se([r['summary'].get('final_mean_distance') for r in runs])} |")
+                     f"{_mean_se(fresh(runs))} | {_mean_se([r['summary'].get('final_mean_distance') for r in runs])} |"
+                     + ((" - |" if name == reference else f" {_versus(fresh(runs), fresh(groups[reference]))} |")
+                        if versus else ""))
     return "\n".join(lines)
 
 
