@@ -1,7 +1,7 @@
 """What a pretrained eVAE learnt: reconstructions and a latent probe on held-out flights, beside a random eVAE.
 
     python recipes/evaluate_evae.py checkpoint=outputs/evae/checkpoints/last.pt
-    python recipes/evaluate_evae.py checkpoint=outputs/evae_cache/evae-<hash>/evae.pt out=outputs/evae_quality
+    python recipes/evaluate_evae.py checkpoint=outputs/evae_cache/evae-v2-<hash>/evae.pt out=outputs/evae_quality
     python recipes/evaluate_evae.py checkpoint=evrl/assets/evae_full_notime_200hz.pt control_hz=45  # another rate
 
 Method: (1) held-out flights are collected once with labels (the held-out lane, obstacles placed afresh every

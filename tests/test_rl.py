@@ -127,18 +127,33 @@ def test_pretrained_evae_is_cached_once_per_config_and_never_rewritten(tmp_path)
     from evrl.checkpoints import file_sha256
     from evrl.rl import pretrained_evae
     from evrl.rl.config import EVAEConfig, LoggerConfig
+    from evrl.rl.encoders import encoder_cache_dir
 
     cfg = EVAEConfig(collect_steps=60, steps=3, batch_size=2, events_per_window=50, widths=[8, 16, 32],
                      courses=["poles"], kl_warmup_steps=1, kl_anneal_steps=1)
     logger = LoggerConfig(wandb_mode="disabled", progress=False, checkpoint_every=2, log_every=1)
     path = pretrained_evae(cfg, tmp_path, logger)
-    assert path.name == "evae.pt" and path.parent.name.startswith("evae-")
+    assert path.name == "evae.pt" and path.parent == encoder_cache_dir(cfg, tmp_path, "evae")
     digest, mtime = file_sha256(path), path.stat().st_mtime_ns
     assert pretrained_evae(cfg, tmp_path, logger) == path  # cached: not trained again, not rewritten
     assert (file_sha256(path), path.stat().st_mtime_ns) == (digest, mtime)
     other = pretrained_evae(EVAEConfig(**{**cfg.__dict__, "threshold": 0.3}), tmp_path, logger)
     assert other != path and other.parent != path.parent  # another config: another immutable file
     assert EventVAE.load(other).config.extra["threshold"] == 0.3
+
+
+def test_a_pretraining_is_cached_under_the_env_version_its_flights_came_from(tmp_path, monkeypatch):
+    from evrl.envs.drone import DroneObstacleEnv
+    from evrl.rl.config import EIVAEConfig, EVAEConfig, config_hash
+    from evrl.rl.encoders import encoder_cache_dir
+
+    cfg = EVAEConfig(widths=[8, 16, 32])
+    here = encoder_cache_dir(cfg, tmp_path, "evae")
+    assert here == tmp_path / f"evae-v{DroneObstacleEnv.VERSION}-{config_hash(cfg)}"
+    assert encoder_cache_dir(EIVAEConfig(), tmp_path, "eivae").name.startswith(f"eivae-v{DroneObstacleEnv.VERSION}-")
+    monkeypatch.setattr(DroneObstacleEnv, "VERSION", DroneObstacleEnv.VERSION - 1)
+    # the same config on an older env's courses: other flights, another cache entry (a v1 eVAE is not reused on v2)
+    assert encoder_cache_dir(cfg, tmp_path, "evae") != here
 
 
 def test_the_random_evae_control_is_untrained_seeded_and_shaped_like_the_pretrained_one():

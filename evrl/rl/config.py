@@ -355,7 +355,8 @@ class PPOBRPConfig:
     evae: EVAEConfig = field(default_factory=EVAEConfig)  # the pretraining when representation.evae is None
     evae_source: EVAESource = EVAESource.auto  # when representation.evae is None: shipped eVAE or pretraining
     eivae: EIVAEConfig = field(default_factory=EIVAEConfig)  # representation eivae's pretraining (cached by hash)
-    evae_cache: str = "outputs/evae_cache"  # pretrained eVAEs, one directory per config hash (evae-{hash}/evae.pt)
+    evae_cache: str = "outputs/evae_cache"  # pretrained eVAEs, one directory per env version and config hash
+    # (evae-v{N}-{hash}/evae.pt: evrl.rl.encoders.encoder_cache_dir)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     collector: CollectorConfig = field(default_factory=CollectorConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)

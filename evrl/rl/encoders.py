@@ -2,8 +2,9 @@
 
 A policy checkpoint embeds the eVAE it was trained with (:func:`evae_payload`: config, weights and the
 SHA-256 of the file they came from), so it loads anywhere without the original file. A pretrained eVAE is
-cached as ``{cache}/evae-{hash}/evae.pt``, the hash being that of its full :class:`~evrl.rl.config.EVAEConfig`:
-a later pretraining with other settings goes elsewhere, and a finished ``evae.pt`` is never rewritten.
+cached as ``{cache}/evae-v{N}-{hash}/evae.pt`` (:func:`encoder_cache_dir`: ``N`` the env version its flights came
+from, ``hash`` that of its full :class:`~evrl.rl.config.EVAEConfig`): a later pretraining with other settings or
+on another env version goes elsewhere, and a finished ``evae.pt`` is never rewritten.
 :func:`check_encoder_fits` refuses an env whose camera differs from the one the eVAE learnt from.
 """
 from __future__ import annotations
@@ -64,7 +65,8 @@ def check_encoder_fits(evae: dict, env: EnvConfig, rep: Representation, allow: t
 
 
 def pretrained_evae(cfg: EVAEConfig, cache: str | pathlib.Path, logger: LoggerConfig) -> pathlib.Path:
-    """The cached eVAE of ``cfg`` (``{cache}/evae-{hash}/evae.pt``), pretrained first when it is not there.
+    """The cached eVAE of ``cfg`` (``{cache}/evae-v{N}-{hash}/evae.pt``: :func:`encoder_cache_dir`), pretrained
+    first when it is not there.
 
     An interrupted pretraining resumes from its ``checkpoints/last.pt``; once it finishes, ``evae.pt`` is
     written once (atomically) and used from then on.
@@ -75,14 +77,25 @@ def pretrained_evae(cfg: EVAEConfig, cache: str | pathlib.Path, logger: LoggerCo
 
 
 def pretrained_eivae(cfg: EIVAEConfig, cache: str | pathlib.Path, logger: LoggerConfig) -> pathlib.Path:
-    """The cached EIVAE of ``cfg`` (``{cache}/eivae-{hash}/eivae.pt``), pretrained first, as :func:`pretrained_evae`."""
+    """The cached EIVAE of ``cfg`` (``{cache}/eivae-v{N}-{hash}/eivae.pt``), pretrained first, as
+    :func:`pretrained_evae`."""
     from evrl.rl.eivae_training import train_eivae
 
     return _pretrained(cfg, cache, logger, "eivae", train_eivae)
 
 
+def encoder_cache_dir(cfg: EVAEConfig | EIVAEConfig, cache: str | pathlib.Path, kind: str) -> pathlib.Path:
+    """Where the pretraining of ``cfg`` is cached: ``{cache}/{kind}-v{N}-{hash}``, ``N`` the env version its flights
+    are collected from (:attr:`~evrl.envs.drone.DroneObstacleEnv.VERSION`: another version's courses are other
+    data, so a cache from before a version bump is not reused) and ``hash`` the config's
+    (:func:`~evrl.rl.config.config_hash`)."""
+    from evrl.envs.drone import DroneObstacleEnv
+
+    return pathlib.Path(cache) / f"{kind}-v{DroneObstacleEnv.VERSION}-{config_hash(cfg)}"
+
+
 def _pretrained(cfg, cache, logger, kind: str, train) -> pathlib.Path:
-    run = pathlib.Path(cache) / f"{kind}-{config_hash(cfg)}"
+    run = encoder_cache_dir(cfg, cache, kind)
     final = run / f"{kind}.pt"
     if final.is_file():
         log.info("using the cached %s %s", kind, final)
