@@ -155,8 +155,12 @@ def _mean_se(values: Sequence[float]) -> str:
     m = sum(v) / len(v)
     if len(v) == 1:
         return f"{m:.2f}"
-    se = math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1) / len(v))
-    return f"{m:.2f} +- {se:.2f}"
+    return f"{m:.2f} +- {math.sqrt(_var_of_mean(v, m)):.2f}"
+
+
+def _var_of_mean(v: Sequence[float], m: float) -> float:
+    """The squared standard error of the mean ``m`` of ``v``: the sample variance over ``len(v)``."""
+    return sum((x - m) ** 2 for x in v) / (len(v) - 1) / len(v)
 
 
 def welch_difference(a: Sequence[float], b: Sequence[float]) -> tuple[float, float | None, float | None]:
@@ -168,8 +172,7 @@ def welch_difference(a: Sequence[float], b: Sequence[float]) -> tuple[float, flo
     ma, mb = sum(a) / len(a), sum(b) / len(b)
     if len(a) < 2 or len(b) < 2:
         return ma - mb, None, None
-    var = sum((x - ma) ** 2 for x in a) / (len(a) - 1) / len(a) + sum((x - mb) ** 2 for x in b) / (len(b) - 1) / len(b)
-    se = math.sqrt(var)
+    se = math.sqrt(_var_of_mean(a, ma) + _var_of_mean(b, mb))
     return ma - mb, (se if se > 0 else None), ((ma - mb) / se if se > 0 else None)
 
 
