@@ -56,6 +56,15 @@ def test_write_figure_writes_the_png_and_both_tables(tmp_path):
     assert "recipes/robustness.py x=1`" in again and "| eip |" not in again
 
 
+def test_the_per_run_table_keeps_the_figures_order_of_conditions(tmp_path):
+    fig = FIGURES["4f"]  # background rates 0, 1, 5, 10, 20, 50: as strings "10" sorts before "5"
+    rows = [{**_row("full", 0, 0.0, 5, 10, 60.0), "condition": c.env, "key": c.key} for c in reversed(fig.conditions)]
+    write_figure(rows, fig, tmp_path / "f.png", tmp_path / "f.md")
+    per_run = (tmp_path / "f.md").read_text().split("## Per run", 1)[1]
+    keys = [line.split(" | ")[2] for line in per_run.splitlines() if line.startswith("| full |")]
+    assert keys == [c.key for c in fig.conditions] == [f"background_rate_hz={v:g}" for v in (0, 1, 5, 10, 20, 50)]
+
+
 def test_labelled_runs_form_their_own_series_and_equal_labels_pool():
     """Two eVAEs under one representation: labels keep them apart; runs with one label pool as its seeds."""
     rows = [{**_row("full_notime", s, 0.0, k, 10, 60.0), "series": label}

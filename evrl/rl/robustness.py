@@ -277,7 +277,8 @@ def write_figure(rows: Sequence[dict], figure: Figure, png: str | pathlib.Path, 
                              f"{p['distance_se']:.1f} |")
     lines += ["", "## Per run", "", "| representation | train seed | condition | episodes | success | 95% CI | "
               "distance (m) | wall (s) |", "|---|---|---|---|---|---|---|---|"]
-    for r in sorted(rows, key=lambda r: (_series(r), r["train_seed"], r["key"])):
+    place = {c.key: i for i, c in enumerate(figure.conditions)}  # the figure's order (5 before 10), not the keys'
+    for r in sorted(rows, key=lambda r: (_series(r), r["train_seed"], place.get(r["key"], len(place)), r["key"])):
         lo, hi = r["success_ci95"]
         lines.append(f"| {_series(r)} | {r['train_seed']} | {r['key']} | {r['episodes']} | "
                      f"{r['success_rate']:.2f} | {lo:.2f}-{hi:.2f} | {r['mean_distance']:.1f} +- "
