@@ -19,7 +19,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from evrl.rl.evaluation import result_name
+from evrl.rl.evaluation import result_name, variance_of_mean
 
 
 def expand_runs(paths: Sequence[str | pathlib.Path]) -> list[pathlib.Path]:
@@ -155,12 +155,7 @@ def _mean_se(values: Sequence[float]) -> str:
     m = sum(v) / len(v)
     if len(v) == 1:
         return f"{m:.2f}"
-    return f"{m:.2f} +- {math.sqrt(_var_of_mean(v, m)):.2f}"
-
-
-def _var_of_mean(v: Sequence[float], m: float) -> float:
-    """The squared standard error of the mean ``m`` of ``v``: the sample variance over ``len(v)``."""
-    return sum((x - m) ** 2 for x in v) / (len(v) - 1) / len(v)
+    return f"{m:.2f} +- {math.sqrt(variance_of_mean(v, m)):.2f}"
 
 
 def welch_difference(a: Sequence[float], b: Sequence[float]) -> tuple[float, float | None, float | None]:
@@ -172,7 +167,7 @@ def welch_difference(a: Sequence[float], b: Sequence[float]) -> tuple[float, flo
     ma, mb = sum(a) / len(a), sum(b) / len(b)
     if len(a) < 2 or len(b) < 2:
         return ma - mb, None, None
-    se = math.sqrt(_var_of_mean(a, ma) + _var_of_mean(b, mb))
+    se = math.sqrt(variance_of_mean(a, ma) + variance_of_mean(b, mb))
     return ma - mb, (se if se > 0 else None), ((ma - mb) / se if se > 0 else None)
 
 

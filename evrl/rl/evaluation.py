@@ -41,6 +41,17 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
     return min(max(0.0, centre - half), p), max(min(1.0, centre + half), p)
 
 
+def variance_of_mean(values: Sequence[float], mean: float) -> float:
+    """The squared standard error of ``mean``, the mean of ``values`` (two or more): their sample variance over
+    their count.
+
+    Examples:
+        >>> variance_of_mean([1.0, 2.0, 3.0], 2.0)  # sample variance 1, over 3
+        0.3333333333333333
+    """
+    return sum((x - mean) ** 2 for x in values) / (len(values) - 1) / len(values)
+
+
 def summarize(success: Sequence[bool], distance: Sequence[float]) -> dict:
     """Episodes -> success rate with its 95% Wilson interval, mean distance with its standard error."""
     n = len(success)
@@ -48,7 +59,7 @@ def summarize(success: Sequence[bool], distance: Sequence[float]) -> dict:
         raise ValueError(f"success and distance must list the same episodes (> 0), got {n} and {len(distance)}.")
     k = int(sum(bool(s) for s in success))
     mean = sum(distance) / n
-    se = math.sqrt(sum((d - mean) ** 2 for d in distance) / (n - 1) / n) if n > 1 else float("nan")
+    se = math.sqrt(variance_of_mean(distance, mean)) if n > 1 else float("nan")
     low, high = wilson_interval(k, n)
     return {"success_rate": k / n, "success_ci95": [low, high], "mean_distance": mean, "mean_distance_se": se,
             "episodes": n}

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 
 from evrl.checkpoints import atomic_write_bytes, file_sha256
 from evrl.rl.comparison import results_page
-from evrl.rl.evaluation import wilson_interval
+from evrl.rl.evaluation import variance_of_mean, wilson_interval
 
 log = logging.getLogger(__name__)
 
@@ -198,7 +198,7 @@ class SeriesPoint:
         low, high = wilson_interval(k, n)
         s = len(rates)
         mean_d = sum(self.distances) / s
-        se_d = (math.sqrt(sum((d - mean_d) ** 2 for d in self.distances) / (s - 1) / s) if s > 1
+        se_d = (math.sqrt(variance_of_mean(self.distances, mean_d)) if s > 1
                 else self.distance_se[0])
         return {"seeds": s, "success": sum(rates) / s, "success_ci95": [low, high], "distance": mean_d,
                 "distance_se": se_d}
