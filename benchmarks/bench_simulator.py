@@ -127,7 +127,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    configs = [("64x64", 1, 64, 64), ("64x64", 64, 64, 64), ("346x260", 1, 260, 346)]
+    # one env; 8, the recipe's batch (ppo_brp.py steps env.num_envs=8 courses through one simulator); 64; DAVIS346
+    configs = [("64x64", 1, 64, 64), ("64x64", 8, 64, 64), ("64x64", 64, 64, 64), ("346x260", 1, 260, 346)]
     head = (f"{'scene':>8} {'size':>8} {'envs':>4} {'ev/px':>6} | {'numba env-fr/s':>14} {'Mev/s':>6} {'p50 ms':>7} "
             f"{'p99 ms':>7} | {'torch env-fr/s':>14} {'p99 ms':>7} | {'baseline env-fr/s':>17} {'Mev/s':>6} | "
             f"{'ratio':>6} {'vs torch':>8}")
@@ -135,14 +136,14 @@ def main() -> None:
     print("-" * len(head))
     for scene, make in (("edges", moving_edges), ("texture", moving_texture)):
         for name, n_env, h, w in configs:
-            frames = make(args.frames if n_env == 1 else max(20, args.frames // 8), n_env, h, w)
+            frames = make(args.frames if n_env < 64 else max(20, args.frames // 8), n_env, h, w)
             fast, ref, base = bench_ours(frames, "numba"), bench_ours(frames, "torch"), bench_baseline(frames)
             print(f"{scene:>8} {name:>8} {n_env:>4} {fast['ev_px']:>6.3f} | {fast['env_frames_s']:>14.0f} "
                   f"{fast['events_s'] / 1e6:>6.2f} {fast['p50_ms']:>7.3f} {fast['p99_ms']:>7.3f} | "
                   f"{ref['env_frames_s']:>14.0f} {ref['p99_ms']:>7.3f} | {base['env_frames_s']:>17.0f} "
                   f"{base['events_s'] / 1e6:>6.2f} | {fast['env_frames_s'] / base['env_frames_s']:>5.2f}x "
                   f"{fast['env_frames_s'] / ref['env_frames_s']:>7.1f}x")
-    print(f"(torch threads: {args.threads}; {args.frames} frames at 1 env, {max(20, args.frames // 8)} at 64 envs; "
+    print(f"(torch threads: {args.threads}; {args.frames} frames at 1 and 8 envs, {max(20, args.frames // 8)} at 64; "
           "ours: the EventSimulator env step path, sorted, noise off; baseline: numba count + fill per pixel, "
           "sorted, single-threaded, no TorchRL)")
 

@@ -325,9 +325,10 @@ T2 = torch.tensor([[0.0], [0.01]], dtype=torch.float64)
         (torch.rand(2, 4, 4), torch.zeros(2, 3, dtype=torch.float64), r"'time' must be a float tensor of shape \(2, 1\)"),
     ],
 )
-def test_bad_input_is_a_clear_error(pixels, time, match):
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_bad_input_is_a_clear_error(pixels, time, match, backend):
     with pytest.raises(ValueError, match=match):
-        EventSimulator(0.2)(_td(pixels, time))
+        EventSimulator(0.2, backend=backend)(_td(pixels, time))
 
 
 def test_bad_arguments_are_clear_errors():
@@ -373,8 +374,8 @@ def _stepped(backend, log_frames, n_env, reset_at=(), **kw):
     return out, sim._state
 
 
-@pytest.mark.parametrize("kw", [{}, {"threshold_off": 0.3}, {"leak_rate_hz": 5.0}, {"threshold_sigma": 0.1},
-                                {"intensity_response": "linlog"}])
+@pytest.mark.parametrize("kw", [{}, {"threshold_off": 0.3}, {"leak_rate_hz": 5.0}, {"leak_rate_hz": 0.7},
+                                {"threshold_sigma": 0.1}, {"intensity_response": "linlog"}])
 def test_numba_step_equals_the_torch_reference_bit_for_bit(kw):
     log_frames = torch.stack([_random_walk(25, 16, 12, seed=s) for s in range(3)], 1) - 1.5  # [T, 3, H, W]
     ref, ref_state = _stepped("torch", log_frames, 3, reset_at=(9,), **kw)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Unbounded
@@ -224,16 +225,12 @@ class EventSimulator(Transform):
                 f"frame size changed from {tuple(state.last_log.shape)} to {tuple(log_i.shape)} (envs, pixels) "
                 "without a reset."
             )
+        if self._uses_kernel(log_i):
+            return self._kernel_step(state, log_i, t1, width)
         t0 = state.t
         dt = t1 - t0
         if (dt <= 0).any():
-            bad = int(torch.nonzero(dt <= 0)[0])
-            raise ValueError(
-                f"'time' must increase strictly within an episode: env {bad} went from {float(t0[bad])} s "
-                f"to {float(t1[bad])} s."
-            )
-        if self._uses_kernel(log_i):
-            return self._kernel_step(state, log_i, t0, t1, width)
+            raise self._time_error(t0, t1, int(torch.nonzero(dt <= 0)[0]))
         s = self._sensor
         c_on, c_off = s["c_on"], s["c_off"]
         leak = (self.leak_rate_hz * dt.float())[:, None] * c_on if self.leak_rate_hz > 0 else None
@@ -297,7 +294,9 @@ class EventSimulator(Transform):
 
     def _uses_kernel(self, log_i: torch.Tensor) -> bool:
         """The numba step serves the CPU without refractory period or shot / hot-pixel noise."""
-        return self.backend != "torch" and log_i.device.type == "cpu" and not self._torch_only_options()
+        hot = self.hot_pixel_rate_hz > 0 and self.hot_pixel_fraction > 0  # _torch_only_options, without its list
+        return (self.backend != "torch" and log_i.device.type == "cpu" and not self.refractory_s > 0
+                and not self.shot_noise_rate_hz > 0 and not hot)
 
     def _torch_only_options(self) -> list[str]:
         return [name for name, on in (("refractory_s", self.refractory_s > 0),
@@ -305,18 +304,31 @@ class EventSimulator(Transform):
                                       ("hot_pixel_rate_hz", self.hot_pixel_rate_hz > 0 and self.hot_pixel_fraction > 0))
                 if on]
 
-    def _kernel_step(self, state: _SensorState, log_i: torch.Tensor, t0: torch.Tensor, t1: torch.Tensor, width: int):
+    @staticmethod
+    def _time_error(t0, t1, bad: int) -> ValueError:
+        return ValueError(f"'time' must increase strictly within an episode: env {bad} went from {float(t0[bad])} s "
+                          f"to {float(t1[bad])} s.")
+
+    def _kernel_step(self, state: _SensorState, log_i: torch.Tensor, t1: torch.Tensor, width: int):
+        """The numba step. Its few small per-env numbers (times, leak) are numpy arrays: at one 64x64 env the
+        step's kernel takes ~20 us, and each torch op on a one-element tensor a few us more."""
         n_env = log_i.shape[0]
+        t0, t1 = state.t.numpy(), t1.numpy()
         dt = t1 - t0
-        s = self._sensor
-        leak = (self.leak_rate_hz * dt.float()) if self.leak_rate_hz > 0 else torch.zeros(n_env)
+        if (dt <= 0).any():
+            raise self._time_error(t0, t1, int(np.flatnonzero(dt <= 0)[0]))
+        if self.leak_rate_hz > 0:  # as the torch path's float32 (rate * dt.float())
+            leak = np.float32(self.leak_rate_hz) * dt.astype(np.float32)
+        else:
+            leak = np.zeros(n_env, np.float32)
         values, offsets = simulator_kernels.step(
-            log_i.contiguous(), state.last_log, state.ref, *self._kernel_thresholds(s), leak.contiguous(), _LEVEL_TOL,
-            t0.contiguous(), dt.contiguous(), width, self.max_events_per_step * n_env)
+            log_i.contiguous(), state.last_log, state.ref, *self._kernel_thresholds(self._sensor), leak, _LEVEL_TOL,
+            t0, dt, width, self.max_events_per_step * n_env)
         if offsets is None:
             raise self._over_budget(values, n_env)
-        state.t = t1.clone()
-        return values, offsets, torch.stack([t0, t1], -1)
+        window = torch.from_numpy(np.stack([t0, t1], -1))
+        state.t = window[:, 1].clone()
+        return values, offsets, window
 
     def _kernel_thresholds(self, s: dict) -> tuple:
         """``c_on, c_off, 1 / c_on, -1 / c_off`` as flat numpy arrays, made once per sensor draw (a restored
@@ -378,7 +390,7 @@ class EventSimulator(Transform):
                 f"batch of {log_i.shape[0]} envs does not match the {self._state.t.shape[0]} envs seen at reset."
             )
         values, offsets, window = self._step_events(self._state, log_i, t1, width)
-        self._last = (values, offsets, window)
+        object.__setattr__(self, "_last", (values, offsets, window))  # a tuple: not nn.Module's ~2 us setattr
         return self._write(next_tensordict, values, offsets, window)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:

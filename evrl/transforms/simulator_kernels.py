@@ -41,9 +41,13 @@ def _count(log_i, ref, c_on, inv_c_on, neg_inv_c_off, leak, tol, counts):
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
-def _fill(log_i, last_log, ref, c_on, c_off, leak, counts, starts, keys, codes):
-    """Write each crossing's quantised time ``keys`` and code ``pixel << 1 | on`` into its env's segment
-    (``starts`` ``[N + 1]``), sort each segment by time (stable), and advance ``ref`` and ``last_log``."""
+def _fill(log_i, last_log, ref, c_on, c_off, leak, counts, starts, code_bits, packed):
+    """Write each crossing as one int64, its quantised time above ``code_bits`` bits of its code ``pixel << 1 | on``,
+    into its env's segment (``starts`` ``[N + 1]``), sort each segment, and advance ``ref`` and ``last_log``.
+
+    Sorting the packed numbers orders by time and, within one time, by pixel: the order a stable sort by time
+    gives the crossings written in pixel order (one pixel's crossings at one time are the same event), in one
+    plain sort of one array instead of an argsort and two gathers."""
     n_env, n_pix = log_i.shape
     for e in prange(n_env):
         i = starts[e]
@@ -63,13 +67,9 @@ def _fill(log_i, last_log, ref, c_on, c_off, leak, counts, starts, keys, codes):
             base = np.float64(np.float32(-a * inv))
             for k in range(1, abs(n) + 1):
                 frac = min(max(base + k * alpha, 0.0), 1.0)
-                keys[i] = np.int64(np.rint(frac * _SCALE))
-                codes[i] = (p << 1) | (1 if on else 0)
+                packed[i] = (np.int64(np.rint(frac * _SCALE)) << code_bits) | (p << 1) | (1 if on else 0)
                 i += 1
-        seg = slice(starts[e], starts[e + 1])
-        order = np.argsort(keys[seg], kind="mergesort")
-        keys[seg] = keys[seg][order]
-        codes[seg] = codes[seg][order]
+        packed[starts[e]:starts[e + 1]].sort()
         for p in range(n_pix):
             n = counts[e, p]
             r = ref[e, p]
@@ -84,14 +84,16 @@ def _fill(log_i, last_log, ref, c_on, c_off, leak, counts, starts, keys, codes):
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
-def _decode(keys, codes, starts, t0, dt, width, values):
+def _decode(packed, code_bits, starts, t0, dt, width, values):
+    mask = (np.int64(1) << code_bits) - 1
     for e in prange(starts.size - 1):
         for i in range(starts[e], starts[e + 1]):
-            pix = codes[i] >> 1
+            code = packed[i] & mask
+            pix = code >> 1
             values[i, 0] = np.float32(pix % width)
             values[i, 1] = np.float32(pix // width)
-            values[i, 2] = np.float32(t0[e] + (keys[i] * (1.0 / _SCALE)) * dt[e])
-            values[i, 3] = np.float32(1.0) if codes[i] & 1 else np.float32(-1.0)
+            values[i, 2] = np.float32(t0[e] + ((packed[i] >> code_bits) * (1.0 / _SCALE)) * dt[e])
+            values[i, 3] = np.float32(1.0) if code & 1 else np.float32(-1.0)
 
 
 # Serial twins (prange runs as range) for small batches: a parallel region wakes the pool's threads and, on a
@@ -114,11 +116,13 @@ def _step(log_i, last_log, ref, c_on, c_off, inv_c_on, neg_inv_c_off, leak, tol,
     total = starts[-1]
     if total > budget:
         return total, np.empty((0, 4), np.float32), starts
-    keys = np.empty(total, np.int64)
-    codes = np.empty(total, np.int64)
-    _fill(log_i, last_log, ref, c_on, c_off, leak, counts, starts, keys, codes)
+    code_bits = 1
+    while (np.int64(1) << code_bits) < 2 * n_pix:  # the bits of the largest code, (n_pix - 1) << 1 | 1
+        code_bits += 1
+    packed = np.empty(total, np.int64)
+    _fill(log_i, last_log, ref, c_on, c_off, leak, counts, starts, code_bits, packed)
     values = np.empty((total, 4), np.float32)
-    _decode(keys, codes, starts, t0, dt, width, values)
+    _decode(packed, code_bits, starts, t0, dt, width, values)
     return total, values, starts
 
 
@@ -127,22 +131,24 @@ _step_serial = serial_twin(_step, {"_count": _count_serial, "_fill": _fill_seria
 
 
 def step(log_i: torch.Tensor, last_log: torch.Tensor, ref: torch.Tensor, c_on: np.ndarray, c_off: np.ndarray,
-         inv_c_on: np.ndarray, neg_inv_c_off: np.ndarray, leak: torch.Tensor, tol: float, t0: torch.Tensor,
-         dt: torch.Tensor, width: int, budget: int):
-    """One simulator step for ``N`` envs (``log_i``, ``last_log``, ``ref`` ``[N, P]`` float32, updated in place;
-    thresholds ``[P]`` and their ``1 / c_on``, ``-1 / c_off`` as float32 numpy arrays (the sensor's, made once);
-    ``leak`` ``[N]`` (leak rate x dt, 0: none); ``t0``, ``dt`` ``[N]`` float64).
+         inv_c_on: np.ndarray, neg_inv_c_off: np.ndarray, leak: np.ndarray, tol: float, t0: np.ndarray,
+         dt: np.ndarray, width: int, budget: int):
+    """One simulator step for ``N`` envs (``log_i``, ``last_log``, ``ref`` ``[N, P]`` float32 tensors, updated in
+    place; thresholds ``[P]`` and their ``1 / c_on``, ``-1 / c_off`` as float32 numpy arrays (the sensor's, made
+    once); ``leak`` ``[N]`` float32 numpy (leak rate x dt, 0: none); ``t0``, ``dt`` ``[N]`` float64 numpy).
 
     Returns ``(values [E, 4], offsets [N + 1])``, or ``(number of events, None)`` without touching the state when
     the step would emit more than ``budget`` events (the caller raises)."""
     n_env, n_pix = log_i.shape
+    if n_pix > 2 ** (61 - _FRAC_BITS):  # the packed sort key: the time's _FRAC_BITS + 1 bits, then the code's
+        raise ValueError(f"the numba step packs time and pixel into one int64: {n_pix} pixels per frame are over "
+                         f"its {2 ** (61 - _FRAC_BITS)}; use backend='torch'.")
     parallel = n_env * n_pix >= PARALLEL_PIXELS and n_env > 1 and torch.get_num_threads() > 1
     if parallel:
         size_numba_pool()  # numba's pool sized as torch's
     kernel = _step if parallel else _step_serial
     total, values, starts = kernel(log_i.numpy(), last_log.numpy(), ref.numpy(), c_on, c_off, inv_c_on,
-                                   neg_inv_c_off, leak.numpy(), np.float32(tol), t0.numpy(), dt.numpy(), int(width),
-                                   int(budget))
+                                   neg_inv_c_off, leak, np.float32(tol), t0, dt, int(width), int(budget))
     if total > budget:
         return int(total), None
     return torch.from_numpy(values), torch.from_numpy(starts)
