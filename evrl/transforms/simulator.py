@@ -294,9 +294,7 @@ class EventSimulator(Transform):
 
     def _uses_kernel(self, log_i: torch.Tensor) -> bool:
         """The numba step serves the CPU without refractory period or shot / hot-pixel noise."""
-        hot = self.hot_pixel_rate_hz > 0 and self.hot_pixel_fraction > 0  # _torch_only_options, without its list
-        return (self.backend != "torch" and log_i.device.type == "cpu" and not self.refractory_s > 0
-                and not self.shot_noise_rate_hz > 0 and not hot)
+        return self.backend != "torch" and log_i.device.type == "cpu" and not self._torch_only_options()
 
     def _torch_only_options(self) -> list[str]:
         return [name for name, on in (("refractory_s", self.refractory_s > 0),
@@ -390,7 +388,7 @@ class EventSimulator(Transform):
                 f"batch of {log_i.shape[0]} envs does not match the {self._state.t.shape[0]} envs seen at reset."
             )
         values, offsets, window = self._step_events(self._state, log_i, t1, width)
-        object.__setattr__(self, "_last", (values, offsets, window))  # a tuple: not nn.Module's ~2 us setattr
+        self._last = (values, offsets, window)
         return self._write(next_tensordict, values, offsets, window)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
