@@ -103,6 +103,9 @@ def _segment_max(table, rows, t, offsets, frequency, use_time, blocks, out):
         out[w, 2 * a + 1:2 * b:2] = acc_c
 
 
+# The argmax kernel keeps each job's winners in int32 locals and updates them (and the maxima) with selects, never
+# a conditional store: LLVM then vectorises the loop over channels (the branchy form did not: 1.75x slower on 50
+# windows x 2000 events x 1024 channels with the time code, the same maxima and winners).
 @njit(parallel=True, fastmath=_FASTMATH, cache=True)
 def _segment_argmax(table, rows, t, offsets, frequency, use_time, blocks, out, arg):
     half = table.shape[1] // 2
@@ -112,26 +115,29 @@ def _segment_argmax(table, rows, t, offsets, frequency, use_time, blocks, out, a
         w = job // blocks
         a = (job % blocks) * size
         b = min(a + size, half)
+        n = b - a
         acc_s, acc_c = out[w, 2 * a:2 * b:2].copy(), out[w, 2 * a + 1:2 * b:2].copy()
-        arg_s, arg_c = arg[w, 2 * a:2 * b:2].copy(), arg[w, 2 * a + 1:2 * b:2].copy()
+        arg_s, arg_c = np.empty(n, np.int32), np.empty(n, np.int32)
+        for i in range(n):
+            arg_s[i], arg_c[i] = arg[w, 2 * (a + i)], arg[w, 2 * (a + i) + 1]
         freq = frequency[a:b]
         for e in range(offsets[w], offsets[w + 1]):
             row_s, row_c = table[rows[e], a:b], table[rows[e], half + a:half + b]
             te = t[e]
-            for i in range(b - a):
+            ei = np.int32(e)
+            for i in range(n):
                 s, c = _sincos(te * freq[i])
                 vs = row_s[i] + (s if use_time else zero)
                 vc = row_c[i] + (c if use_time else zero)
-                if vs > acc_s[i]:
-                    acc_s[i] = vs
-                    arg_s[i] = e
-                if vc > acc_c[i]:
-                    acc_c[i] = vc
-                    arg_c[i] = e
+                up_s, up_c = vs > acc_s[i], vc > acc_c[i]
+                acc_s[i] = vs if up_s else acc_s[i]
+                arg_s[i] = ei if up_s else arg_s[i]
+                acc_c[i] = vc if up_c else acc_c[i]
+                arg_c[i] = ei if up_c else arg_c[i]
         out[w, 2 * a:2 * b:2] = acc_s
         out[w, 2 * a + 1:2 * b:2] = acc_c
-        arg[w, 2 * a:2 * b:2] = arg_s
-        arg[w, 2 * a + 1:2 * b:2] = arg_c
+        for i in range(n):
+            arg[w, 2 * (a + i)], arg[w, 2 * (a + i) + 1] = arg_s[i], arg_c[i]
 
 
 @njit(cache=True)
@@ -220,7 +226,11 @@ def segment_max(table: torch.Tensor, rows: torch.Tensor, t: torch.Tensor, offset
 def segment_argmax(table: torch.Tensor, rows: torch.Tensor, t: torch.Tensor, offsets: torch.Tensor,
                    frequency: torch.Tensor, use_time: bool, out: torch.Tensor, arg: torch.Tensor) -> None:
     """:func:`segment_max` that also records in ``arg`` ``[N, C]`` (int64, ``-1`` initially) the event that
-    attains each maximum (the first in table order on ties); entries where no event beats ``out`` stay."""
+    attains each maximum (the first in table order on ties); entries where no event beats ``out`` stay.
+    The kernel counts events in int32: a call takes fewer than 2^31 events (32 GiB of event values)."""
+    if rows.shape[0] >= 2 ** 31:
+        raise ValueError(f"segment_argmax takes fewer than 2**31 events per call, got {rows.shape[0]}; "
+                         f"split the batch of {out.shape[0]} windows.")
     args = (table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), frequency.numpy(), use_time)
     serial = _serial(rows.shape[0] * table.shape[1])
     kernel = _segment_argmax_serial if serial else _segment_argmax
