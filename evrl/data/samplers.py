@@ -88,8 +88,8 @@ class FixedCountWindows(_WindowSampler):
         pick = torch.randint(self.valid_starts.numel(), (self.batch_size,), generator=self.generator)
         start = self.valid_starts[pick]
         count = torch.full((self.batch_size,), self.num_events, dtype=torch.int64)
-        t_us = self.key & ((1 << 40) - 1)
-        return self._gather(start, count, torch.stack([t_us[start], t_us[start + self.num_events - 1]], -1))
+        ends = self.key[torch.stack([start, start + self.num_events - 1], -1)]  # [batch, 2]: the first, last event
+        return self._gather(start, count, ends & ((1 << 40) - 1))  # their times (us): the key's low 40 bits
 
 
 class FixedTimeWindows(_WindowSampler):
