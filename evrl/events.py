@@ -84,7 +84,40 @@ def from_csr(values: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
         (3, [0, 2, 2, 5])
     """
     _check_csr(values, offsets)
-    return torch.nested.nested_tensor_from_jagged(values, offsets)
+    return _jagged(values, offsets)
+
+
+def _jagged_direct():
+    """torch's jagged ``NestedTensor`` class when constructing it directly gives what ``nested_tensor_from_jagged``
+    gives (checked once on a small table), else ``None``.
+
+    ``nested_tensor_from_jagged`` builds a view through the dispatcher (~170 us on this CPU, torch 2.13: the
+    simulator's largest cost after its kernel in a batched env step); the class's constructor builds the same
+    tensor over the same ``values`` and ``offsets`` in ~35 us. It is torch's internal API, so it is used only where
+    it is shown equal here, and only for tables that need no autograd (a view keeps the graph to ``values``)."""
+    try:
+        from torch.nested._internal.nested_tensor import NestedTensor
+        values, offsets = torch.arange(12.0).reshape(3, 4), torch.tensor([0, 1, 1, 3])
+        ref, fast = torch.nested.nested_tensor_from_jagged(values, offsets), NestedTensor(values, offsets)
+        same = (type(fast) is type(ref) and fast.layout == ref.layout and fast.shape[0] == ref.shape[0]
+                and fast.dim() == ref.dim() and fast.values().data_ptr() == values.data_ptr()
+                and fast.offsets() is offsets
+                and fast._ragged_idx == ref._ragged_idx and fast.stride()[1:] == ref.stride()[1:]
+                and all(torch.equal(a, b) for a, b in zip(fast.unbind(), ref.unbind())))
+    except Exception as err:  # a torch without the class, or one whose constructor changed
+        log.debug("nested tensors through nested_tensor_from_jagged: %s", err)
+        return None
+    return NestedTensor if same else None
+
+
+_NESTED_TENSOR = _jagged_direct()
+
+
+def _jagged(values: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+    """The jagged nested tensor ``[N, j, 4]`` over ``values`` and ``offsets`` (checked by the caller)."""
+    if _NESTED_TENSOR is None or values.requires_grad:
+        return torch.nested.nested_tensor_from_jagged(values, offsets)
+    return _NESTED_TENSOR(values, offsets)
 
 
 def to_csr(events: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -116,7 +149,7 @@ def pack(values: torch.Tensor, offsets: torch.Tensor, batch_shape: Sequence[int]
     if len(batch_shape) == 1:
         if n != batch_shape[0]:
             raise ValueError(f"batch_shape {batch_shape} does not match the {n} segments of offsets.")
-        return torch.nested.nested_tensor_from_jagged(values, offsets) if checked else from_csr(values, offsets)
+        return _jagged(values, offsets) if checked else from_csr(values, offsets)
     raise ValueError(
         f"a single tensor cannot carry ragged events for batch_shape {batch_shape} (2 or more dims); "
         "use evrl.events.pack_into, which builds a lazy stack, or export padded events (PadEvents)."

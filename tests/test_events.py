@@ -31,6 +31,23 @@ def test_nested_carrier_is_zero_copy_and_round_trips():
     assert td[1]["events"].shape == (0, 4)
 
 
+def test_the_direct_nested_constructor_gives_torchs_jagged_tensor():
+    """The carrier is built with torch's NestedTensor class directly (~5x cheaper on the pinned torch) only where it
+    equals nested_tensor_from_jagged's: the same class, shape, segments and storage; tables needing autograd
+    take torch's public function (a view keeps the graph)."""
+    assert ev._NESTED_TENSOR is not None  # the pinned torch (2.13) passes the import-time check
+    values, offsets = _table([3, 0, 5, 1])
+    fast, ref = ev.pack(values, offsets, [4], checked=True), torch.nested.nested_tensor_from_jagged(values, offsets)
+    assert type(fast) is type(ref) and fast.shape[0] == ref.shape[0] == 4 and fast.layout == torch.jagged
+    assert fast.values().data_ptr() == values.data_ptr() and fast.offsets() is offsets
+    assert all(torch.equal(a, b) for a, b in zip(fast.unbind(), ref.unbind()))
+    td = TensorDict(events=fast, batch_size=[4])
+    assert torch.equal(td[2]["events"], values[3:8]) and td[1]["events"].shape == (0, 4)
+    grad = values.clone().requires_grad_()
+    ev.from_csr(grad, offsets).values().sum().backward()  # the public view: the gradient reaches the table
+    assert torch.equal(grad.grad, torch.ones_like(values))
+
+
 def test_pack_handles_unbatched_and_multidim_batches():
     values, offsets = _table([4])
     assert ev.pack(values, offsets, ()).shape == (4, 4)

@@ -422,3 +422,22 @@ def test_numba_backend_refuses_what_it_does_not_model():
     with pytest.raises(ValueError, match="backend must be one of"):
         EventSimulator(0.2, backend="fast")
     assert not EventSimulator(0.2, shot_noise_rate_hz=1.0)._uses_kernel(torch.zeros(1, 4))  # auto: torch for noise
+
+
+def test_rgb8_luminance_kernel_equals_the_float_path_on_every_colour():
+    """uint8 RGB frames take a fused table kernel; on all 2^24 colours it gives, bit for bit, the float path's
+    ``(r w_r + g w_g) + b w_b`` of ``u8 / 255`` (so the events do not depend on how a renderer hands its frames
+    over), which is also the per-channel sum written out here."""
+    from evrl.transforms._common import BT601, luminance
+
+    v = torch.arange(2 ** 24, dtype=torch.int64)
+    rgb = torch.stack([v >> 16, (v >> 8) & 255, v & 255], -1).to(torch.uint8).reshape(4096, 4096, 3)
+    fused = luminance(rgb, 0)
+    c = rgb.float() / 255.0
+    w = torch.tensor(BT601, dtype=torch.float32)
+    assert fused.dtype == torch.float32 and fused.shape == (4096, 4096)
+    assert torch.equal(fused, luminance(c, 0))
+    assert torch.equal(fused, (c[..., 0] * w[0] + c[..., 1] * w[1]) + c[..., 2] * w[2])
+    batched = luminance(rgb[:6].reshape(2, 3, 64, 64, 3), 2)  # batch dims and a non-contiguous view
+    assert batched.shape == (2, 3, 64, 64) and torch.equal(batched, fused[:6].reshape(2, 3, 64, 64))
+    assert torch.equal(luminance(rgb[:, ::2], 0), fused[:, ::2])

@@ -5,12 +5,24 @@ import math
 import numbers
 
 import torch
+from numba import njit
 from tensordict import TensorDictBase
 
 from evrl.events import counts_to_offsets
 
 # ITU-R BT.601 luma weights.
 BT601 = (0.299, 0.587, 0.114)
+_BT601 = torch.tensor(BT601, dtype=torch.float32)
+# Luminance of uint8 RGB is ``(r w_r + g w_g) + b w_b`` on ``c = u8 / 255``, all float32: each channel's product
+# takes one of 256 values, tabled here with the same torch ops as the float path, so the fused kernel below sums
+# the same three float32 numbers in the same order (bit for bit the torch path's; tested on all 2^24 colours).
+_RGB8_TABLE = ((torch.arange(256, dtype=torch.float32) / 255.0)[None] * _BT601[:, None]).contiguous().numpy()
+
+
+@njit(cache=True)
+def _rgb8_luminance(rgb, table, out):
+    for i in range(rgb.shape[0]):
+        out[i] = (table[0, rgb[i, 0]] + table[1, rgb[i, 1]]) + table[2, rgb[i, 2]]
 
 
 def luminance(pixels: torch.Tensor, batch_dims: int, key: str = "pixels") -> torch.Tensor:
@@ -24,6 +36,11 @@ def luminance(pixels: torch.Tensor, batch_dims: int, key: str = "pixels") -> tor
     if pixels.shape[batch_dims] == 0 or pixels.shape[batch_dims + 1] == 0:
         raise ValueError(f"{key!r} frames must have at least one pixel, got shape {tuple(pixels.shape)}.")
     if pixels.dtype == torch.uint8:
+        if nd == 3 and pixels.device.type == "cpu":  # the fused table kernel: one pass, no float copies
+            rgb = pixels.reshape(-1, 3).contiguous()
+            out = torch.empty(rgb.shape[0], dtype=torch.float32)
+            _rgb8_luminance(rgb.numpy(), _RGB8_TABLE, out.numpy())
+            return out.reshape(pixels.shape[:-1])
         img = pixels.to(torch.float32) / 255.0
     elif pixels.dtype.is_floating_point:
         img = pixels.to(torch.float32)
@@ -37,9 +54,9 @@ def luminance(pixels: torch.Tensor, batch_dims: int, key: str = "pixels") -> tor
             )
     else:
         raise ValueError(f"{key!r} must be uint8 or floating point, got dtype {pixels.dtype}.")
-    if nd == 3:
-        w = torch.tensor(BT601, dtype=img.dtype, device=img.device)
-        img = img @ w
+    if nd == 3:  # per channel, not a matmul: a BLAS dot may fuse or reorder the sum (then no kernel could match)
+        w = _BT601.to(img.device)
+        img = (img[..., 0] * w[0] + img[..., 1] * w[1]) + img[..., 2] * w[2]
     return img
 
 
