@@ -10,7 +10,9 @@ step: luminance, log, events sorted in time, packed as a nested tensor; noise of
 simulator in the style of Prophesee's CPU video-to-event converter, written here with numba: per frame a
 count pass and a fill pass over the pixels (log, threshold crossings, linearly interpolated times), then a
 sort by time, one env after the other (single-threaded), on the same frames and threshold: equal work, no
-TorchRL around it. ``ratio`` is our numba path's env-frames/s over the baseline's.
+TorchRL around it. ``ratio`` is our numba path's env-frames/s over the baseline's. ``kernel`` times the same
+work without the transform (torch's log and the numba step on bare arrays): what is left between the two ratios is
+the TorchRL transform's fixed cost per call (input checks, sensor state, the TensorDict and its event carrier).
 """
 from __future__ import annotations
 
@@ -23,7 +25,8 @@ from tensordict import TensorDict
 
 from numba import njit
 
-from evrl.transforms import EventSimulator
+from evrl.transforms import EventSimulator, simulator_kernels
+from evrl.transforms.simulator import _LEVEL_TOL
 
 
 def moving_edges(n_frames: int, n_envs: int, h: int, w: int) -> torch.Tensor:
@@ -70,6 +73,28 @@ def bench_ours(frames: torch.Tensor, backend: str, hz: float = 200.0):
         "p50_ms": float(np.percentile(lat, 50) * 1e3),
         "p99_ms": float(np.percentile(lat, 99) * 1e3),
     }
+
+
+def bench_kernel(frames: torch.Tensor, hz: float = 200.0, c: float = 0.2, eps: float = 1e-3):
+    """Our step without the transform around it: torch's log of the frame and the numba step
+    (``simulator_kernels.step``) on bare arrays, no TensorDict, no checks: the same work as the baseline's."""
+    n_t, n_env = frames.shape[:2]
+    flat = frames.reshape(n_t, n_env, -1)
+    ref = torch.log(flat[0] + eps)
+    last = ref.clone()
+    n_pix = flat.shape[-1]
+    thresholds = (np.full(n_pix, c, np.float32), np.full(n_pix, c, np.float32),
+                  np.full(n_pix, 1 / np.float32(c), np.float32), np.full(n_pix, -1 / np.float32(c), np.float32))
+    leak, dt = np.zeros(n_env, np.float32), np.full(n_env, 1 / hz)
+    lat = []
+    for i in range(1, n_t):
+        t0 = time.perf_counter()
+        log_i = torch.log(flat[i] + eps)
+        simulator_kernels.step(log_i, last, ref, *thresholds, leak, _LEVEL_TOL, np.full(n_env, (i - 1) / hz), dt,
+                               frames.shape[-1], 2 ** 40)
+        lat.append(time.perf_counter() - t0)
+    lat = np.asarray(lat[5:])
+    return {"env_frames_s": n_env * len(lat) / lat.sum()}
 
 
 @njit(cache=True)
@@ -131,21 +156,24 @@ def main() -> None:
     configs = [("64x64", 1, 64, 64), ("64x64", 8, 64, 64), ("64x64", 64, 64, 64), ("346x260", 1, 260, 346)]
     head = (f"{'scene':>8} {'size':>8} {'envs':>4} {'ev/px':>6} | {'numba env-fr/s':>14} {'Mev/s':>6} {'p50 ms':>7} "
             f"{'p99 ms':>7} | {'torch env-fr/s':>14} {'p99 ms':>7} | {'baseline env-fr/s':>17} {'Mev/s':>6} | "
-            f"{'ratio':>6} {'vs torch':>8}")
+            f"{'ratio':>6} {'vs torch':>8} | {'kernel env-fr/s':>15} {'ratio':>6}")
     print(head)
     print("-" * len(head))
     for scene, make in (("edges", moving_edges), ("texture", moving_texture)):
         for name, n_env, h, w in configs:
             frames = make(args.frames if n_env < 64 else max(20, args.frames // 8), n_env, h, w)
             fast, ref, base = bench_ours(frames, "numba"), bench_ours(frames, "torch"), bench_baseline(frames)
+            kernel = bench_kernel(frames)
             print(f"{scene:>8} {name:>8} {n_env:>4} {fast['ev_px']:>6.3f} | {fast['env_frames_s']:>14.0f} "
                   f"{fast['events_s'] / 1e6:>6.2f} {fast['p50_ms']:>7.3f} {fast['p99_ms']:>7.3f} | "
                   f"{ref['env_frames_s']:>14.0f} {ref['p99_ms']:>7.3f} | {base['env_frames_s']:>17.0f} "
                   f"{base['events_s'] / 1e6:>6.2f} | {fast['env_frames_s'] / base['env_frames_s']:>5.2f}x "
-                  f"{fast['env_frames_s'] / ref['env_frames_s']:>7.1f}x")
+                  f"{fast['env_frames_s'] / ref['env_frames_s']:>7.1f}x | {kernel['env_frames_s']:>15.0f} "
+                  f"{kernel['env_frames_s'] / base['env_frames_s']:>5.2f}x")
     print(f"(torch threads: {args.threads}; {args.frames} frames at 1 and 8 envs, {max(20, args.frames // 8)} at 64; "
           "ours: the EventSimulator env step path, sorted, noise off; baseline: numba count + fill per pixel, "
-          "sorted, single-threaded, no TorchRL)")
+          "sorted, single-threaded, no TorchRL; kernel: our torch log + numba step on bare arrays, the transform's "
+          "checks, state and TensorDict left out, its ratio over the baseline's)")
 
 
 if __name__ == "__main__":

@@ -215,6 +215,44 @@ def test_kernel_sincos_accuracy():
     assert np.abs(c - np.cos(x.astype(np.float64))).max() < 2e-7
 
 
+@pytest.mark.parametrize("parallel", [False, True])
+def test_segment_argmax_kernel_finds_the_first_winner_as_brute_force(parallel):
+    """The training kernel's winners against a brute-force max over each window's events: small-integer rows give
+    many exact ties (the first event wins), a window's channels that no event beats keep -1, an empty window keeps
+    everything; with the time code its maxima equal the inference kernel's and each winner's value is the max."""
+    from evrl.modules import context_kernels as k
+
+    g = torch.Generator().manual_seed(3)
+    natural = torch.randint(-3, 3, (7, 32), generator=g).float()
+    rows = torch.randint(0, 7, (60,), generator=g)
+    offsets = torch.tensor([0, 25, 25, 60])
+    t = torch.rand(60, generator=g)
+    freq = torch.linspace(0.5, 40.0, 16)
+    table = k.split_pairs(natural).contiguous()
+    run = k._segment_argmax if parallel else k._segment_argmax_serial
+    out, arg = torch.zeros(3, 32), torch.full((3, 32), -1, dtype=torch.int64)
+    run(table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), freq.numpy(), False, 2 if parallel else 1,
+        out.numpy(), arg.numpy())
+    for w in range(3):
+        lo, hi = int(offsets[w]), int(offsets[w + 1])
+        for c in range(32):
+            vals = natural[rows[lo:hi], c]
+            best = float(vals.max()) if hi > lo else 0.0
+            want = lo + int(torch.nonzero(vals == best)[0]) if best > 0 else -1  # strictly above the initial 0
+            assert int(arg[w, c]) == want and float(out[w, c]) == max(best, 0.0)
+    assert (arg[1] == -1).all() and (out[1] == 0).all()
+
+    out, arg = torch.zeros(3, 32), torch.full((3, 32), -1, dtype=torch.int64)
+    run(table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), freq.numpy(), True, 2 if parallel else 1,
+        out.numpy(), arg.numpy())
+    assert torch.equal(out, k.segment_max(table, rows, t, offsets, freq, True, torch.zeros(3, 32)))
+    s, c = k._sincos_array((t[:, None] * freq).reshape(-1).numpy())
+    code = torch.stack([torch.from_numpy(s), torch.from_numpy(c)], -1).reshape(60, 32)  # natural (interleaved)
+    won = arg >= 0
+    value = natural[rows[arg.clamp(min=0)], torch.arange(32)] + code[arg.clamp(min=0), torch.arange(32)]
+    assert won.any() and torch.equal(value[won], out[won])
+
+
 def test_unknown_backend_is_refused():
     with pytest.raises(ValueError, match="backend must be one of"):
         EventContextNetwork((8, 8), backend="fast")
