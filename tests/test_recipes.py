@@ -72,6 +72,9 @@ def test_train_evae_resume_continues_the_run(evae_run, tmp_path):
     assert resumed["step"] == 30
     # 15 + 15 steps give the unbroken 30-step run's weights exactly (same data, RNG states restored)
     assert all(torch.equal(resumed["state_dict"][k], unbroken["state_dict"][k]) for k in unbroken["state_dict"])
+    # the curves run from the start (the stopped run's last step, 15, logged as well), with the unbroken run's values
+    assert resumed["history"]["step"] == [10, 15, 20, 30] and unbroken["history"]["step"] == [10, 20, 30]
+    assert [resumed["history"]["recon"][i] for i in (0, 2, 3)] == unbroken["history"]["recon"]
 
 
 # env.speed=80: a flight is a quarter of the steps at 20 m/s (the speed is no camera key: the 200 Hz eVAE still fits)

@@ -36,12 +36,16 @@ def fit_vae(model, sampler, forward: Callable, cfg, out: pathlib.Path, logger: L
     logs = RunLoggers(out, run_name, value(logger.wandb_mode), config=as_dict(cfg),
                       run_id=ckpt.get("wandb_run_id") if ckpt else None)
 
-    def save(step: int) -> None:
-        model.save(ckpt_path, step=step, optimizer=optimizer.state_dict(), sampler_rng=sampler.generator.get_state(),
-                   torch_rng=torch.get_rng_state(), train_config=as_dict(cfg), wandb_run_id=logs.run_id)
-
     rate_key = f"{unit}_s"
     history = {"step": [], "recon": [], "kl": [], rate_key: []}
+    if ckpt and "history" in ckpt:  # a resumed run's curves start where the run started, not at the resume
+        history = {k: list(v) for k, v in ckpt["history"].items()}
+
+    def save(step: int) -> None:
+        model.save(ckpt_path, step=step, optimizer=optimizer.state_dict(), sampler_rng=sampler.generator.get_state(),
+                   torch_rng=torch.get_rng_state(), train_config=as_dict(cfg), wandb_run_id=logs.run_id,
+                   history=history)
+
     bar = tqdm(range(start, cfg.steps), desc=label, unit="step", disable=not logger.progress, initial=start,
                total=cfg.steps)
     t_last, count = time.perf_counter(), 0
