@@ -438,6 +438,6 @@ def test_rgb8_luminance_kernel_equals_the_float_path_on_every_colour():
     assert fused.dtype == torch.float32 and fused.shape == (4096, 4096)
     assert torch.equal(fused, luminance(c, 0))
     assert torch.equal(fused, (c[..., 0] * w[0] + c[..., 1] * w[1]) + c[..., 2] * w[2])
-    batched = luminance(rgb[:6].reshape(2, 3, 64, 64, 3), 2)  # batch dims and a non-contiguous view
+    batched = luminance(rgb[:6].reshape(2, 3, 64, 64, 3), 2)  # two batch dims
     assert batched.shape == (2, 3, 64, 64) and torch.equal(batched, fused[:6].reshape(2, 3, 64, 64))
-    assert torch.equal(luminance(rgb[:, ::2], 0), fused[:, ::2])
+    assert torch.equal(luminance(rgb[:, ::2], 0), fused[:, ::2])  # a non-contiguous view
