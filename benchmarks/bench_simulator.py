@@ -13,6 +13,8 @@ sort by time, one env after the other (single-threaded), on the same frames and 
 TorchRL around it. ``ratio`` is our numba path's env-frames/s over the baseline's. ``kernel`` times the same
 work without the transform (torch's log and the numba step on bare arrays): what is left between the two ratios is
 the TorchRL transform's fixed cost per call (input checks, sensor state, the TensorDict and its event carrier).
+The four paths step each frame in turn, in an order that rotates, so that a machine whose speed drifts during the
+run (other tenants on a shared host moved the baseline by 1.5x from one run to the next) slows them alike.
 """
 from __future__ import annotations
 
@@ -50,32 +52,26 @@ def moving_texture(n_frames: int, n_envs: int, h: int, w: int) -> torch.Tensor:
     return torch.stack(frames)  # [T, N, H, W]
 
 
-def bench_ours(frames: torch.Tensor, backend: str, hz: float = 200.0):
+def ours(frames: torch.Tensor, backend: str, hz: float = 200.0):
+    """The EventSimulator env step path: one ``_call`` per frame on a TensorDict (made outside the timing)."""
     n_t, n_env = frames.shape[:2]
     sim = EventSimulator(0.2, backend=backend)
     bs = [n_env] if n_env > 1 else []
     px = (lambda i: frames[i]) if n_env > 1 else (lambda i: frames[i, 0])
     t = lambda i: torch.full((*bs, 1), i / hz, dtype=torch.float64)  # noqa: E731
     sim._reset(TensorDict(batch_size=bs), TensorDict(pixels=px(0), time=t(0), batch_size=bs))
-    lat, n_events = [], 0
-    for i in range(1, n_t):
-        td = TensorDict(pixels=px(i), time=t(i), batch_size=bs)
-        t0 = time.perf_counter()
-        out = sim._call(td)
-        lat.append(time.perf_counter() - t0)
-        ev = out["events"]
-        n_events += (ev.values() if ev.is_nested else ev).shape[0]
-    lat = np.asarray(lat[5:])  # skip warm-up (and numba's first call)
-    return {
-        "env_frames_s": n_env * len(lat) / lat.sum(),
-        "events_s": n_events / (n_t - 1) * len(lat) / lat.sum(),
-        "ev_px": n_events / ((n_t - 1) * n_env * frames.shape[-1] * frames.shape[-2]),
-        "p50_ms": float(np.percentile(lat, 50) * 1e3),
-        "p99_ms": float(np.percentile(lat, 99) * 1e3),
-    }
+
+    def prepare(i):
+        return TensorDict(pixels=px(i), time=t(i), batch_size=bs)
+
+    def step(td):
+        ev = sim._call(td)["events"]
+        return (ev.values() if ev.is_nested else ev).shape[0]
+
+    return prepare, step
 
 
-def bench_kernel(frames: torch.Tensor, hz: float = 200.0, c: float = 0.2, eps: float = 1e-3):
+def kernel(frames: torch.Tensor, hz: float = 200.0, c: float = 0.2, eps: float = 1e-3):
     """Our step without the transform around it: torch's log of the frame and the numba step
     (``simulator_kernels.step``) on bare arrays, no TensorDict, no checks: the same work as the baseline's."""
     n_t, n_env = frames.shape[:2]
@@ -86,15 +82,13 @@ def bench_kernel(frames: torch.Tensor, hz: float = 200.0, c: float = 0.2, eps: f
     thresholds = (np.full(n_pix, c, np.float32), np.full(n_pix, c, np.float32),
                   np.full(n_pix, 1 / np.float32(c), np.float32), np.full(n_pix, -1 / np.float32(c), np.float32))
     leak, dt = np.zeros(n_env, np.float32), np.full(n_env, 1 / hz)
-    lat = []
-    for i in range(1, n_t):
-        t0 = time.perf_counter()
-        log_i = torch.log(flat[i] + eps)
-        simulator_kernels.step(log_i, last, ref, *thresholds, leak, _LEVEL_TOL, np.full(n_env, (i - 1) / hz), dt,
-                               frames.shape[-1], 2 ** 40)
-        lat.append(time.perf_counter() - t0)
-    lat = np.asarray(lat[5:])
-    return {"env_frames_s": n_env * len(lat) / lat.sum()}
+
+    def step(i):
+        values, _ = simulator_kernels.step(torch.log(flat[i] + eps), last, ref, *thresholds, leak, _LEVEL_TOL,
+                                           np.full(n_env, (i - 1) / hz), dt, frames.shape[-1], 2 ** 40)
+        return values.shape[0]
+
+    return (lambda i: i), step
 
 
 @njit(cache=True)
@@ -128,7 +122,7 @@ def _baseline_frame(img, ref, last, c, eps, t0, dt, out_t, out_xyp):
     return n
 
 
-def bench_baseline(frames: torch.Tensor, hz: float = 200.0, eps: float = 1e-3):
+def baseline(frames: torch.Tensor, hz: float = 200.0, eps: float = 1e-3):
     f = frames.double().numpy()
     n_t, n_env = f.shape[:2]
     ref = np.log(f[0] + eps)
@@ -136,14 +130,40 @@ def bench_baseline(frames: torch.Tensor, hz: float = 200.0, eps: float = 1e-3):
     cap = 8 * f.shape[-1] * f.shape[-2]
     out_t, out_xyp = np.empty(cap), np.empty((cap, 3))
     _baseline_frame(f[1, 0], ref[0].copy(), last[0].copy(), 0.2, eps, 0.0, 1 / hz, out_t, out_xyp)  # compile
-    lat, n_events = [], 0
-    for i in range(1, n_t):
-        t0 = time.perf_counter()
-        for e in range(n_env):
-            n_events += _baseline_frame(f[i, e], ref[e], last[e], 0.2, eps, (i - 1) / hz, 1 / hz, out_t, out_xyp)
-        lat.append(time.perf_counter() - t0)
-    lat = np.asarray(lat[5:])
-    return {"env_frames_s": n_env * len(lat) / lat.sum(), "events_s": n_events / (n_t - 1) * len(lat) / lat.sum()}
+
+    def step(i):
+        return sum(_baseline_frame(f[i, e], ref[e], last[e], 0.2, eps, (i - 1) / hz, 1 / hz, out_t, out_xyp)
+                   for e in range(n_env))
+
+    return (lambda i: i), step
+
+
+def bench(frames: torch.Tensor, skip: int = 5) -> dict:
+    """Every path steps the same frame before any steps the next, each timed alone, in an order that rotates from
+    frame to frame: a machine whose speed drifts (other tenants, clocks) slows all of them alike."""
+    paths = {"numba": ours(frames, "numba"), "torch": ours(frames, "torch"), "baseline": baseline(frames),
+             "kernel": kernel(frames)}
+    names = list(paths)
+    lat = {k: [] for k in names}
+    events = {k: 0 for k in names}
+    for i in range(1, frames.shape[0]):
+        for j in range(len(names)):
+            name = names[(i + j) % len(names)]
+            prepare, step = paths[name]
+            arg = prepare(i)
+            t0 = time.perf_counter()
+            n = step(arg)
+            lat[name].append(time.perf_counter() - t0)
+            events[name] += n
+    n_env, n_px = frames.shape[1], frames.shape[-1] * frames.shape[-2]
+    out = {}
+    for name in names:
+        x = np.asarray(lat[name][skip:])  # skip warm-up (and numba's first call)
+        rate = len(x) / x.sum()
+        out[name] = {"env_frames_s": n_env * rate, "events_s": events[name] / len(lat[name]) * rate,
+                     "ev_px": events[name] / (len(lat[name]) * n_env * n_px),
+                     "p50_ms": float(np.percentile(x, 50) * 1e3), "p99_ms": float(np.percentile(x, 99) * 1e3)}
+    return out
 
 
 def main() -> None:
@@ -162,18 +182,19 @@ def main() -> None:
     for scene, make in (("edges", moving_edges), ("texture", moving_texture)):
         for name, n_env, h, w in configs:
             frames = make(args.frames if n_env < 64 else max(20, args.frames // 8), n_env, h, w)
-            fast, ref, base = bench_ours(frames, "numba"), bench_ours(frames, "torch"), bench_baseline(frames)
-            kernel = bench_kernel(frames)
+            r = bench(frames)
+            fast, ref, base, kern = r["numba"], r["torch"], r["baseline"], r["kernel"]
             print(f"{scene:>8} {name:>8} {n_env:>4} {fast['ev_px']:>6.3f} | {fast['env_frames_s']:>14.0f} "
                   f"{fast['events_s'] / 1e6:>6.2f} {fast['p50_ms']:>7.3f} {fast['p99_ms']:>7.3f} | "
                   f"{ref['env_frames_s']:>14.0f} {ref['p99_ms']:>7.3f} | {base['env_frames_s']:>17.0f} "
                   f"{base['events_s'] / 1e6:>6.2f} | {fast['env_frames_s'] / base['env_frames_s']:>5.2f}x "
-                  f"{fast['env_frames_s'] / ref['env_frames_s']:>7.1f}x | {kernel['env_frames_s']:>15.0f} "
-                  f"{kernel['env_frames_s'] / base['env_frames_s']:>5.2f}x")
+                  f"{fast['env_frames_s'] / ref['env_frames_s']:>7.1f}x | {kern['env_frames_s']:>15.0f} "
+                  f"{kern['env_frames_s'] / base['env_frames_s']:>5.2f}x")
     print(f"(torch threads: {args.threads}; {args.frames} frames at 1 and 8 envs, {max(20, args.frames // 8)} at 64; "
           "ours: the EventSimulator env step path, sorted, noise off; baseline: numba count + fill per pixel, "
           "sorted, single-threaded, no TorchRL; kernel: our torch log + numba step on bare arrays, the transform's "
-          "checks, state and TensorDict left out, its ratio over the baseline's)")
+          "checks, state and TensorDict left out, its ratio over the baseline's; the four paths step each frame in "
+          "turn, interleaved)")
 
 
 if __name__ == "__main__":

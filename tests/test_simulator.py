@@ -441,3 +441,129 @@ def test_rgb8_luminance_kernel_equals_the_float_path_on_every_colour():
     batched = luminance(rgb[:6].reshape(2, 3, 64, 64, 3), 2)  # two batch dims
     assert batched.shape == (2, 3, 64, 64) and torch.equal(batched, fused[:6].reshape(2, 3, 64, 64))
     assert torch.equal(luminance(rgb[:, ::2], 0), fused[:, ::2])  # a non-contiguous view
+
+
+# ------------------------------------------------ the numba backend's lean env step against the torch reference
+def _frames_as(kind: str, log_frames: torch.Tensor) -> torch.Tensor:
+    """``log_frames`` ``[T, *B, H, W]`` as what a renderer hands over: float / uint8, grey / RGB (a colour cast
+    whose luminance moves with the log frame)."""
+    grey = torch.exp(log_frames).clamp(max=1.0).float()
+    if kind.endswith("rgb"):
+        grey = torch.stack([grey, grey.sqrt(), grey * grey], -1)
+    return (grey * 255).round().to(torch.uint8) if kind.startswith("u8") else grey
+
+
+def _stepped_raw(backend, frames, batch, reset_at=(), **kw):
+    """Step an env-step simulator through ``frames`` ``[T, *batch, ...]`` (partial resets of the first env at
+    ``reset_at``); return each step's (values, offsets, window), the final sensor state and, per step, whether
+    the lean path took it."""
+    sim = EventSimulator(0.2, seed=0, backend=backend, **kw)
+    lean, lean_step = [], sim._lean_step
+    sim._lean_step = lambda td: lean.append(lean_step(td)) or lean[-1]
+    t = lambda i: torch.full((*batch, 1), i / 200.0, dtype=torch.float64)  # noqa: E731
+    sim._reset(TensorDict(batch_size=batch), TensorDict(pixels=frames[0], time=t(0), batch_size=batch))
+    out = []
+    for i in range(1, frames.shape[0]):
+        if i in reset_at:
+            mask = torch.zeros(*batch, 1, dtype=torch.bool)
+            mask.view(-1)[0] = True
+            sim._reset(TensorDict(_reset=mask, batch_size=batch),
+                       TensorDict(pixels=frames[i], time=t(i), batch_size=batch))
+            continue
+        td = sim._call(TensorDict(pixels=frames[i], time=t(i), batch_size=batch))
+        events = td["events"] if len(batch) == 1 else td.get("events")
+        out.append((ev.to_csr(events) if len(batch) == 1 else (events, None), td["event_window"]))
+    return out, sim._state, [r is not None for r in lean]
+
+
+@pytest.mark.parametrize("kind", ["float", "float_rgb", "u8", "u8_rgb"])
+@pytest.mark.parametrize("batch", [(3,), ()])
+def test_lean_env_step_equals_the_torch_reference_for_every_input_kind(kind, batch):
+    """The numba backend's env step (one compiled pass for luminance + eps and the times, torch's log in place,
+    the kernel) against the torch path on the same frames, bit for bit: events, windows, sensor state."""
+    n = math.prod(batch)
+    log_frames = torch.stack([_random_walk(16, 12, 10, seed=s) for s in range(n)], 1) - 1.5  # [T, n, H, W]
+    frames = _frames_as(kind, log_frames.reshape(16, *batch, 12, 10))
+    kw = {"reset_at": (6,)} if batch else {}
+    ref, ref_state, _ = _stepped_raw("torch", frames, batch, **kw)
+    fast, fast_state, took_lean = _stepped_raw("numba", frames, batch, **kw)
+    assert all(took_lean) and len(took_lean) == len(fast)
+    assert sum(v.shape[0] for (v, _), _ in ref) > 200
+    for ((v_ref, o_ref), w_ref), ((v_fast, o_fast), w_fast) in zip(ref, fast, strict=True):
+        assert torch.equal(v_fast, v_ref) and torch.equal(w_fast, w_ref)
+        assert (o_ref is None) == (o_fast is None) and (o_ref is None or torch.equal(o_fast, o_ref))
+    for name in ("ref", "last_log", "t"):
+        assert torch.equal(getattr(fast_state, name), getattr(ref_state, name)), name
+
+
+def test_lean_env_step_falls_back_on_views_and_float64_and_keeps_to_the_reference():
+    """Frames the lean path does not take (a non-contiguous view, float64, linlog) go the general way with the
+    reference's events; steps that alternate between the two ways keep the sensor state the reference's."""
+    log_frames = torch.stack([_random_walk(10, 8, 6, seed=s) for s in range(2)], 1) - 1.5
+    grey = torch.exp(log_frames).clamp(max=1.0).float()
+    wide = torch.stack([grey, grey], -1)[..., 0]  # [T, 2, H, W], not contiguous
+    assert not wide[3].is_contiguous()
+    for frames, kw in ((wide, {}), (grey.double(), {}), (grey, {"intensity_response": "linlog"})):
+        ref, _, _ = _stepped_raw("torch", frames, (2,), **kw)
+        fast, _, took_lean = _stepped_raw("numba", frames, (2,), **kw)
+        assert not any(took_lean)
+        for ((v_ref, o_ref), _), ((v_fast, o_fast), _) in zip(ref, fast, strict=True):
+            assert torch.equal(v_fast, v_ref) and torch.equal(o_fast, o_ref)
+    mixed = torch.stack([wide[i] if i % 2 else grey[i] for i in range(10)])  # contiguous and strided steps
+    mixed_steps = [wide[i] if i % 2 else grey[i] for i in range(10)]
+    _, ref_state, _ = _stepped_raw("torch", mixed, (2,))
+    sim = EventSimulator(0.2, seed=0, backend="numba")
+    t = lambda i: torch.full((2, 1), i / 200.0, dtype=torch.float64)  # noqa: E731
+    sim._reset(TensorDict(batch_size=[2]), TensorDict(pixels=mixed_steps[0], time=t(0), batch_size=[2]))
+    for i in range(1, 10):
+        sim._call(TensorDict(pixels=mixed_steps[i], time=t(i), batch_size=[2]))
+    assert torch.equal(sim._state.ref, ref_state.ref) and torch.equal(sim._state.t, ref_state.t)
+
+
+@pytest.mark.parametrize("pixels, time, match", [
+    (torch.full((2, 4, 4), float("nan")), 0.01, "NaN"),
+    (torch.full((2, 4, 4), 1.5), 0.01, r"must lie in \[0, 1\]"),
+    (-torch.rand(2, 4, 4), 0.01, "negative intensities"),
+    (torch.rand(2, 4, 4, 3) * 2, 0.01, r"must lie in \[0, 1\]"),
+    (torch.rand(2, 4, 4), 0.0, "increase strictly"),
+    (torch.rand(2, 4, 4), float("inf"), "NaN or inf"),
+])
+def test_lean_env_step_refuses_bad_input_as_the_general_path_does(pixels, time, match):
+    """The lean path only checks; a refused frame or time goes to the general path, which raises its error, and the
+    sensor state stays as it was."""
+    sim = EventSimulator(0.2, backend="numba")
+    first = torch.rand(pixels.shape)
+    sim._reset(TensorDict(batch_size=[2]), TensorDict(pixels=first, time=torch.zeros(2, 1, dtype=torch.float64),
+                                                      batch_size=[2]))
+    before = (sim._state.ref.clone(), sim._state.last_log.clone(), sim._state.t.clone())
+    with pytest.raises(ValueError, match=match):
+        sim._call(TensorDict(pixels=pixels, time=torch.full((2, 1), time, dtype=torch.float64), batch_size=[2]))
+    assert all(torch.equal(a, b) for a, b in zip(before, (sim._state.ref, sim._state.last_log, sim._state.t)))
+
+
+def test_a_pixel_past_the_int32_count_is_refused_not_wrapped():
+    """The numba step counts a pixel's crossings in int32: a leak over a huge step (2e9 thresholds at each pixel)
+    is refused with a RuntimeError, as the torch path refuses it over the event budget."""
+    frames = torch.full((2, 1, 4, 4), 0.5)
+    for backend in ("numba", "torch"):
+        sim = EventSimulator(0.2, leak_rate_hz=1e3, backend=backend)
+        times = torch.tensor([0.0, 2e6], dtype=torch.float64)
+        sim._reset(TensorDict(batch_size=[1]), TensorDict(pixels=frames[0], time=times[:1, None], batch_size=[1]))
+        with pytest.raises(RuntimeError, match="threshold crossings"):
+            sim._call(TensorDict(pixels=frames[1], time=times[1:, None], batch_size=[1]))
+
+
+@pytest.mark.parametrize("n", [0, 1, 200, 256, 257, 1000, 5000])
+def test_the_kernels_sort_gives_numpys_sorted_keys(n):
+    """The numba step's key sort (numba's sort up to 256 keys, a bucket sort above, numba's sort for a crowded
+    bucket) against numpy's sort: random keys, many duplicates, and all keys in one bucket."""
+    from evrl.transforms.simulator_kernels import sort_keys
+
+    rng = np.random.default_rng(n)
+    cases = [rng.integers(0, 2 ** 38, n), rng.integers(0, 7, n), (rng.integers(0, 50, n) << 30) | rng.integers(0, 3, n),
+             np.full(n, 12345), np.sort(rng.integers(0, 2 ** 20, n))[::-1].copy()]
+    for keys in cases:
+        keys = keys.astype(np.int64)
+        got = keys.copy()
+        sort_keys(got)
+        assert np.array_equal(got, np.sort(keys))

@@ -168,6 +168,9 @@ class EventSimulator(Transform):
         self._state: _SensorState | None = None
         self._last: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None  # last step's output
         self._flat: tuple | None = None  # the sensor's thresholds as the numba step takes them (not state)
+        self._lean_input: tuple | None = None  # (input signature, (rgb, width)) of the last step the lean path took
+        self._lean_views: tuple | None = None  # the sensor state's numpy views, a scratch frame (not state)
+        self._lean_eps = np.float32(self.log_eps)
 
     # ------------------------------------------------------------------ pixel model
     def log_intensity(self, intensity: torch.Tensor) -> torch.Tensor:
@@ -328,6 +331,69 @@ class EventSimulator(Transform):
         state.t = window[:, 1].clone()
         return values, offsets, window
 
+    def _lean_step(self, td: TensorDictBase) -> tuple | None:
+        """The numba backend's env step for the usual input: CPU frames of the size seen at reset, C-contiguous uint8
+        or float32, grey or RGB, float64 times, the log response. The luminance + ``log_eps`` and the step's times
+        are one compiled pass into a scratch frame, torch's log runs on it in place, then the kernel: three calls
+        where the general path makes ~20 torch and TensorDict calls of a few us each (at one 64x64 env, together
+        as long as the kernel itself).
+        Returns None, having changed nothing, for any other input or one the general path refuses (which then
+        raises its error); both give the same events bit for bit (tests/test_simulator.py)."""
+        pix_key, time_key = self.in_keys
+        pixels, t = td.get(pix_key, None), td.get(time_key, None)
+        if pixels is None or t is None:
+            return None
+        signature = (pixels.shape, pixels.dtype, pixels.is_cpu, t.shape, t.dtype, t.is_cpu, td.batch_size)
+        if self._lean_input is None or self._lean_input[0] != signature:
+            self.__dict__["_lean_input"] = (signature, self._lean_layout(td, pixels, t))
+        layout = self._lean_input[1]
+        if layout is None or not pixels.is_contiguous():
+            return None
+        rgb, width = layout
+        state = self._state
+        views = self._lean_views
+        if views is None or views[0] is not state.last_log or views[1] is not state.ref or views[2] is not state.t:
+            n_env = state.last_log.shape[0]
+            buf = torch.empty(state.last_log.shape)  # the scratch log frame, made for each new state
+            views = (state.last_log, state.ref, state.t, buf, state.last_log.numpy(), state.ref.numpy(),
+                     state.t.numpy(), buf.numpy(), buf.numpy().reshape(-1), np.zeros(n_env, np.float32))
+            self.__dict__["_lean_views"] = views  # ``.numpy()`` costs ~1 us a call: made once per state
+        buf, last_log, ref, t0, log_i, log_flat, no_leak = views[3:]
+        n_env = t0.shape[0]
+        px = pixels.numpy()
+        dt, window = np.empty(n_env), np.empty((n_env, 2))
+        if not simulator_kernels.prepare(px.reshape(-1, 3) if rgb else px.reshape(-1), rgb, self._lean_eps, log_flat,
+                                         t0, t.numpy().reshape(-1), dt, window):
+            return None  # NaN or out of [0, 1], or a time that does not increase: the general path says which
+        buf.log_()
+        if self.leak_rate_hz > 0:  # as the torch path's float32 (rate * dt.float())
+            leak = np.float32(self.leak_rate_hz) * dt.astype(np.float32)
+        else:
+            leak = no_leak
+        values, offsets = simulator_kernels.step_arrays(
+            log_i, last_log, ref, *self._kernel_thresholds(self._sensor), leak, _LEVEL_TOL, t0, dt, width,
+            self.max_events_per_step * n_env)
+        if offsets is None:
+            raise self._over_budget(values, n_env)
+        t0[:] = window[:, 1]  # the sensor's time, in place
+        return torch.from_numpy(values), torch.from_numpy(offsets), torch.from_numpy(window)
+
+    def _lean_layout(self, td: TensorDictBase, pixels: torch.Tensor, t: torch.Tensor) -> tuple[bool, int] | None:
+        """``(rgb, width)`` when the lean path takes frames and times shaped as these, else None."""
+        if (not self._uses_kernel(pixels) or self.intensity_response != "log" or pixels.device.type != "cpu"
+                or pixels.dtype not in (torch.uint8, torch.float32) or t.dtype != torch.float64
+                or t.device.type != "cpu" or self._state is None):
+            return None
+        batch = tuple(td.batch_size)
+        n_env, n_pix = self._state.last_log.shape
+        frame = tuple(pixels.shape[len(batch):])
+        rgb = len(frame) == 3
+        if (tuple(pixels.shape[:len(batch)]) != batch or len(frame) not in (2, 3) or (rgb and frame[2] != 3)
+                or frame[0] * frame[1] != n_pix or math.prod(batch) != n_env
+                or tuple(t.shape) not in (batch, batch + (1,))):
+            return None
+        return rgb, frame[1]
+
     def _kernel_thresholds(self, s: dict) -> tuple:
         """``c_on, c_off, 1 / c_on, -1 / c_off`` as flat numpy arrays, made once per sensor draw (a restored
         checkpoint's draws are new tensors: they are made again)."""
@@ -382,13 +448,17 @@ class EventSimulator(Transform):
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         if self._state is None:
             raise RuntimeError("EventSimulator was stepped before any reset; call env.reset() first.")
-        log_i, t1, width = self._frame(next_tensordict)
-        if log_i.shape[0] != self._state.t.shape[0]:
-            raise ValueError(
-                f"batch of {log_i.shape[0]} envs does not match the {self._state.t.shape[0]} envs seen at reset."
-            )
-        values, offsets, window = self._step_events(self._state, log_i, t1, width)
-        self._last = (values, offsets, window)
+        lean = self._lean_step(next_tensordict)
+        if lean is not None:
+            values, offsets, window = lean
+        else:
+            log_i, t1, width = self._frame(next_tensordict)
+            if log_i.shape[0] != self._state.t.shape[0]:
+                raise ValueError(
+                    f"batch of {log_i.shape[0]} envs does not match the {self._state.t.shape[0]} envs seen at reset."
+                )
+            values, offsets, window = self._step_events(self._state, log_i, t1, width)
+        self.__dict__["_last"] = (values, offsets, window)  # nn.Module's __setattr__ costs ~5 us a step
         return self._write(next_tensordict, values, offsets, window)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:

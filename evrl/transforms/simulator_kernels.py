@@ -15,29 +15,93 @@ import torch
 from numba import njit, prange
 
 from evrl._numba_pool import serial_twin, size_numba_pool
-from evrl.transforms._common import _FRAC_BITS
+from evrl.transforms._common import _BT601, _FRAC_BITS, _RGB8_TABLE
+
+_BT601_NP = _BT601.numpy()
+# u8 / 255 in float32 as the torch path computes it (the same division, tabled)
+_GRAY8_TABLE = (torch.arange(256, dtype=torch.float32) / 255.0).numpy()
 
 _SCALE = float(2 ** _FRAC_BITS)
 
 
+# a pixel's crossings in one step are counted in int32; past this many the step is refused (a leak over a huge dt)
+MAX_CROSSINGS_PER_PIXEL = 2 ** 30
+_MAX_CROSSINGS = np.float32(MAX_CROSSINGS_PER_PIXEL)
+
+
 @njit(parallel=True, cache=True, error_model="numpy")
 def _count(log_i, ref, c_on, inv_c_on, neg_inv_c_off, leak, tol, counts):
-    """Crossings per pixel (signed: ON > 0, OFF < 0) into ``counts`` ``[N, P]``; returns events per env."""
+    """Crossings per pixel (signed: ON > 0, OFF < 0) into ``counts`` ``[N, P]`` (int32); returns events per env, -1
+    for an env where a pixel crosses more than ``MAX_CROSSINGS_PER_PIXEL`` levels. The leak's branch sits outside
+    the pixel loop, the counts are int32 and the overflow test an OR (a float max would not vectorise without
+    fast-math), so the loop vectorises: ~2.2x the int64 loop with the branch inside."""
     n_env, n_pix = log_i.shape
     per_env = np.zeros(n_env, np.int64)
     for e in prange(n_env):
-        total = 0
-        for p in range(n_pix):
-            d1 = log_i[e, p] - ref[e, p]
-            if leak[e] != 0:
-                d1 += leak[e] * c_on[p]
-            n_on = np.floor(d1 * inv_c_on[p] + tol)
-            n_off = np.floor(d1 * neg_inv_c_off[p] + tol)
-            c = np.int64(max(n_on, np.float32(0.0))) - np.int64(max(n_off, np.float32(0.0)))
-            counts[e, p] = c
-            total += abs(c)
-        per_env[e] = total
+        total, big = 0, False
+        lk = leak[e]
+        if lk != 0:
+            for p in range(n_pix):
+                d1 = (log_i[e, p] - ref[e, p]) + lk * c_on[p]
+                n_on = max(np.floor(d1 * inv_c_on[p] + tol), np.float32(0.0))
+                n_off = max(np.floor(d1 * neg_inv_c_off[p] + tol), np.float32(0.0))
+                big |= (n_on > _MAX_CROSSINGS) | (n_off > _MAX_CROSSINGS)
+                c = np.int32(min(n_on, _MAX_CROSSINGS)) - np.int32(min(n_off, _MAX_CROSSINGS))
+                counts[e, p] = c
+                total += abs(c)
+        else:
+            for p in range(n_pix):
+                d1 = log_i[e, p] - ref[e, p]
+                n_on = max(np.floor(d1 * inv_c_on[p] + tol), np.float32(0.0))
+                n_off = max(np.floor(d1 * neg_inv_c_off[p] + tol), np.float32(0.0))
+                big |= (n_on > _MAX_CROSSINGS) | (n_off > _MAX_CROSSINGS)
+                c = np.int32(min(n_on, _MAX_CROSSINGS)) - np.int32(min(n_off, _MAX_CROSSINGS))
+                counts[e, p] = c
+                total += abs(c)
+        per_env[e] = -1 if big else total
     return per_env
+
+
+@njit(cache=True, error_model="numpy")
+def sort_keys(keys):
+    """Sort non-negative int64 ``keys`` in place, ascending. Up to 256 keys numba's sort (a quicksort, ~15-60 ns a
+    key); from there a bucket sort: a counting pass on the keys' top bits into about as many buckets as keys, a
+    scatter, an insertion sort inside each bucket (numba's sort for one holding more than 32): ~4x faster on the
+    busy texture's 2,400 keys a step. The result is the sorted array either way."""
+    n = keys.shape[0]
+    if n <= 256:
+        keys.sort()
+        return
+    n_buckets = 1
+    while n_buckets < n:
+        n_buckets *= 2
+    top, shift = keys.max(), 0
+    while (top >> shift) >= n_buckets:
+        shift += 1
+    bounds = np.zeros(n_buckets + 1, np.int64)
+    for i in range(n):
+        bounds[(keys[i] >> shift) + 1] += 1
+    for b in range(n_buckets):
+        bounds[b + 1] += bounds[b]
+    fill_at = bounds[:-1].copy()
+    out = np.empty(n, np.int64)
+    for i in range(n):
+        b = keys[i] >> shift
+        out[fill_at[b]] = keys[i]
+        fill_at[b] += 1
+    for b in range(n_buckets):
+        lo, end = bounds[b], bounds[b + 1]
+        if end - lo > 32:
+            out[lo:end].sort()
+            continue
+        for i in range(lo + 1, end):
+            v = out[i]
+            j = i - 1
+            while j >= lo and out[j] > v:
+                out[j + 1] = out[j]
+                j -= 1
+            out[j + 1] = v
+    keys[:] = out
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
@@ -47,51 +111,55 @@ def _fill(log_i, last_log, ref, c_on, c_off, leak, counts, starts, code_bits, pa
 
     Sorting the packed numbers orders by time and, within one time, by pixel: the order a stable sort by time
     gives the crossings written in pixel order (one pixel's crossings at one time are the same event), in one
-    plain sort of one array instead of an argsort and two gathers."""
+    plain sort of one array instead of an argsort and two gathers. A pixel's reference moves where its crossings
+    are written (the leak, which moves every pixel's, after), so only the active pixels are visited twice."""
     n_env, n_pix = log_i.shape
     for e in prange(n_env):
         i = starts[e]
+        lk = leak[e]
         for p in range(n_pix):
             n = counts[e, p]
             if n == 0:
                 continue
-            lk = leak[e] * c_on[p] if leak[e] != 0 else np.float32(0.0)
-            a = last_log[e, p] - ref[e, p]
-            b = log_i[e, p] - ref[e, p]
-            if leak[e] != 0:
-                b += lk
+            r = ref[e, p]
+            a = last_log[e, p] - r
+            b = log_i[e, p] - r
+            if lk != 0:
+                b += lk * c_on[p]
             inv = np.float32(1.0) / (b - a)
             on = n > 0
             c = c_on[p] if on else -c_off[p]
             alpha = np.float64(np.float32(c * inv))
             base = np.float64(np.float32(-a * inv))
+            low = (p << 1) | (1 if on else 0)
             for k in range(1, abs(n) + 1):
                 frac = min(max(base + k * alpha, 0.0), 1.0)
-                packed[i] = (np.int64(np.rint(frac * _SCALE)) << code_bits) | (p << 1) | (1 if on else 0)
+                packed[i] = (np.int64(np.rint(frac * _SCALE)) << code_bits) | low
                 i += 1
-        packed[starts[e]:starts[e + 1]].sort()
-        for p in range(n_pix):
-            n = counts[e, p]
-            r = ref[e, p]
-            if n > 0:  # one rounding of r + n c, as torch's add / addcmul (a fused multiply-add)
-                r = np.float32(np.float64(r) + np.float64(n) * np.float64(c_on[p]))
-            elif n < 0:
-                r = np.float32(np.float64(r) - np.float64(-n) * np.float64(c_off[p]))
-            if leak[e] != 0:
-                r = r - leak[e] * c_on[p]
-            ref[e, p] = r
-            last_log[e, p] = log_i[e, p]
+            if on:  # one rounding of r + n c, as torch's add / addcmul (a fused multiply-add)
+                ref[e, p] = np.float32(np.float64(r) + np.float64(n) * np.float64(c_on[p]))
+            else:
+                ref[e, p] = np.float32(np.float64(r) - np.float64(-n) * np.float64(c_off[p]))
+        sort_keys(packed[starts[e]:starts[e + 1]])
+        if lk != 0:
+            for p in range(n_pix):
+                ref[e, p] = ref[e, p] - lk * c_on[p]
+        last_log[e, :] = log_i[e, :]
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
 def _decode(packed, code_bits, starts, t0, dt, width, values):
+    """The packed keys as (x, y, t, p) rows. The row is ``floor((pixel + 1/2) / width)`` in float64 (exact below
+    2^24 pixels: the quotient is never within 1/(2 width) of a whole number), a multiply where ``//`` divides."""
     mask = (np.int64(1) << code_bits) - 1
+    inv_width = 1.0 / width
     for e in prange(starts.size - 1):
         for i in range(starts[e], starts[e + 1]):
             code = packed[i] & mask
             pix = code >> 1
-            values[i, 0] = np.float32(pix % width)
-            values[i, 1] = np.float32(pix // width)
+            y = np.int64((pix + 0.5) * inv_width)
+            values[i, 0] = np.float32(pix - y * width)
+            values[i, 1] = np.float32(y)
             values[i, 2] = np.float32(t0[e] + ((packed[i] >> code_bits) * (1.0 / _SCALE)) * dt[e])
             values[i, 3] = np.float32(1.0) if code & 1 else np.float32(-1.0)
 
@@ -109,8 +177,10 @@ def _step(log_i, last_log, ref, c_on, c_off, inv_c_on, neg_inv_c_off, leak, tol,
     as the work). Returns ``(events, values, starts)``; over ``budget`` it stops after the count, state untouched,
     with no values. :data:`_step_serial` is this body calling the serial twins."""
     n_env, n_pix = log_i.shape
-    counts = np.empty((n_env, n_pix), np.int64)
+    counts = np.empty((n_env, n_pix), np.int32)
     per_env = _count(log_i, ref, c_on, inv_c_on, neg_inv_c_off, leak, tol, counts)
+    if per_env.min() < 0:  # a pixel over MAX_CROSSINGS_PER_PIXEL: refused, state untouched
+        return np.int64(-1), np.empty((0, 4), np.float32), np.zeros(n_env + 1, np.int64)
     starts = np.zeros(n_env + 1, np.int64)
     starts[1:] = np.cumsum(per_env)
     total = starts[-1]
@@ -130,6 +200,76 @@ _step_serial = serial_twin(_step, {"_count": _count_serial, "_fill": _fill_seria
                            error_model="numpy")
 
 
+@njit(cache=True, error_model="numpy")
+def _step_times(t0, t1, dt, window):
+    """``dt = t1 - t0`` and ``window = (t0, t1)`` for ``[N]`` float64 times; False when a time does not increase
+    strictly or is not finite."""
+    ok = True
+    for e in range(t0.shape[0]):
+        dt[e] = t1[e] - t0[e]
+        ok &= (dt[e] > 0) & np.isfinite(t1[e])
+        window[e, 0], window[e, 1] = t0[e], t1[e]
+    return ok
+
+
+# The frame kernels: ``out`` = luminance + eps, the torch path's float32 operations in its order, then the step's
+# times; 0 when both are good, 1 for float frames with a NaN or a value outside [0, 1], 2 for bad times. The range
+# test is an OR over the pixels (a float min / max would not vectorise without fast-math).
+@njit(cache=True, error_model="numpy")
+def _prepare_gray(img, eps, out, t0, t1, dt, window):
+    bad = False
+    for i in range(img.shape[0]):
+        v = img[i]
+        bad |= (v < 0) | (v > 1) | (v != v)
+        out[i] = v + eps
+    if bad:
+        return 1
+    return 0 if _step_times(t0, t1, dt, window) else 2
+
+
+@njit(cache=True, error_model="numpy")
+def _prepare_rgb(rgb, w, eps, out, t0, t1, dt, window):
+    bad = False
+    for i in range(rgb.shape[0]):
+        r, g, b = rgb[i, 0], rgb[i, 1], rgb[i, 2]
+        bad |= (min(r, g, b) < 0) | (max(r, g, b) > 1) | (r != r) | (g != g) | (b != b)
+        out[i] = ((r * w[0] + g * w[1]) + b * w[2]) + eps
+    if bad:
+        return 1
+    return 0 if _step_times(t0, t1, dt, window) else 2
+
+
+@njit(cache=True, error_model="numpy")
+def _prepare_gray8(img, table, eps, out, t0, t1, dt, window):
+    for i in range(img.shape[0]):
+        out[i] = table[img[i]] + eps
+    return 0 if _step_times(t0, t1, dt, window) else 2
+
+
+@njit(cache=True, error_model="numpy")
+def _prepare_rgb8(rgb, table, eps, out, t0, t1, dt, window):
+    for i in range(rgb.shape[0]):
+        out[i] = ((table[0, rgb[i, 0]] + table[1, rgb[i, 1]]) + table[2, rgb[i, 2]]) + eps
+    return 0 if _step_times(t0, t1, dt, window) else 2
+
+
+def prepare(pixels: np.ndarray, rgb: bool, eps: np.float32, out: np.ndarray, t0: np.ndarray, t1: np.ndarray,
+            dt: np.ndarray, window: np.ndarray) -> bool:
+    """One pass over a step's frames and times: ``out`` ``[M]`` (float32) = the frames' luminance + ``eps``, the
+    torch path's float32 operations in its order (so ``log(out)`` is its ``log(luminance + eps)`` bit for bit);
+    ``dt = t1 - t0`` and ``window`` ``[N, 2]`` = (t0, t1). ``pixels``: C-contiguous ``[M]`` / ``[M, 3]``, uint8
+    or float32 (``u8 / 255`` and the channel weights tabled as torch computes them). Returns False, leaving the
+    caller to raise its error, when float frames hold a NaN or a value outside [0, 1] or a time does not increase
+    strictly or is not finite."""
+    if pixels.dtype == np.uint8:
+        if rgb:
+            return _prepare_rgb8(pixels, _RGB8_TABLE, eps, out, t0, t1, dt, window) == 0
+        return _prepare_gray8(pixels, _GRAY8_TABLE, eps, out, t0, t1, dt, window) == 0
+    if rgb:
+        return _prepare_rgb(pixels, _BT601_NP, eps, out, t0, t1, dt, window) == 0
+    return _prepare_gray(pixels, eps, out, t0, t1, dt, window) == 0
+
+
 def step(log_i: torch.Tensor, last_log: torch.Tensor, ref: torch.Tensor, c_on: np.ndarray, c_off: np.ndarray,
          inv_c_on: np.ndarray, neg_inv_c_off: np.ndarray, leak: np.ndarray, tol: float, t0: np.ndarray,
          dt: np.ndarray, width: int, budget: int):
@@ -139,6 +279,18 @@ def step(log_i: torch.Tensor, last_log: torch.Tensor, ref: torch.Tensor, c_on: n
 
     Returns ``(values [E, 4], offsets [N + 1])``, or ``(number of events, None)`` without touching the state when
     the step would emit more than ``budget`` events (the caller raises)."""
+    values, starts = step_arrays(log_i.numpy(), last_log.numpy(), ref.numpy(), c_on, c_off, inv_c_on, neg_inv_c_off,
+                                 leak, tol, t0, dt, width, budget)
+    if starts is None:
+        return values, None
+    return torch.from_numpy(values), torch.from_numpy(starts)
+
+
+def step_arrays(log_i: np.ndarray, last_log: np.ndarray, ref: np.ndarray, c_on: np.ndarray, c_off: np.ndarray,
+                inv_c_on: np.ndarray, neg_inv_c_off: np.ndarray, leak: np.ndarray, tol: float, t0: np.ndarray,
+                dt: np.ndarray, width: int, budget: int):
+    """:func:`step` on numpy arrays (C-contiguous float32 ``[N, P]`` states): ``(values, offsets)`` as numpy
+    arrays, or ``(number of events, None)`` over ``budget``."""
     n_env, n_pix = log_i.shape
     if n_pix > 2 ** (61 - _FRAC_BITS):  # the packed sort key: the time's _FRAC_BITS + 1 bits, then the code's
         raise ValueError(f"the numba step packs time and pixel into one int64: {n_pix} pixels per frame are over "
@@ -147,8 +299,12 @@ def step(log_i: torch.Tensor, last_log: torch.Tensor, ref: torch.Tensor, c_on: n
     if parallel:
         size_numba_pool()  # numba's pool sized as torch's
     kernel = _step if parallel else _step_serial
-    total, values, starts = kernel(log_i.numpy(), last_log.numpy(), ref.numpy(), c_on, c_off, inv_c_on,
-                                   neg_inv_c_off, leak, np.float32(tol), t0, dt, int(width), int(budget))
+    total, values, starts = kernel(log_i, last_log, ref, c_on, c_off, inv_c_on, neg_inv_c_off, leak, np.float32(tol),
+                                   t0, dt, int(width), int(budget))
+    if total < 0:
+        raise RuntimeError(f"EventSimulator: this step would emit more than {MAX_CROSSINGS_PER_PIXEL} threshold "
+                           f"crossings at one pixel, which the numba step does not count (int32 per pixel) and no "
+                           f"event budget here holds; raise the threshold or use backend='torch'.")
     if total > budget:
         return int(total), None
-    return torch.from_numpy(values), torch.from_numpy(starts)
+    return values, starts
