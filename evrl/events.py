@@ -22,6 +22,7 @@ import logging
 
 import numpy as np
 import torch
+from tensordict import TensorDict
 
 X, Y, T, P = 0, 1, 2, 3
 log = logging.getLogger(__name__)
@@ -94,14 +95,17 @@ def _jagged_direct():
     ``nested_tensor_from_jagged`` builds a view through the dispatcher (~170 us on this CPU, torch 2.13: the
     simulator's largest cost after its kernel in a batched env step); the class's constructor builds the same
     tensor over the same ``values`` and ``offsets`` in ~35 us. It is torch's internal API, so it is used only where
-    it is shown equal here, and only for tables that need no autograd (a view keeps the graph to ``values``)."""
+    it is shown equal here, and only for tables that need no autograd (a view keeps the graph to ``values``).
+    The check also shows the tensor keeping its table as the attributes ``_values`` and ``_offsets``, which
+    :func:`to_csr` then reads (``values()`` and ``offsets()`` each dispatch through the subclass: ~30 us a call)."""
     try:
         from torch.nested._internal.nested_tensor import NestedTensor
         values, offsets = torch.arange(12.0).reshape(3, 4), torch.tensor([0, 1, 1, 3])
         ref, fast = torch.nested.nested_tensor_from_jagged(values, offsets), NestedTensor(values, offsets)
         same = (type(fast) is type(ref) and fast.layout == ref.layout and fast.shape[0] == ref.shape[0]
                 and fast.dim() == ref.dim() and fast.values().data_ptr() == values.data_ptr()
-                and fast.offsets() is offsets
+                and fast.offsets() is offsets and fast._values is values and fast._offsets is offsets
+                and fast._lengths is None
                 and fast._ragged_idx == ref._ragged_idx and fast.stride()[1:] == ref.stride()[1:]
                 and all(torch.equal(a, b) for a, b in zip(fast.unbind(), ref.unbind())))
     except Exception as err:  # a torch without the class, or one whose constructor changed
@@ -122,6 +126,9 @@ def _jagged(values: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
 
 def to_csr(events: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``(values, offsets)`` of a carrier: a jagged nested tensor ``[N, j, 4]`` or a dense ``[E, 4]``."""
+    if type(events) is _NESTED_TENSOR and events._lengths is None and events._ragged_idx == 1:  # no dispatch
+        offsets = events._offsets
+        return events._values, offsets if offsets.dtype == torch.int64 else offsets.to(torch.int64)
     if events.is_nested:
         offsets = events.offsets()
         return events.values(), offsets.to(torch.int64)
@@ -167,9 +174,10 @@ def pack_into(td, key, values: torch.Tensor, offsets: torch.Tensor, extra: dict 
     """
     extra = extra or {}
     if td.batch_dims <= 1:
-        td.set(key, pack(values, offsets, td.batch_size, checked))
+        put = _put_checked if checked else td.set.__func__
+        put(td, key, pack(values, offsets, td.batch_size, checked))
         for k, v in extra.items():
-            td.set(k, v)
+            put(td, k, v)
         return td
     from tensordict import LazyStackedTensorDict
 
@@ -185,6 +193,17 @@ def pack_into(td, key, values: torch.Tensor, offsets: torch.Tensor, extra: dict 
         sub_extra = {k: v[i] for k, v in extra.items()}
         parts.append(pack_into(sub.copy(), key, sub_vals, sub_off - sub_off[0], sub_extra, checked))
     return LazyStackedTensorDict(*parts, stack_dim=0)
+
+
+def _put_checked(td, key, value: torch.Tensor) -> None:
+    """``td.set(key, value)`` for a value its maker shaped to the batch (a transform's own carrier and window).
+    TensorDict's check of a nested tensor's shape costs ~20 us a call; a plain CPU TensorDict takes such a value
+    as it is, through the method TorchRL's own step bookkeeping uses for that (``_set_str``, validated): with no
+    device of its own it casts nothing, so its check would be of the shape only."""
+    if type(td) is TensorDict and isinstance(key, str) and td.device is None and not td.is_locked:
+        td._set_str(key, value, inplace=False, validated=True)
+    else:
+        td.set(key, value)
 
 
 def unpack_from(td, key) -> tuple[torch.Tensor, torch.Tensor]:

@@ -63,15 +63,15 @@ def _count(log_i, ref, c_on, inv_c_on, neg_inv_c_off, leak, tol, counts):
 
 
 @njit(cache=True, error_model="numpy")
-def sort_keys(keys):
-    """Sort non-negative int64 ``keys`` in place, ascending. Up to 256 keys numba's sort (a quicksort, ~15-60 ns a
-    key); from there a bucket sort: a counting pass on the keys' top bits into about as many buckets as keys, a
-    scatter, an insertion sort inside each bucket (numba's sort for one holding more than 32): ~4x faster on the
-    busy texture's 2,400 keys a step. The result is the sorted array either way."""
+def _sorted(keys):
+    """Non-negative int64 ``keys`` sorted ascending: ``keys`` itself, sorted in place, up to 256 keys (numba's sort,
+    a quicksort, ~15-60 ns a key), else a new array from a bucket sort: a counting pass on the keys' top bits into
+    about as many buckets as keys, a scatter, an insertion sort inside each bucket (numba's sort for one holding
+    more than 32): ~4x faster on the busy texture's 2,400 keys a step."""
     n = keys.shape[0]
     if n <= 256:
         keys.sort()
-        return
+        return keys
     n_buckets = 1
     while n_buckets < n:
         n_buckets *= 2
@@ -101,21 +101,35 @@ def sort_keys(keys):
                 out[j + 1] = out[j]
                 j -= 1
             out[j + 1] = v
-    keys[:] = out
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def sort_keys(keys):
+    """Sort non-negative int64 ``keys`` in place, ascending (the kernel's sort, :func:`_sorted`)."""
+    out = _sorted(keys)
+    if out is not keys:
+        keys[:] = out
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
-def _fill(log_i, last_log, ref, c_on, c_off, leak, counts, starts, code_bits, packed):
-    """Write each crossing as one int64, its quantised time above ``code_bits`` bits of its code ``pixel << 1 | on``,
-    into its env's segment (``starts`` ``[N + 1]``), sort each segment, and advance ``ref`` and ``last_log``.
+def _fill(log_i, last_log, ref, c_on, c_off, leak, counts, starts, code_bits, t0, dt, width, values):
+    """Write each env's crossings as int64 keys, the quantised time above ``code_bits`` bits of the code
+    ``pixel << 1 | on``, sort them, decode them into the env's rows of ``values`` (``starts`` ``[N + 1]``), and
+    advance ``ref`` and ``last_log``.
 
-    Sorting the packed numbers orders by time and, within one time, by pixel: the order a stable sort by time
-    gives the crossings written in pixel order (one pixel's crossings at one time are the same event), in one
-    plain sort of one array instead of an argsort and two gathers. A pixel's reference moves where its crossings
-    are written (the leak, which moves every pixel's, after), so only the active pixels are visited twice."""
+    Sorting the keys orders by time and, within one time, by pixel: the order a stable sort by time gives the
+    crossings written in pixel order (one pixel's crossings at one time are the same event), in one plain sort of
+    one array instead of an argsort and two gathers. A pixel's reference moves where its crossings are written (the
+    leak, which moves every pixel's, after), so only the active pixels are visited twice. The decoded row is
+    ``floor((pixel + 1/2) / width)`` in float64 (exact below 2^24 pixels: the quotient is never within
+    1/(2 width) of a whole number), a multiply where ``//`` divides."""
     n_env, n_pix = log_i.shape
+    mask = (np.int64(1) << code_bits) - 1
+    inv_width = 1.0 / width
     for e in prange(n_env):
-        i = starts[e]
+        keys = np.empty(starts[e + 1] - starts[e], np.int64)
+        i = 0
         lk = leak[e]
         for p in range(n_pix):
             n = counts[e, p]
@@ -134,46 +148,38 @@ def _fill(log_i, last_log, ref, c_on, c_off, leak, counts, starts, code_bits, pa
             low = (p << 1) | (1 if on else 0)
             for k in range(1, abs(n) + 1):
                 frac = min(max(base + k * alpha, 0.0), 1.0)
-                packed[i] = (np.int64(np.rint(frac * _SCALE)) << code_bits) | low
+                keys[i] = (np.int64(np.rint(frac * _SCALE)) << code_bits) | low
                 i += 1
             if on:  # one rounding of r + n c, as torch's add / addcmul (a fused multiply-add)
                 ref[e, p] = np.float32(np.float64(r) + np.float64(n) * np.float64(c_on[p]))
             else:
                 ref[e, p] = np.float32(np.float64(r) - np.float64(-n) * np.float64(c_off[p]))
-        sort_keys(packed[starts[e]:starts[e + 1]])
         if lk != 0:
             for p in range(n_pix):
                 ref[e, p] = ref[e, p] - lk * c_on[p]
         last_log[e, :] = log_i[e, :]
-
-
-@njit(parallel=True, cache=True, error_model="numpy")
-def _decode(packed, code_bits, starts, t0, dt, width, values):
-    """The packed keys as (x, y, t, p) rows. The row is ``floor((pixel + 1/2) / width)`` in float64 (exact below
-    2^24 pixels: the quotient is never within 1/(2 width) of a whole number), a multiply where ``//`` divides."""
-    mask = (np.int64(1) << code_bits) - 1
-    inv_width = 1.0 / width
-    for e in prange(starts.size - 1):
-        for i in range(starts[e], starts[e + 1]):
-            code = packed[i] & mask
+        keys = _sorted(keys)
+        row = starts[e]
+        for j in range(keys.shape[0]):
+            code = keys[j] & mask
             pix = code >> 1
             y = np.int64((pix + 0.5) * inv_width)
-            values[i, 0] = np.float32(pix - y * width)
-            values[i, 1] = np.float32(y)
-            values[i, 2] = np.float32(t0[e] + ((packed[i] >> code_bits) * (1.0 / _SCALE)) * dt[e])
-            values[i, 3] = np.float32(1.0) if code & 1 else np.float32(-1.0)
+            values[row + j, 0] = np.float32(pix - y * width)
+            values[row + j, 1] = np.float32(y)
+            values[row + j, 2] = np.float32(t0[e] + ((keys[j] >> code_bits) * (1.0 / _SCALE)) * dt[e])
+            values[row + j, 3] = np.float32(1.0) if code & 1 else np.float32(-1.0)
 
 
 # Serial twins (prange runs as range) for small batches: a parallel region wakes the pool's threads and, on a
 # busy machine, waits for a free core (measured on 2 loaded cores: ~1 ms per call for 0.1 ms of work); OpenMP's
 # idle threads then spin, slowing what runs next. From PARALLEL_PIXELS env-pixels on, the parallel kernels run.
 PARALLEL_PIXELS = 2 ** 18
-_count_serial, _fill_serial, _decode_serial = (serial_twin(k, error_model="numpy") for k in (_count, _fill, _decode))
+_count_serial, _fill_serial = (serial_twin(k, error_model="numpy") for k in (_count, _fill))
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
 def _step(log_i, last_log, ref, c_on, c_off, inv_c_on, neg_inv_c_off, leak, tol, t0, dt, width, budget):
-    """The three passes in one call (one dispatch from Python, not three: at one 64x64 env the calls cost as much
+    """The two passes in one call (one dispatch from Python, not two: at one 64x64 env the calls cost as much
     as the work). Returns ``(events, values, starts)``; over ``budget`` it stops after the count, state untouched,
     with no values. :data:`_step_serial` is this body calling the serial twins."""
     n_env, n_pix = log_i.shape
@@ -182,22 +188,20 @@ def _step(log_i, last_log, ref, c_on, c_off, inv_c_on, neg_inv_c_off, leak, tol,
     if per_env.min() < 0:  # a pixel over MAX_CROSSINGS_PER_PIXEL: refused, state untouched
         return np.int64(-1), np.empty((0, 4), np.float32), np.zeros(n_env + 1, np.int64)
     starts = np.zeros(n_env + 1, np.int64)
-    starts[1:] = np.cumsum(per_env)
+    for e in range(n_env):
+        starts[e + 1] = starts[e] + per_env[e]
     total = starts[-1]
     if total > budget:
         return total, np.empty((0, 4), np.float32), starts
     code_bits = 1
     while (np.int64(1) << code_bits) < 2 * n_pix:  # the bits of the largest code, (n_pix - 1) << 1 | 1
         code_bits += 1
-    packed = np.empty(total, np.int64)
-    _fill(log_i, last_log, ref, c_on, c_off, leak, counts, starts, code_bits, packed)
     values = np.empty((total, 4), np.float32)
-    _decode(packed, code_bits, starts, t0, dt, width, values)
+    _fill(log_i, last_log, ref, c_on, c_off, leak, counts, starts, code_bits, t0, dt, width, values)
     return total, values, starts
 
 
-_step_serial = serial_twin(_step, {"_count": _count_serial, "_fill": _fill_serial, "_decode": _decode_serial},
-                           error_model="numpy")
+_step_serial = serial_twin(_step, {"_count": _count_serial, "_fill": _fill_serial}, error_model="numpy")
 
 
 @njit(cache=True, error_model="numpy")
