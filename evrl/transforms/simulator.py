@@ -336,16 +336,17 @@ class EventSimulator(Transform):
         or float32, grey or RGB, float64 times, the log response. The luminance + ``log_eps`` and the step's times
         are one compiled pass into a scratch frame, torch's log runs on it in place, then the kernel: three calls
         where the general path makes ~20 torch and TensorDict calls of a few us each (at one 64x64 env, together
-        as long as the kernel itself).
-        Returns None, having changed nothing, for any other input or one the general path refuses (which then
-        raises its error); both give the same events bit for bit (tests/test_simulator.py)."""
+        as long as the kernel itself). Returns None, having changed nothing, for any other input or one the general
+        path refuses (which then raises its error); both give the same events bit for bit (tests/test_simulator.py).
+        """
         pix_key, time_key = self.in_keys
         pixels, t = td.get(pix_key, None), td.get(time_key, None)
         if pixels is None or t is None:
             return None
-        signature = (pixels.shape, pixels.dtype, pixels.is_cpu, t.shape, t.dtype, t.is_cpu, td.batch_size)
+        signature = (pixels.shape, pixels.dtype, pixels.is_cpu, pixels.requires_grad, t.shape, t.dtype, t.is_cpu,
+                     t.requires_grad, td.batch_size)
         if self._lean_input is None or self._lean_input[0] != signature:
-            self.__dict__["_lean_input"] = (signature, self._lean_layout(td, pixels, t))
+            self._lean_input = (signature, self._lean_layout(td, pixels, t))
         layout = self._lean_input[1]
         if layout is None or not pixels.is_contiguous():
             return None
@@ -357,7 +358,7 @@ class EventSimulator(Transform):
             buf = torch.empty(state.last_log.shape)  # the scratch log frame, made for each new state
             views = (state.last_log, state.ref, state.t, buf, state.last_log.numpy(), state.ref.numpy(),
                      state.t.numpy(), buf.numpy(), buf.numpy().reshape(-1), np.zeros(n_env, np.float32))
-            self.__dict__["_lean_views"] = views  # ``.numpy()`` costs ~1 us a call: made once per state
+            self._lean_views = views  # ``.numpy()`` costs ~1 us a call: made once per state
         buf, last_log, ref, t0, log_i, log_flat, no_leak = views[3:]
         n_env = t0.shape[0]
         px = pixels.numpy()
@@ -382,7 +383,7 @@ class EventSimulator(Transform):
         """``(rgb, width)`` when the lean path takes frames and times shaped as these, else None."""
         if (not self._uses_kernel(pixels) or self.intensity_response != "log" or pixels.device.type != "cpu"
                 or pixels.dtype not in (torch.uint8, torch.float32) or t.dtype != torch.float64
-                or t.device.type != "cpu" or self._state is None):
+                or t.device.type != "cpu" or pixels.requires_grad or t.requires_grad or self._state is None):
             return None
         batch = tuple(td.batch_size)
         n_env, n_pix = self._state.last_log.shape
@@ -458,7 +459,7 @@ class EventSimulator(Transform):
                     f"batch of {log_i.shape[0]} envs does not match the {self._state.t.shape[0]} envs seen at reset."
                 )
             values, offsets, window = self._step_events(self._state, log_i, t1, width)
-        self.__dict__["_last"] = (values, offsets, window)  # nn.Module's __setattr__ costs ~5 us a step
+        self._last = (values, offsets, window)
         return self._write(next_tensordict, values, offsets, window)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
