@@ -61,8 +61,21 @@ def main(composed: DictConfig) -> dict:
           + f" (best rank-{model.config.latent_dim} linear code: "
           + ", ".join(f"{c} {m['rank_k_ratio']:.3f}" for c, m in rec.items()) + ")"
           + f"; event AUROC {rec['all']['auroc']:.3f}; bearing R² linear {probe['evae']['linear']['obstacle_bearing']:.3f}"
-          f" (random eVAE {probe['random_evae']['linear']['obstacle_bearing']:.3f}); {out / 'evae_quality.json'}")
+          f" (random eVAE {probe['random_evae']['linear']['obstacle_bearing']:.3f})" + _cv_summary(result)
+          + f"; {out / 'evae_quality.json'}")
     return result
+
+
+def _cv_summary(result: dict) -> str:
+    cv = result.get("probe_cv")
+    if not cv:
+        return ""
+    def one(name: str) -> str:
+        folds = [f for f in cv[name]["fold_r2"]["obstacle_bearing"] if f == f]
+        spread = f" [{min(folds):.2f}, {max(folds):.2f}]" if folds else ""
+        return f"{cv[name]['r2']['obstacle_bearing']:.3f}{spread}"
+    return (f"; cross-validated over {cv['evae']['folds']} folds of flights: bearing {one('evae')}, random eVAE "
+            f"{one('random_evae')}")
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ import torch
 from evrl.data import EventDataset
 from evrl.data.collect import LABEL_NAMES, collect_events
 from evrl.modules import EventVAE, EventVAEConfig
-from evrl.rl.evae_quality import (auroc, course_of_steps, evaluate_evae, iou_at_k, latent_probe,
+from evrl.rl.evae_quality import (auroc, course_of_steps, evaluate_evae, iou_at_k, latent_probe, latent_probe_cv,
                                   reconstruction_metrics, r2_score)
 
 
@@ -110,6 +110,27 @@ def test_probe_recovers_what_the_latent_holds_and_not_what_it_lacks():
     with pytest.raises(ValueError, match="at least 2 episodes"):
         latent_probe(z, labels, torch.zeros(600, dtype=torch.long), ["a", "b", "c"])
     assert r2_score(torch.ones(3), torch.ones(3)) != r2_score(torch.ones(3), torch.ones(3))  # NaN: no variance
+
+
+def test_cross_validated_probe_reads_a_known_r2_and_does_not_learn_the_flights():
+    """Out-of-fold R² over whole episodes: a label that is one latent plus noise of the same variance has R² 1/2
+    (analytic); a label that is a constant of each flight, which the latents identify (one-hot) but do not explain,
+    is not predicted for flights the fit never saw (a split that mixes windows of one flight reads R² ~1 there)."""
+    g = torch.Generator().manual_seed(1)
+    groups = torch.arange(40).repeat_interleave(50)  # 40 flights of 50 windows
+    z = torch.randn(2000, 8, generator=g, dtype=torch.float64)
+    half = z[:, 0] + torch.randn(2000, generator=g, dtype=torch.float64)
+    flight = torch.eye(40, dtype=torch.float64)[groups] + 0.01 * torch.randn(2000, 40, generator=g, dtype=torch.float64)
+    const = torch.randn(40, generator=g, dtype=torch.float64)[groups]
+    r = latent_probe_cv(z, half[:, None], groups, ["half"], folds=5, seed=0)
+    assert r["r2"]["half"] == pytest.approx(0.5, abs=0.05) and len(r["fold_r2"]["half"]) == 5
+    assert all(abs(f - 0.5) < 0.15 for f in r["fold_r2"]["half"])
+    leak = latent_probe_cv(flight, const[:, None], groups, ["const"], folds=5, seed=0)
+    assert leak["r2"]["const"] < 0.2
+    mixed = latent_probe_cv(flight, const[:, None], torch.arange(2000), ["const"])
+    assert mixed["r2"]["const"] > 0.9  # windows as their own groups: the flights leak into the fit
+    with pytest.raises(ValueError, match="folds must lie in"):
+        latent_probe_cv(z, half[:, None], groups, ["half"], folds=41)
 
 
 def test_event_weight_weighs_the_event_pixels_of_the_loss():

@@ -236,6 +236,50 @@ def latent_probe(latents: torch.Tensor, labels: torch.Tensor, groups: torch.Tens
     return out
 
 
+def latent_probe_cv(latents: torch.Tensor, labels: torch.Tensor, groups: torch.Tensor, names: Sequence[str],
+                    folds: int = 5, seed: int = 0) -> dict[str, dict]:
+    """The linear probe of :func:`latent_probe`, cross-validated over whole groups (episodes): the groups are dealt
+    into ``folds`` folds (shuffled by ``seed``); each fold's windows are predicted by a regression fit on the other
+    folds (inputs and label standardised on those), so every window gets an out-of-fold prediction.
+
+    Returns ``{"r2": {name: R² of all out-of-fold predictions}, "fold_r2": {name: [R² per fold]}, "folds": n}``.
+    One 70/30 split of a few dozen flights moves the R² by more than the differences it is read for (the shipped
+    mixed-window eVAE's bearing: 0.42 on one 24-flight held-out set, 0.29 on another); the out-of-fold R² uses
+    every flight, and the per-fold values show the spread.
+    """
+    if latents.dim() != 2 or labels.dim() != 2 or labels.shape[0] != latents.shape[0] \
+            or groups.shape != (latents.shape[0],) or labels.shape[1] != len(names):
+        raise ValueError(f"latents [S, D], labels [S, K={len(names)}] and groups [S] must agree, got "
+                         f"{tuple(latents.shape)}, {tuple(labels.shape)} and {tuple(groups.shape)}.")
+    ids = torch.unique(groups)
+    if not 2 <= folds <= ids.numel():
+        raise ValueError(f"folds must lie in [2, {ids.numel()}] (the number of episodes), got {folds}.")
+    perm = ids[torch.randperm(ids.numel(), generator=torch.Generator().manual_seed(seed))]
+    fold_of = torch.empty(int(ids.max()) + 1, dtype=torch.long)
+    fold_of[perm] = torch.arange(ids.numel()) % folds
+    fold = fold_of[groups]
+    x_all, y_all = latents.double(), labels.double()
+    out: dict[str, dict] = {"r2": {}, "fold_r2": {}, "folds": folds}
+    for k, name in enumerate(names):
+        ok = ~torch.isnan(y_all[:, k])
+        pred = torch.full((x_all.shape[0],), math.nan, dtype=torch.float64)
+        per_fold = []
+        for f in range(folds):
+            fit, held = ok & (fold != f), ok & (fold == f)
+            if int(fit.sum()) < x_all.shape[1] + 2 or int(held.sum()) < 2:
+                per_fold.append(math.nan)
+                continue
+            mu, sd = x_all[fit].mean(0), x_all[fit].std(0).clamp(min=1e-12)
+            ym, ys = y_all[fit, k].mean(), y_all[fit, k].std().clamp(min=1e-12)
+            z = _fit_linear((x_all[fit] - mu) / sd, (y_all[fit, k] - ym) / ys, (x_all[held] - mu) / sd)
+            pred[held] = z * ys + ym
+            per_fold.append(r2_score(pred[held], y_all[held, k]))
+        known = ok & ~torch.isnan(pred)
+        out["r2"][name] = r2_score(pred[known], y_all[known, k]) if int(known.sum()) > 1 else math.nan
+        out["fold_r2"][name] = per_fold
+    return out
+
+
 @torch.no_grad()
 def encode_steps(model, ds, index: torch.Tensor | None = None, chunk: int = 1024, decode: bool = True):
     """``(mu [S, D], reconstruction [S, 1, H, W], target [S, 1, H, W])`` of the dataset's steps (one control period
@@ -320,6 +364,11 @@ def evaluate_evae(model, ds, random_model=None, seed: int = 0, mlp: bool = True)
         result["latent_std"] = {"evae": mu.std(0).tolist(), "random_evae": mu_r.std(0).tolist()}
     grid = event_count_grid(ds, cells=8)
     result["probe"]["event_image_8x8"] = latent_probe(grid, labels, episodes, ds.label_names, seed=seed, mlp=mlp)
+    folds = min(5, int(torch.unique(episodes).numel()))
+    if folds >= 2:  # the linear probe cross-validated over every flight (latent_probe_cv)
+        inputs = {"evae": mu, "event_image_8x8": grid, **({"random_evae": mu_r} if random_model is not None else {})}
+        result["probe_cv"] = {k: latent_probe_cv(v, labels, episodes, ds.label_names, folds=folds, seed=seed)
+                              for k, v in inputs.items()}
     result["label_names"] = ds.label_names
     result["events_per_window"] = float(ev.counts_to_offsets(steps["count"])[-1]) / max(len(ds), 1)
     return result
