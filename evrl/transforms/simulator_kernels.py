@@ -32,32 +32,22 @@ _MAX_CROSSINGS = np.float32(MAX_CROSSINGS_PER_PIXEL)
 @njit(parallel=True, cache=True, error_model="numpy")
 def _count(log_i, ref, c_on, inv_c_on, neg_inv_c_off, leak, tol, counts):
     """Crossings per pixel (signed: ON > 0, OFF < 0) into ``counts`` ``[N, P]`` (int32); returns events per env, -1
-    for an env where a pixel crosses more than ``MAX_CROSSINGS_PER_PIXEL`` levels. The leak's branch sits outside
-    the pixel loop, the counts are int32 and the overflow test an OR (a float max would not vectorise without
-    fast-math), so the loop vectorises: ~2.2x the int64 loop with the branch inside."""
+    for an env where a pixel crosses more than ``MAX_CROSSINGS_PER_PIXEL`` levels. No branch in the pixel loop (the
+    leak is added, 0 without one), int32 counts and the overflow test an OR (a float max would not vectorise
+    without fast-math): the loop vectorises, ~2.2x the int64 loop with the leak's branch inside."""
     n_env, n_pix = log_i.shape
     per_env = np.zeros(n_env, np.int64)
     for e in prange(n_env):
         total, big = 0, False
-        lk = leak[e]
-        if lk != 0:
-            for p in range(n_pix):
-                d1 = (log_i[e, p] - ref[e, p]) + lk * c_on[p]
-                n_on = max(np.floor(d1 * inv_c_on[p] + tol), np.float32(0.0))
-                n_off = max(np.floor(d1 * neg_inv_c_off[p] + tol), np.float32(0.0))
-                big |= (n_on > _MAX_CROSSINGS) | (n_off > _MAX_CROSSINGS)
-                c = np.int32(min(n_on, _MAX_CROSSINGS)) - np.int32(min(n_off, _MAX_CROSSINGS))
-                counts[e, p] = c
-                total += abs(c)
-        else:
-            for p in range(n_pix):
-                d1 = log_i[e, p] - ref[e, p]
-                n_on = max(np.floor(d1 * inv_c_on[p] + tol), np.float32(0.0))
-                n_off = max(np.floor(d1 * neg_inv_c_off[p] + tol), np.float32(0.0))
-                big |= (n_on > _MAX_CROSSINGS) | (n_off > _MAX_CROSSINGS)
-                c = np.int32(min(n_on, _MAX_CROSSINGS)) - np.int32(min(n_off, _MAX_CROSSINGS))
-                counts[e, p] = c
-                total += abs(c)
+        lk = leak[e]  # 0 without a leak: d1 + 0 c is d1 (a -0 turns +0, which floors the same)
+        for p in range(n_pix):
+            d1 = (log_i[e, p] - ref[e, p]) + lk * c_on[p]
+            n_on = max(np.floor(d1 * inv_c_on[p] + tol), np.float32(0.0))
+            n_off = max(np.floor(d1 * neg_inv_c_off[p] + tol), np.float32(0.0))
+            big |= (n_on > _MAX_CROSSINGS) | (n_off > _MAX_CROSSINGS)
+            c = np.int32(min(n_on, _MAX_CROSSINGS)) - np.int32(min(n_off, _MAX_CROSSINGS))
+            counts[e, p] = c
+            total += abs(c)
         per_env[e] = -1 if big else total
     return per_env
 
