@@ -174,7 +174,7 @@ def pack_into(td, key, values: torch.Tensor, offsets: torch.Tensor, extra: dict 
     """
     extra = extra or {}
     if td.batch_dims <= 1:
-        put = _put_checked if checked else td.set.__func__
+        put = _put_checked if checked else _put
         put(td, key, pack(values, offsets, td.batch_size, checked))
         for k, v in extra.items():
             put(td, k, v)
@@ -193,6 +193,10 @@ def pack_into(td, key, values: torch.Tensor, offsets: torch.Tensor, extra: dict 
         sub_extra = {k: v[i] for k, v in extra.items()}
         parts.append(pack_into(sub.copy(), key, sub_vals, sub_off - sub_off[0], sub_extra, checked))
     return LazyStackedTensorDict(*parts, stack_dim=0)
+
+
+def _put(td, key, value: torch.Tensor) -> None:
+    td.set(key, value)
 
 
 def _put_checked(td, key, value: torch.Tensor) -> None:

@@ -181,6 +181,10 @@ def test_evaluate_evae_reports_every_course_and_the_random_control(heldout):
     assert all(m["previous_window_ratio"] > 0.0 for m in result["reconstruction"].values())
     assert set(result["probe"]) == {"evae", "random_evae", "event_image_8x8"}
     assert set(result["probe"]["evae"]["linear"]) == set(LABEL_NAMES)
+    cv = result["probe_cv"]
+    assert set(cv) == {"evae", "random_evae", "event_image_8x8"} and set(cv["evae"]["r2"]) == set(LABEL_NAMES)
+    n_episodes = int(torch.unique(heldout.tensordict()[1]["episode"]).numel())
+    assert cv["evae"]["folds"] == min(5, n_episodes) == len(cv["evae"]["fold_r2"]["lateral"])
     unlabelled = EventDataset.create(heldout.path.parent / "plain", sensor_size=(16, 16))
     with pytest.raises(ValueError, match="no labels"):
         evaluate_evae(EventVAE(cfg), unlabelled)

@@ -254,10 +254,10 @@ def latent_probe_cv(latents: torch.Tensor, labels: torch.Tensor, groups: torch.T
     ids = torch.unique(groups)
     if not 2 <= folds <= ids.numel():
         raise ValueError(f"folds must lie in [2, {ids.numel()}] (the number of episodes), got {folds}.")
-    perm = ids[torch.randperm(ids.numel(), generator=torch.Generator().manual_seed(seed))]
-    fold_of = torch.empty(int(ids.max()) + 1, dtype=torch.long)
-    fold_of[perm] = torch.arange(ids.numel()) % folds
-    fold = fold_of[groups]
+    order = torch.randperm(ids.numel(), generator=torch.Generator().manual_seed(seed))
+    fold_of_id = torch.empty(ids.numel(), dtype=torch.long)
+    fold_of_id[order] = torch.arange(ids.numel()) % folds
+    fold = fold_of_id[torch.searchsorted(ids, groups)]  # any group ids, in any order
     x_all, y_all = latents.double(), labels.double()
     out: dict[str, dict] = {"r2": {}, "fold_r2": {}, "folds": folds}
     for k, name in enumerate(names):
