@@ -83,9 +83,11 @@ def kernel(frames: torch.Tensor, hz: float = 200.0, c: float = 0.2, eps: float =
                   np.full(n_pix, 1 / np.float32(c), np.float32), np.full(n_pix, -1 / np.float32(c), np.float32))
     leak, dt = np.zeros(n_env, np.float32), np.full(n_env, 1 / hz)
 
+    last, ref = last.numpy(), ref.numpy()
+
     def step(i):
-        values, _ = simulator_kernels.step(torch.log(flat[i] + eps), last, ref, *thresholds, leak, _LEVEL_TOL,
-                                           np.full(n_env, (i - 1) / hz), dt, frames.shape[-1], 2 ** 40)
+        values, _ = simulator_kernels.step(torch.log(flat[i] + eps).numpy(), last, ref, *thresholds, leak,
+                                           _LEVEL_TOL, np.full(n_env, (i - 1) / hz), dt, frames.shape[-1], 2 ** 40)
         return values.shape[0]
 
     return (lambda i: i), step

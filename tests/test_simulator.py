@@ -557,13 +557,12 @@ def test_a_pixel_past_the_int32_count_is_refused_not_wrapped():
 def test_the_kernels_sort_gives_numpys_sorted_keys(n):
     """The numba step's key sort (numba's sort up to 256 keys, a bucket sort above, numba's sort for a crowded
     bucket) against numpy's sort: random keys, many duplicates, and all keys in one bucket."""
-    from evrl.transforms.simulator_kernels import sort_keys
+    from evrl.transforms.simulator_kernels import sorted_keys
 
     rng = np.random.default_rng(n)
     cases = [rng.integers(0, 2 ** 38, n), rng.integers(0, 7, n), (rng.integers(0, 50, n) << 30) | rng.integers(0, 3, n),
              np.full(n, 12345), np.sort(rng.integers(0, 2 ** 20, n))[::-1].copy()]
     for keys in cases:
         keys = keys.astype(np.int64)
-        got = keys.copy()
-        sort_keys(got)
-        assert np.array_equal(got, np.sort(keys))
+        assert np.array_equal(sorted_keys(keys.copy()), np.sort(keys))
+

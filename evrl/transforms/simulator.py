@@ -313,23 +313,29 @@ class EventSimulator(Transform):
     def _kernel_step(self, state: _SensorState, log_i: torch.Tensor, t1: torch.Tensor, width: int):
         """The numba step. Its few small per-env numbers (times, leak) are numpy arrays: at one 64x64 env the
         step's kernel takes ~20 us, and each torch op on a one-element tensor a few us more."""
-        n_env = log_i.shape[0]
         t0, t1 = state.t.numpy(), t1.numpy()
         dt = t1 - t0
         if (dt <= 0).any():
             raise self._time_error(t0, t1, int(np.flatnonzero(dt <= 0)[0]))
+        values, offsets = self._run_kernel(log_i.contiguous().numpy(), state.last_log.numpy(), state.ref.numpy(),
+                                           t0, dt, width)
+        window = torch.from_numpy(np.stack([t0, t1], -1))
+        state.t = window[:, 1].clone()
+        return torch.from_numpy(values), torch.from_numpy(offsets), window
+
+    def _run_kernel(self, log_i: np.ndarray, last_log: np.ndarray, ref: np.ndarray, t0: np.ndarray, dt: np.ndarray,
+                    width: int) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`simulator_kernels.step` with this sensor's thresholds, leak and event budget (raised over it)."""
+        n_env = log_i.shape[0]
         if self.leak_rate_hz > 0:  # as the torch path's float32 (rate * dt.float())
             leak = np.float32(self.leak_rate_hz) * dt.astype(np.float32)
         else:
             leak = np.zeros(n_env, np.float32)
-        values, offsets = simulator_kernels.step(
-            log_i.contiguous(), state.last_log, state.ref, *self._kernel_thresholds(self._sensor), leak, _LEVEL_TOL,
-            t0, dt, width, self.max_events_per_step * n_env)
+        values, offsets = simulator_kernels.step(log_i, last_log, ref, *self._kernel_thresholds(self._sensor), leak,
+                                                 _LEVEL_TOL, t0, dt, width, self.max_events_per_step * n_env)
         if offsets is None:
             raise self._over_budget(values, n_env)
-        window = torch.from_numpy(np.stack([t0, t1], -1))
-        state.t = window[:, 1].clone()
-        return values, offsets, window
+        return values, offsets
 
     def _lean_step(self, td: TensorDictBase) -> tuple | None:
         """The numba backend's env step for the usual input: CPU frames of the size seen at reset, C-contiguous uint8
@@ -354,28 +360,19 @@ class EventSimulator(Transform):
         state = self._state
         views = self._lean_views
         if views is None or views[0] is not state.last_log or views[1] is not state.ref or views[2] is not state.t:
-            n_env = state.last_log.shape[0]
             buf = torch.empty(state.last_log.shape)  # the scratch log frame, made for each new state
             views = (state.last_log, state.ref, state.t, buf, state.last_log.numpy(), state.ref.numpy(),
-                     state.t.numpy(), buf.numpy(), buf.numpy().reshape(-1), np.zeros(n_env, np.float32))
+                     state.t.numpy(), buf.numpy())
             self._lean_views = views  # ``.numpy()`` costs ~1 us a call: made once per state
-        buf, last_log, ref, t0, log_i, log_flat, no_leak = views[3:]
+        buf, last_log, ref, t0, log_i = views[3:]
         n_env = t0.shape[0]
         px = pixels.numpy()
         dt, window = np.empty(n_env), np.empty((n_env, 2))
-        if not simulator_kernels.prepare(px.reshape(-1, 3) if rgb else px.reshape(-1), rgb, self._lean_eps, log_flat,
-                                         t0, t.numpy().reshape(-1), dt, window):
+        if not simulator_kernels.prepare(px.reshape(-1, 3) if rgb else px.reshape(-1), rgb, self._lean_eps,
+                                         log_i.reshape(-1), t0, t.numpy().reshape(-1), dt, window):
             return None  # NaN or out of [0, 1], or a time that does not increase: the general path says which
         buf.log_()
-        if self.leak_rate_hz > 0:  # as the torch path's float32 (rate * dt.float())
-            leak = np.float32(self.leak_rate_hz) * dt.astype(np.float32)
-        else:
-            leak = no_leak
-        values, offsets = simulator_kernels.step_arrays(
-            log_i, last_log, ref, *self._kernel_thresholds(self._sensor), leak, _LEVEL_TOL, t0, dt, width,
-            self.max_events_per_step * n_env)
-        if offsets is None:
-            raise self._over_budget(values, n_env)
+        values, offsets = self._run_kernel(log_i, last_log, ref, t0, dt, width)
         t0[:] = window[:, 1]  # the sensor's time, in place
         return torch.from_numpy(values), torch.from_numpy(offsets), torch.from_numpy(window)
 

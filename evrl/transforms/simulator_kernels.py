@@ -53,7 +53,7 @@ def _count(log_i, ref, c_on, inv_c_on, neg_inv_c_off, leak, tol, counts):
 
 
 @njit(cache=True, error_model="numpy")
-def _sorted(keys):
+def sorted_keys(keys):
     """Non-negative int64 ``keys`` sorted ascending: ``keys`` itself, sorted in place, up to 256 keys (numba's sort,
     a quicksort, ~15-60 ns a key), else a new array from a bucket sort: a counting pass on the keys' top bits into
     about as many buckets as keys, a scatter, an insertion sort inside each bucket (numba's sort for one holding
@@ -92,14 +92,6 @@ def _sorted(keys):
                 j -= 1
             out[j + 1] = v
     return out
-
-
-@njit(cache=True, error_model="numpy")
-def sort_keys(keys):
-    """Sort non-negative int64 ``keys`` in place, ascending (the kernel's sort, :func:`_sorted`)."""
-    out = _sorted(keys)
-    if out is not keys:
-        keys[:] = out
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
@@ -148,7 +140,7 @@ def _fill(log_i, last_log, ref, c_on, c_off, leak, counts, starts, code_bits, t0
             for p in range(n_pix):
                 ref[e, p] = ref[e, p] - lk * c_on[p]
         last_log[e, :] = log_i[e, :]
-        keys = _sorted(keys)
+        keys = sorted_keys(keys)
         row = starts[e]
         for j in range(keys.shape[0]):
             code = keys[j] & mask
@@ -264,27 +256,15 @@ def prepare(pixels: np.ndarray, rgb: bool, eps: np.float32, out: np.ndarray, t0:
     return _prepare_gray(pixels, eps, out, t0, t1, dt, window) == 0
 
 
-def step(log_i: torch.Tensor, last_log: torch.Tensor, ref: torch.Tensor, c_on: np.ndarray, c_off: np.ndarray,
+def step(log_i: np.ndarray, last_log: np.ndarray, ref: np.ndarray, c_on: np.ndarray, c_off: np.ndarray,
          inv_c_on: np.ndarray, neg_inv_c_off: np.ndarray, leak: np.ndarray, tol: float, t0: np.ndarray,
          dt: np.ndarray, width: int, budget: int):
-    """One simulator step for ``N`` envs (``log_i``, ``last_log``, ``ref`` ``[N, P]`` float32 tensors, updated in
-    place; thresholds ``[P]`` and their ``1 / c_on``, ``-1 / c_off`` as float32 numpy arrays (the sensor's, made
-    once); ``leak`` ``[N]`` float32 numpy (leak rate x dt, 0: none); ``t0``, ``dt`` ``[N]`` float64 numpy).
+    """One simulator step for ``N`` envs: ``log_i``, ``last_log``, ``ref`` ``[N, P]`` C-contiguous float32 arrays
+    (the last two updated in place); thresholds ``[P]`` and their ``1 / c_on``, ``-1 / c_off`` as float32 arrays
+    (the sensor's, made once); ``leak`` ``[N]`` float32 (leak rate x dt, 0: none); ``t0``, ``dt`` ``[N]`` float64.
 
-    Returns ``(values [E, 4], offsets [N + 1])``, or ``(number of events, None)`` without touching the state when
-    the step would emit more than ``budget`` events (the caller raises)."""
-    values, starts = step_arrays(log_i.numpy(), last_log.numpy(), ref.numpy(), c_on, c_off, inv_c_on, neg_inv_c_off,
-                                 leak, tol, t0, dt, width, budget)
-    if starts is None:
-        return values, None
-    return torch.from_numpy(values), torch.from_numpy(starts)
-
-
-def step_arrays(log_i: np.ndarray, last_log: np.ndarray, ref: np.ndarray, c_on: np.ndarray, c_off: np.ndarray,
-                inv_c_on: np.ndarray, neg_inv_c_off: np.ndarray, leak: np.ndarray, tol: float, t0: np.ndarray,
-                dt: np.ndarray, width: int, budget: int):
-    """:func:`step` on numpy arrays (C-contiguous float32 ``[N, P]`` states): ``(values, offsets)`` as numpy
-    arrays, or ``(number of events, None)`` over ``budget``."""
+    Returns ``(values [E, 4], offsets [N + 1])`` as numpy arrays, or ``(number of events, None)`` without touching
+    the state when the step would emit more than ``budget`` events (the caller raises)."""
     n_env, n_pix = log_i.shape
     if n_pix > 2 ** (61 - _FRAC_BITS):  # the packed sort key: the time's _FRAC_BITS + 1 bits, then the code's
         raise ValueError(f"the numba step packs time and pixel into one int64: {n_pix} pixels per frame are over "
