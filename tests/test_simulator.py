@@ -566,3 +566,29 @@ def test_the_kernels_sort_gives_numpys_sorted_keys(n):
         keys = keys.astype(np.int64)
         assert np.array_equal(sorted_keys(keys.copy()), np.sort(keys))
 
+
+def test_a_copied_simulator_steps_as_the_reference_after_lean_steps():
+    """The lean step keeps numpy views of the sensor state; a deep copy or a pickled copy (ParallelEnv, a cloned
+    env) must step its own state, not copies of the views that no longer share its memory."""
+    import copy
+    import pickle
+
+    frames = torch.rand(6, 2, 8, 8, generator=torch.Generator().manual_seed(0))
+    t = lambda i: torch.full((2, 1), i / 200.0, dtype=torch.float64)  # noqa: E731
+
+    def started(backend):
+        sim = EventSimulator(0.2, backend=backend)
+        sim._reset(TensorDict(batch_size=[2]), TensorDict(pixels=frames[0], time=t(0), batch_size=[2]))
+        sim._call(TensorDict(pixels=frames[1], time=t(1), batch_size=[2]))
+        return sim
+
+    def rest(sim):
+        return [ev.to_csr(sim._call(TensorDict(pixels=frames[i], time=t(i), batch_size=[2]))["events"])
+                for i in range(2, 6)] + [(sim._state.ref, sim._state.last_log)]
+
+    ref = rest(started("torch"))
+    fast = started("numba")
+    assert fast._lean_views is not None
+    for copied in (copy.deepcopy(fast), pickle.loads(pickle.dumps(fast)), fast):
+        for (a, b), (c, d) in zip(rest(copied), ref, strict=True):
+            assert torch.equal(a, c) and torch.equal(b, d)

@@ -363,7 +363,7 @@ class EventSimulator(Transform):
             buf = torch.empty(state.last_log.shape)  # the scratch log frame, made for each new state
             views = (state.last_log, state.ref, state.t, buf, state.last_log.numpy(), state.ref.numpy(),
                      state.t.numpy(), buf.numpy())
-            self._lean_views = views  # ``.numpy()`` costs ~1 us a call: made once per state
+            self._lean_views = views  # ``.numpy()`` costs ~1 us a call: made once per state (not copied: below)
         buf, last_log, ref, t0, log_i = views[3:]
         n_env = t0.shape[0]
         px = pixels.numpy()
@@ -375,6 +375,14 @@ class EventSimulator(Transform):
         values, offsets = self._run_kernel(log_i, last_log, ref, t0, dt, width)
         t0[:] = window[:, 1]  # the sensor's time, in place
         return torch.from_numpy(values), torch.from_numpy(offsets), torch.from_numpy(window)
+
+    def __getstate__(self):
+        """A copy (``copy.deepcopy``, pickling: ``ParallelEnv``, cloned envs) leaves the lean step's numpy views
+        behind: a copied view is an array of its own, no longer the copied state's memory, so the copy makes them
+        again from its own state."""
+        state = super().__getstate__()
+        state["_lean_views"] = None
+        return state
 
     def _lean_layout(self, td: TensorDictBase, pixels: torch.Tensor, t: torch.Tensor) -> tuple[bool, int] | None:
         """``(rgb, width)`` when the lean path takes frames and times shaped as these, else None."""
