@@ -253,6 +253,34 @@ def test_segment_argmax_kernel_finds_the_first_winner_as_brute_force(parallel):
     assert won.any() and torch.equal(value[won], out[won])
 
 
+@pytest.mark.parametrize("parallel", [False, True])
+@pytest.mark.parametrize("use_time", [False, True])
+def test_segment_max_kernel_equals_brute_force_for_every_window_length(parallel, use_time):
+    """The inference kernel takes events four at a time with a one-by-one tail: windows of 0 to 9 events (every
+    remainder mod 4, twice) give exactly the brute-force max of ``row + time code`` (and of the initial value)."""
+    from evrl.modules import context_kernels as k
+
+    g = torch.Generator().manual_seed(5)
+    natural = torch.randn(11, 48, generator=g)
+    lengths = torch.arange(10)
+    offsets = torch.cat([torch.zeros(1, dtype=torch.int64), lengths.cumsum(0)])
+    rows = torch.randint(0, 11, (int(offsets[-1]),), generator=g)
+    t = torch.rand(rows.shape[0], generator=g)
+    freq = torch.linspace(0.5, 90.0, 24)
+    table = k.split_pairs(natural).contiguous()
+    out = torch.full((10, 48), -0.5)
+    run = k._segment_max if parallel else k._segment_max_serial
+    run(table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), freq.numpy(), use_time, 3 if parallel else 1,
+        out.numpy())
+    s, c = k._sincos_array((t[:, None] * freq).reshape(-1).numpy())
+    code = torch.stack([torch.from_numpy(s), torch.from_numpy(c)], -1).reshape(-1, 48) if use_time else 0.0
+    value = natural[rows] + code
+    for w in range(10):
+        lo, hi = int(offsets[w]), int(offsets[w + 1])
+        want = torch.full((48,), -0.5) if hi == lo else value[lo:hi].max(0).values.clamp(min=-0.5)
+        assert torch.equal(out[w], want), w
+
+
 def test_unknown_backend_is_refused():
     with pytest.raises(ValueError, match="backend must be one of"):
         EventContextNetwork((8, 8), backend="fast")

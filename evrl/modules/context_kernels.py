@@ -76,7 +76,11 @@ def _sincos_array(x):
 
 # Each (window, channel block) is a job. The sin and cos halves are separate contiguous runs (of the table in
 # the split layout and of local accumulators), so LLVM vectorises the inner loop (indexing one row at i and
-# half + i defeats it: 7x slower); ``out`` (natural layout) is read and written once per job.
+# half + i defeats it: 7x slower); ``out`` (natural layout) is read and written once per job. The events go four
+# at a time through one pass over the channels: one event per pass ran at ~2 cycles a channel (each accumulator
+# loaded and stored per event), four per pass cut that traffic four-fold (1.9-2.3x the rate at 1024 channels;
+# a max is exact in any order, so the maxima are the same). Eight per pass was slower (register pressure), and
+# rows indexed at ``a + i`` with a run-time block start ``a`` ran 1.4x slower than views of the block.
 @njit(parallel=True, fastmath=_FASTMATH, cache=True)
 def _segment_max(table, rows, t, offsets, frequency, use_time, blocks, out):
     half = table.shape[1] // 2
@@ -85,27 +89,64 @@ def _segment_max(table, rows, t, offsets, frequency, use_time, blocks, out):
         w = job // blocks
         a = (job % blocks) * size
         b = min(a + size, half)
+        n = b - a
         acc_s, acc_c = out[w, 2 * a:2 * b:2].copy(), out[w, 2 * a + 1:2 * b:2].copy()
         freq = frequency[a:b]
-        for e in range(offsets[w], offsets[w + 1]):
-            row_s, row_c = table[rows[e], a:b], table[rows[e], half + a:half + b]
+        e, end = offsets[w], offsets[w + 1]
+        while e + 4 <= end:  # s0..s3: the four rows' sin block, c0..c3 their cos block
+            s0, s1, s2, s3 = (table[rows[e], a:b], table[rows[e + 1], a:b], table[rows[e + 2], a:b],
+                              table[rows[e + 3], a:b])
+            c0, c1, c2, c3 = (table[rows[e], half + a:half + b], table[rows[e + 1], half + a:half + b],
+                              table[rows[e + 2], half + a:half + b], table[rows[e + 3], half + a:half + b])
+            t0, t1, t2, t3 = t[e], t[e + 1], t[e + 2], t[e + 3]
             if use_time:
-                te = t[e]
-                for i in range(b - a):
-                    s, c = _sincos(te * freq[i])
-                    acc_s[i] = max(acc_s[i], row_s[i] + s)
-                    acc_c[i] = max(acc_c[i], row_c[i] + c)
+                for i in range(n):
+                    f = freq[i]
+                    u0, v0 = _sincos(t0 * f)
+                    u1, v1 = _sincos(t1 * f)
+                    u2, v2 = _sincos(t2 * f)
+                    u3, v3 = _sincos(t3 * f)
+                    acc_s[i] = max(max(acc_s[i], max(s0[i] + u0, s1[i] + u1)), max(s2[i] + u2, s3[i] + u3))
+                    acc_c[i] = max(max(acc_c[i], max(c0[i] + v0, c1[i] + v1)), max(c2[i] + v2, c3[i] + v3))
             else:
-                for i in range(b - a):
+                for i in range(n):
+                    acc_s[i] = max(max(acc_s[i], max(s0[i], s1[i])), max(s2[i], s3[i]))
+                    acc_c[i] = max(max(acc_c[i], max(c0[i], c1[i])), max(c2[i], c3[i]))
+            e += 4
+        while e < end:
+            row_s, row_c = table[rows[e], a:b], table[rows[e], half + a:half + b]
+            te = t[e]
+            for i in range(n):
+                if use_time:
+                    u, v = _sincos(te * freq[i])
+                    acc_s[i] = max(acc_s[i], row_s[i] + u)
+                    acc_c[i] = max(acc_c[i], row_c[i] + v)
+                else:
                     acc_s[i] = max(acc_s[i], row_s[i])
                     acc_c[i] = max(acc_c[i], row_c[i])
+            e += 1
         out[w, 2 * a:2 * b:2] = acc_s
         out[w, 2 * a + 1:2 * b:2] = acc_c
 
 
+@njit(inline="always", fastmath=_FASTMATH)
+def _first_best(v0, v1, v2, v3, e):
+    """The largest of four values of events ``e .. e + 3`` and its event, the earliest on ties (selects only)."""
+    u1 = v1 > v0
+    m01 = v1 if u1 else v0
+    i01 = e + 1 if u1 else e
+    u3 = v3 > v2
+    m23 = v3 if u3 else v2
+    i23 = e + 3 if u3 else e + 2
+    u = m23 > m01
+    return (m23 if u else m01), (i23 if u else i01)
+
+
 # The argmax kernel keeps each job's winners in int32 locals and updates them (and the maxima) with selects, never
 # a conditional store: LLVM then vectorises the loop over channels (the branchy form did not: 1.75x slower on 50
-# windows x 2000 events x 1024 channels with the time code, the same maxima and winners).
+# windows x 2000 events x 1024 channels with the time code, the same maxima and winners). Four events per pass, as
+# in the max kernel: the four's winner is the earliest of its ties and replaces the kept one only if strictly
+# larger, so the winner is the first in table order, as one event at a time finds it.
 @njit(parallel=True, fastmath=_FASTMATH, cache=True)
 def _segment_argmax(table, rows, t, offsets, frequency, use_time, blocks, out, arg):
     half = table.shape[1] // 2
@@ -121,19 +162,44 @@ def _segment_argmax(table, rows, t, offsets, frequency, use_time, blocks, out, a
         for i in range(n):
             arg_s[i], arg_c[i] = arg[w, 2 * (a + i)], arg[w, 2 * (a + i) + 1]
         freq = frequency[a:b]
-        for e in range(offsets[w], offsets[w + 1]):
+        e, end = offsets[w], offsets[w + 1]
+        while e + 4 <= end:
+            s0, s1, s2, s3 = (table[rows[e], a:b], table[rows[e + 1], a:b], table[rows[e + 2], a:b],
+                              table[rows[e + 3], a:b])
+            c0, c1, c2, c3 = (table[rows[e], half + a:half + b], table[rows[e + 1], half + a:half + b],
+                              table[rows[e + 2], half + a:half + b], table[rows[e + 3], half + a:half + b])
+            t0, t1, t2, t3 = t[e], t[e + 1], t[e + 2], t[e + 3]
+            ei = np.int32(e)
+            for i in range(n):
+                f = freq[i]
+                u0, v0 = _sincos(t0 * f)
+                u1, v1 = _sincos(t1 * f)
+                u2, v2 = _sincos(t2 * f)
+                u3, v3 = _sincos(t3 * f)
+                if not use_time:
+                    u0 = u1 = u2 = u3 = v0 = v1 = v2 = v3 = zero
+                ms, ws = _first_best(s0[i] + u0, s1[i] + u1, s2[i] + u2, s3[i] + u3, ei)
+                mc, wc = _first_best(c0[i] + v0, c1[i] + v1, c2[i] + v2, c3[i] + v3, ei)
+                up_s, up_c = ms > acc_s[i], mc > acc_c[i]
+                acc_s[i] = ms if up_s else acc_s[i]
+                arg_s[i] = ws if up_s else arg_s[i]
+                acc_c[i] = mc if up_c else acc_c[i]
+                arg_c[i] = wc if up_c else arg_c[i]
+            e += 4
+        while e < end:
             row_s, row_c = table[rows[e], a:b], table[rows[e], half + a:half + b]
             te = t[e]
             ei = np.int32(e)
             for i in range(n):
-                s, c = _sincos(te * freq[i])
-                vs = row_s[i] + (s if use_time else zero)
-                vc = row_c[i] + (c if use_time else zero)
+                u, v = _sincos(te * freq[i])
+                vs = row_s[i] + (u if use_time else zero)
+                vc = row_c[i] + (v if use_time else zero)
                 up_s, up_c = vs > acc_s[i], vc > acc_c[i]
                 acc_s[i] = vs if up_s else acc_s[i]
                 arg_s[i] = ei if up_s else arg_s[i]
                 acc_c[i] = vc if up_c else acc_c[i]
                 arg_c[i] = ei if up_c else arg_c[i]
+            e += 1
         out[w, 2 * a:2 * b:2] = acc_s
         out[w, 2 * a + 1:2 * b:2] = acc_c
         for i in range(n):
