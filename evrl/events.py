@@ -174,7 +174,7 @@ def pack_into(td, key, values: torch.Tensor, offsets: torch.Tensor, extra: dict 
     """
     extra = extra or {}
     if td.batch_dims <= 1:
-        put = _put_checked if checked else _put
+        put = _put_checked if checked and _takes_validated(td) else _put
         put(td, key, pack(values, offsets, td.batch_size, checked))
         for k, v in extra.items():
             put(td, k, v)
@@ -199,12 +199,18 @@ def _put(td, key, value: torch.Tensor) -> None:
     td.set(key, value)
 
 
+def _takes_validated(td) -> bool:
+    """Whether ``td`` takes a value its maker shaped to the batch as it is: a plain unlocked CPU TensorDict with no
+    device of its own (it casts nothing, so its check would be of the shape only)."""
+    return type(td) is TensorDict and td.device is None and not td.is_locked
+
+
 def _put_checked(td, key, value: torch.Tensor) -> None:
-    """``td.set(key, value)`` for a value its maker shaped to the batch (a transform's own carrier and window).
-    TensorDict's check of a nested tensor's shape costs ~20 us a call; a plain CPU TensorDict takes such a value
-    as it is, through the method TorchRL's own step bookkeeping uses for that (``_set_str``, validated): with no
-    device of its own it casts nothing, so its check would be of the shape only."""
-    if type(td) is TensorDict and isinstance(key, str) and td.device is None and not td.is_locked:
+    """``td.set(key, value)`` for a value its maker shaped to the batch (a transform's own carrier and window) into
+    a TensorDict that :func:`_takes_validated`. TensorDict's check of a nested tensor's shape costs ~20 us a call;
+    such a TensorDict takes the value through the method TorchRL's own step bookkeeping uses for that
+    (``_set_str``, validated)."""
+    if isinstance(key, str):
         td._set_str(key, value, inplace=False, validated=True)
     else:
         td.set(key, value)

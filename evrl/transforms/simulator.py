@@ -448,7 +448,8 @@ class EventSimulator(Transform):
     # ------------------------------------------------------------------ TorchRL hooks
     def _write(self, td: TensorDictBase, values, offsets, window) -> TensorDictBase:
         ev_key, win_key = self.out_keys
-        window = window.reshape(*td.batch_size, 2)
+        if window.dim() != td.batch_dims + 1:  # [N, 2] from the step; [2] for an unbatched td
+            window = window.reshape(*td.batch_size, 2)
         return ev.pack_into(td, ev_key, values, offsets, {win_key: window}, checked=True)  # its own table
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -464,7 +465,8 @@ class EventSimulator(Transform):
                     f"batch of {log_i.shape[0]} envs does not match the {self._state.t.shape[0]} envs seen at reset."
                 )
             values, offsets, window = self._step_events(self._state, log_i, t1, width)
-        self._last = (values, offsets, window)
+        # nn.Module's __setattr__ looks the name up among parameters, buffers and modules (~4 us, each step)
+        object.__setattr__(self, "_last", (values, offsets, window))
         return self._write(next_tensordict, values, offsets, window)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
