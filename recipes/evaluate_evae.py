@@ -70,12 +70,15 @@ def _cv_summary(result: dict) -> str:
     cv = result.get("probe_cv")
     if not cv:
         return ""
-    def one(name: str) -> str:
-        folds = [f for f in cv[name]["fold_r2"]["obstacle_bearing"] if f == f]
+    def one(name: str, probe: str = "") -> str:
+        folds = [f for f in cv[name][f"{probe}fold_r2"]["obstacle_bearing"] if f == f]
         spread = f" [{min(folds):.2f}, {max(folds):.2f}]" if folds else ""
-        return f"{cv[name]['r2']['obstacle_bearing']:.3f}{spread}"
-    return (f"; cross-validated over {cv['evae']['folds']} folds of flights: bearing {one('evae')}, random eVAE "
+        return f"{cv[name][f'{probe}r2']['obstacle_bearing']:.3f}{spread}"
+    line = (f"; cross-validated over {cv['evae']['folds']} folds of flights: bearing {one('evae')}, random eVAE "
             f"{one('random_evae')}")
+    if "mlp_r2" in cv["evae"]:
+        line += f"; MLP {one('evae', 'mlp_')}, random eVAE {one('random_evae', 'mlp_')}"
+    return line
 
 
 if __name__ == "__main__":

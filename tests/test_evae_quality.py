@@ -133,6 +133,29 @@ def test_cross_validated_probe_reads_a_known_r2_and_does_not_learn_the_flights()
         latent_probe_cv(z, half[:, None], groups, ["half"], folds=41)
 
 
+def test_cross_validated_mlp_probe_reads_a_nonlinear_label_the_linear_one_cannot():
+    """The cross-validated MLP: a label cos(2 z0) (even in z0, so no linear part: linear R² 0, analytic) is read;
+    noise is not; NaN labels (a third of the windows) are left out of its fit and of its R²; a constant of each
+    flight that the latents identify is not predicted for flights the fit never saw."""
+    g = torch.Generator().manual_seed(2)
+    groups = torch.arange(30).repeat_interleave(40)
+    z = torch.randn(1200, 4, generator=g, dtype=torch.float64)
+    wave = torch.cos(2 * z[:, 0])
+    noise = torch.randn(1200, generator=g, dtype=torch.float64)
+    wave_nan = wave.clone()
+    wave_nan[::3] = math.nan
+    labels = torch.stack([wave, noise, wave_nan], 1)
+    r = latent_probe_cv(z, labels, groups, ["wave", "noise", "wave_nan"], folds=5, seed=0, mlp=True)
+    assert r["r2"]["wave"] < 0.02 and r["mlp_r2"]["wave"] > 0.9
+    assert r["mlp_r2"]["noise"] < 0.05 and len(r["mlp_fold_r2"]["noise"]) == 5
+    assert r["mlp_r2"]["wave_nan"] > 0.85 and all(f > 0.7 for f in r["mlp_fold_r2"]["wave_nan"])
+    assert "mlp_r2" not in latent_probe_cv(z, labels, groups, ["wave", "noise", "wave_nan"])
+    flight = torch.eye(30, dtype=torch.float64)[groups] + 0.01 * torch.randn(1200, 30, generator=g, dtype=torch.float64)
+    const = torch.randn(30, generator=g, dtype=torch.float64)[groups]
+    leak = latent_probe_cv(flight, const[:, None], groups, ["const"], folds=5, seed=0, mlp=True)
+    assert leak["mlp_r2"]["const"] < 0.2
+
+
 def test_event_weight_weighs_the_event_pixels_of_the_loss():
     vae = EventVAE(EventVAEConfig(sensor_size=(4, 4), widths=(8, 8, 8), event_weight=5.0))
     target = torch.zeros(1, 1, 4, 4)
@@ -185,6 +208,7 @@ def test_evaluate_evae_reports_every_course_and_the_random_control(heldout):
     assert set(cv) == {"evae", "random_evae", "event_image_8x8"} and set(cv["evae"]["r2"]) == set(LABEL_NAMES)
     n_episodes = int(torch.unique(heldout.tensordict()[1]["episode"]).numel())
     assert cv["evae"]["folds"] == min(5, n_episodes) == len(cv["evae"]["fold_r2"]["lateral"])
+    assert "mlp_r2" not in cv["evae"]  # mlp=False: neither probe fits an MLP
     unlabelled = EventDataset.create(heldout.path.parent / "plain", sensor_size=(16, 16))
     with pytest.raises(ValueError, match="no labels"):
         evaluate_evae(EventVAE(cfg), unlabelled)

@@ -237,12 +237,14 @@ def latent_probe(latents: torch.Tensor, labels: torch.Tensor, groups: torch.Tens
 
 
 def latent_probe_cv(latents: torch.Tensor, labels: torch.Tensor, groups: torch.Tensor, names: Sequence[str],
-                    folds: int = 5, seed: int = 0) -> dict[str, dict]:
-    """The linear probe of :func:`latent_probe`, cross-validated over whole groups (episodes): the groups are dealt
+                    folds: int = 5, seed: int = 0, mlp: bool = False) -> dict[str, dict]:
+    """The probes of :func:`latent_probe`, cross-validated over whole groups (episodes): the groups are dealt
     into ``folds`` folds (shuffled by ``seed``); each fold's windows are predicted by a regression fit on the other
     folds (inputs and label standardised on those), so every window gets an out-of-fold prediction.
 
-    Returns ``{"r2": {name: R² of all out-of-fold predictions}, "fold_r2": {name: [R² per fold]}, "folds": n}``.
+    Returns ``{"r2": {name: R² of all out-of-fold predictions}, "fold_r2": {name: [R² per fold]}, "folds": n}``
+    for the linear probe and, with ``mlp=True``, ``"mlp_r2"`` and ``"mlp_fold_r2"`` for the small MLP (one per
+    fold, fit on that fold's other folds, every label at once as in :func:`latent_probe`).
     One 70/30 split of a few dozen flights moves the R² by more than the differences it is read for (the shipped
     mixed-window eVAE's bearing: 0.42 on one 24-flight held-out set, 0.29 on another); the out-of-fold R² uses
     every flight, and the per-fold values show the spread.
@@ -277,7 +279,40 @@ def latent_probe_cv(latents: torch.Tensor, labels: torch.Tensor, groups: torch.T
         known = ok & ~torch.isnan(pred)
         out["r2"][name] = r2_score(pred[known], y_all[known, k]) if int(known.sum()) > 1 else math.nan
         out["fold_r2"][name] = per_fold
+    if mlp:
+        out.update(_mlp_cv(x_all, y_all, fold, folds, names, seed))
     return out
+
+
+def _mlp_cv(x: torch.Tensor, y: torch.Tensor, fold: torch.Tensor, folds: int, names: Sequence[str],
+            seed: int) -> dict[str, dict]:
+    """:func:`latent_probe_cv`'s MLP: out-of-fold predictions of one MLP per fold (inputs and labels standardised
+    on the fold's fitting windows, NaN labels masked out of its loss)."""
+    ok = ~torch.isnan(y)
+    pred = torch.full_like(y, math.nan)
+    per_fold: dict[str, list[float]] = {name: [] for name in names}
+    for f in range(folds):
+        fit, held = fold != f, fold == f
+        known = ok & fit[:, None]
+        if int(fit.sum()) < x.shape[1] + 2 or int(held.sum()) < 2:
+            for name in names:
+                per_fold[name].append(math.nan)
+            continue
+        mu, sd = x[fit].mean(0), x[fit].std(0).clamp(min=1e-12)
+        ym = torch.stack([y[known[:, k], k].mean() if known[:, k].any() else y.new_tensor(0.0)
+                          for k in range(y.shape[1])])
+        ys = torch.stack([y[known[:, k], k].std() if int(known[:, k].sum()) > 1 else y.new_tensor(1.0)
+                          for k in range(y.shape[1])]).clamp(min=1e-12)
+        z = _fit_mlp((x - mu) / sd, (y - ym) / ys, fit, seed + f)
+        pred[held] = (z * ys + ym)[held]
+        for k, name in enumerate(names):
+            rows = held & ok[:, k]
+            per_fold[name].append(r2_score(pred[rows, k], y[rows, k]) if int(rows.sum()) > 1 else math.nan)
+    r2 = {}
+    for k, name in enumerate(names):
+        rows = ok[:, k] & ~torch.isnan(pred[:, k])
+        r2[name] = r2_score(pred[rows, k], y[rows, k]) if int(rows.sum()) > 1 else math.nan
+    return {"mlp_r2": r2, "mlp_fold_r2": per_fold}
 
 
 @torch.no_grad()
@@ -367,8 +402,8 @@ def evaluate_evae(model, ds, random_model=None, seed: int = 0, mlp: bool = True)
     folds = min(5, int(torch.unique(episodes).numel()))
     if folds >= 2:  # the linear probe cross-validated over every flight (latent_probe_cv)
         inputs = {"evae": mu, "event_image_8x8": grid, **({"random_evae": mu_r} if random_model is not None else {})}
-        result["probe_cv"] = {k: latent_probe_cv(v, labels, episodes, ds.label_names, folds=folds, seed=seed)
-                              for k, v in inputs.items()}
+        result["probe_cv"] = {k: latent_probe_cv(v, labels, episodes, ds.label_names, folds=folds, seed=seed,
+                                                 mlp=mlp) for k, v in inputs.items()}
     result["label_names"] = ds.label_names
     result["events_per_window"] = float(ev.counts_to_offsets(steps["count"])[-1]) / max(len(ds), 1)
     return result
