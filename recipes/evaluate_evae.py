@@ -10,7 +10,9 @@ bearing) on the eVAE's own camera (threshold; its control rate unless ``control_
 another length than it trained on, as a policy flown at that rate gives it); (2) the eVAE encodes every control period and
 decodes its latent mean; (3) reconstruction error over that of the mean target image, and the AUROC and IoU of the
 pixels that had an event, per course; (4) linear and MLP probes from the 8-d latent to the labels, fit on 70% of
-the episodes and scored by R² on the rest, for the eVAE and for an untrained eVAE of the same shape;
+the episodes and scored by R² on the rest, and both cross-validated over 5 folds of flights (out-of-fold R², each
+fold's value, and the eVAE's gain over the others fold by fold), for the eVAE, for an untrained eVAE of the same
+shape and for the raw 8x8 event counts;
 (5) ``evae_quality.json``, reconstructions per course and the probe's bars are written to ``out``.
 """
 from __future__ import annotations
@@ -78,6 +80,11 @@ def _cv_summary(result: dict) -> str:
             f"{one('random_evae')}")
     if "mlp_r2" in cv["evae"]:
         line += f"; MLP {one('evae', 'mlp_')}, random eVAE {one('random_evae', 'mlp_')}"
+    gain = result.get("probe_cv_paired", {}).get("random_evae", {})
+    for probe, g in gain.items():  # the eVAE over the random eVAE, fold by fold (the same flights)
+        folds = [f for f in g["obstacle_bearing"] if f == f]
+        if folds:
+            line += f"; {probe} gain over random per fold [{min(folds):+.2f}, {max(folds):+.2f}]"
     return line
 
 

@@ -209,6 +209,10 @@ def test_evaluate_evae_reports_every_course_and_the_random_control(heldout):
     n_episodes = int(torch.unique(heldout.tensordict()[1]["episode"]).numel())
     assert cv["evae"]["folds"] == min(5, n_episodes) == len(cv["evae"]["fold_r2"]["lateral"])
     assert "mlp_r2" not in cv["evae"]  # mlp=False: neither probe fits an MLP
+    gain = result["probe_cv_paired"]["random_evae"]["linear"]["lateral"]
+    want = [a - b for a, b in zip(cv["evae"]["fold_r2"]["lateral"], cv["random_evae"]["fold_r2"]["lateral"])]
+    assert gain == want and set(result["probe_cv_paired"]) == {"random_evae", "event_image_8x8"}
+    assert "mlp" not in result["probe_cv_paired"]["random_evae"]
     unlabelled = EventDataset.create(heldout.path.parent / "plain", sensor_size=(16, 16))
     with pytest.raises(ValueError, match="no labels"):
         evaluate_evae(EventVAE(cfg), unlabelled)

@@ -315,6 +315,23 @@ def _mlp_cv(x: torch.Tensor, y: torch.Tensor, fold: torch.Tensor, folds: int, na
     return {"mlp_r2": r2, "mlp_fold_r2": per_fold}
 
 
+def paired_fold_gain(cv: dict[str, dict], model: str = "evae") -> dict[str, dict]:
+    """Per fold, ``model``'s out-of-fold R² minus each other input's on the same fold (the folds of
+    :func:`latent_probe_cv` with one seed are the same flights for every input): ``{other: {probe: {label:
+    [gain per fold]}}}`` for the linear probe (``"linear"``) and, where fit, the MLP (``"mlp"``). A gain of one
+    sign in every fold says more than two R²s whose fold ranges overlap: the folds' own difficulty cancels."""
+    out: dict[str, dict] = {}
+    for other, res in cv.items():
+        if other == model:
+            continue
+        out[other] = {}
+        for probe, key in (("linear", "fold_r2"), ("mlp", "mlp_fold_r2")):
+            if key in res and key in cv[model]:
+                out[other][probe] = {name: [a - b for a, b in zip(cv[model][key][name], res[key][name])]
+                                     for name in res[key]}
+    return out
+
+
 @torch.no_grad()
 def encode_steps(model, ds, index: torch.Tensor | None = None, chunk: int = 1024, decode: bool = True):
     """``(mu [S, D], reconstruction [S, 1, H, W], target [S, 1, H, W])`` of the dataset's steps (one control period
@@ -404,6 +421,7 @@ def evaluate_evae(model, ds, random_model=None, seed: int = 0, mlp: bool = True)
         inputs = {"evae": mu, "event_image_8x8": grid, **({"random_evae": mu_r} if random_model is not None else {})}
         result["probe_cv"] = {k: latent_probe_cv(v, labels, episodes, ds.label_names, folds=folds, seed=seed,
                                                  mlp=mlp) for k, v in inputs.items()}
+        result["probe_cv_paired"] = paired_fold_gain(result["probe_cv"], "evae")
     result["label_names"] = ds.label_names
     result["events_per_window"] = float(ev.counts_to_offsets(steps["count"])[-1]) / max(len(ds), 1)
     return result
