@@ -81,6 +81,25 @@ def _sincos_array(x):
 # loaded and stored per event), four per pass cut that traffic four-fold (1.9-2.3x the rate at 1024 channels;
 # a max is exact in any order, so the maxima are the same). Eight per pass was slower (register pressure), and
 # rows indexed at ``a + i`` with a run-time block start ``a`` ran 1.4x slower than views of the block.
+@njit(inline="always", fastmath=_FASTMATH)
+def _sincos4(t0, t1, t2, t3, f):
+    """The time code of four events at one frequency: their four sines, then their four cosines."""
+    u0, v0 = _sincos(t0 * f)
+    u1, v1 = _sincos(t1 * f)
+    u2, v2 = _sincos(t2 * f)
+    u3, v3 = _sincos(t3 * f)
+    return u0, u1, u2, u3, v0, v1, v2, v3
+
+
+@njit(inline="always", fastmath=_FASTMATH)
+def _four(table, rows, t, e, a, b, half):
+    """Events ``e .. e + 3``: their rows' sin block ``[a, b)`` and cos block (views), then their four times."""
+    r0, r1, r2, r3 = rows[e], rows[e + 1], rows[e + 2], rows[e + 3]
+    return (table[r0, a:b], table[r1, a:b], table[r2, a:b], table[r3, a:b],
+            table[r0, half + a:half + b], table[r1, half + a:half + b], table[r2, half + a:half + b],
+            table[r3, half + a:half + b], t[e], t[e + 1], t[e + 2], t[e + 3])
+
+
 @njit(parallel=True, fastmath=_FASTMATH, cache=True)
 def _segment_max(table, rows, t, offsets, frequency, use_time, blocks, out):
     half = table.shape[1] // 2
@@ -93,19 +112,11 @@ def _segment_max(table, rows, t, offsets, frequency, use_time, blocks, out):
         acc_s, acc_c = out[w, 2 * a:2 * b:2].copy(), out[w, 2 * a + 1:2 * b:2].copy()
         freq = frequency[a:b]
         e, end = offsets[w], offsets[w + 1]
-        while e + 4 <= end:  # s0..s3: the four rows' sin block, c0..c3 their cos block
-            s0, s1, s2, s3 = (table[rows[e], a:b], table[rows[e + 1], a:b], table[rows[e + 2], a:b],
-                              table[rows[e + 3], a:b])
-            c0, c1, c2, c3 = (table[rows[e], half + a:half + b], table[rows[e + 1], half + a:half + b],
-                              table[rows[e + 2], half + a:half + b], table[rows[e + 3], half + a:half + b])
-            t0, t1, t2, t3 = t[e], t[e + 1], t[e + 2], t[e + 3]
+        while e + 4 <= end:
+            s0, s1, s2, s3, c0, c1, c2, c3, t0, t1, t2, t3 = _four(table, rows, t, e, a, b, half)
             if use_time:
                 for i in range(n):
-                    f = freq[i]
-                    u0, v0 = _sincos(t0 * f)
-                    u1, v1 = _sincos(t1 * f)
-                    u2, v2 = _sincos(t2 * f)
-                    u3, v3 = _sincos(t3 * f)
+                    u0, u1, u2, u3, v0, v1, v2, v3 = _sincos4(t0, t1, t2, t3, freq[i])
                     acc_s[i] = max(max(acc_s[i], max(s0[i] + u0, s1[i] + u1)), max(s2[i] + u2, s3[i] + u3))
                     acc_c[i] = max(max(acc_c[i], max(c0[i] + v0, c1[i] + v1)), max(c2[i] + v2, c3[i] + v3))
             else:
@@ -142,6 +153,14 @@ def _first_best(v0, v1, v2, v3, e):
     return (m23 if u else m01), (i23 if u else i01)
 
 
+@njit(inline="always", fastmath=_FASTMATH)
+def _keep(acc, arg, i, value, event):
+    """``acc[i], arg[i] = value, event`` where ``value`` is strictly larger than ``acc[i]`` (selects, no branch)."""
+    up = value > acc[i]
+    acc[i] = value if up else acc[i]
+    arg[i] = event if up else arg[i]
+
+
 # The argmax kernel keeps each job's winners in int32 locals and updates them (and the maxima) with selects, never
 # a conditional store: LLVM then vectorises the loop over channels (the branchy form did not: 1.75x slower on 50
 # windows x 2000 events x 1024 channels with the time code, the same maxima and winners). Four events per pass, as
@@ -164,27 +183,16 @@ def _segment_argmax(table, rows, t, offsets, frequency, use_time, blocks, out, a
         freq = frequency[a:b]
         e, end = offsets[w], offsets[w + 1]
         while e + 4 <= end:
-            s0, s1, s2, s3 = (table[rows[e], a:b], table[rows[e + 1], a:b], table[rows[e + 2], a:b],
-                              table[rows[e + 3], a:b])
-            c0, c1, c2, c3 = (table[rows[e], half + a:half + b], table[rows[e + 1], half + a:half + b],
-                              table[rows[e + 2], half + a:half + b], table[rows[e + 3], half + a:half + b])
-            t0, t1, t2, t3 = t[e], t[e + 1], t[e + 2], t[e + 3]
+            s0, s1, s2, s3, c0, c1, c2, c3, t0, t1, t2, t3 = _four(table, rows, t, e, a, b, half)
             ei = np.int32(e)
             for i in range(n):
-                f = freq[i]
-                u0, v0 = _sincos(t0 * f)
-                u1, v1 = _sincos(t1 * f)
-                u2, v2 = _sincos(t2 * f)
-                u3, v3 = _sincos(t3 * f)
+                u0, u1, u2, u3, v0, v1, v2, v3 = _sincos4(t0, t1, t2, t3, freq[i])
                 if not use_time:
                     u0 = u1 = u2 = u3 = v0 = v1 = v2 = v3 = zero
                 ms, ws = _first_best(s0[i] + u0, s1[i] + u1, s2[i] + u2, s3[i] + u3, ei)
                 mc, wc = _first_best(c0[i] + v0, c1[i] + v1, c2[i] + v2, c3[i] + v3, ei)
-                up_s, up_c = ms > acc_s[i], mc > acc_c[i]
-                acc_s[i] = ms if up_s else acc_s[i]
-                arg_s[i] = ws if up_s else arg_s[i]
-                acc_c[i] = mc if up_c else acc_c[i]
-                arg_c[i] = wc if up_c else arg_c[i]
+                _keep(acc_s, arg_s, i, ms, ws)
+                _keep(acc_c, arg_c, i, mc, wc)
             e += 4
         while e < end:
             row_s, row_c = table[rows[e], a:b], table[rows[e], half + a:half + b]
@@ -192,13 +200,8 @@ def _segment_argmax(table, rows, t, offsets, frequency, use_time, blocks, out, a
             ei = np.int32(e)
             for i in range(n):
                 u, v = _sincos(te * freq[i])
-                vs = row_s[i] + (u if use_time else zero)
-                vc = row_c[i] + (v if use_time else zero)
-                up_s, up_c = vs > acc_s[i], vc > acc_c[i]
-                acc_s[i] = vs if up_s else acc_s[i]
-                arg_s[i] = ei if up_s else arg_s[i]
-                acc_c[i] = vc if up_c else acc_c[i]
-                arg_c[i] = ei if up_c else arg_c[i]
+                _keep(acc_s, arg_s, i, row_s[i] + (u if use_time else zero), ei)
+                _keep(acc_c, arg_c, i, row_c[i] + (v if use_time else zero), ei)
             e += 1
         out[w, 2 * a:2 * b:2] = acc_s
         out[w, 2 * a + 1:2 * b:2] = acc_c
