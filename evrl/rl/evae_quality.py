@@ -197,6 +197,15 @@ def _fit_mlp(x: torch.Tensor, y: torch.Tensor, fit: torch.Tensor, seed: int, hid
         return net(x).double()
 
 
+def _label_scale(y: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each label column's mean and standard deviation over its fitting ``rows`` ``[S, K]`` (0 and 1 where there
+    are too few), the probes' standardisation."""
+    ym = torch.stack([y[rows[:, k], k].mean() if rows[:, k].any() else y.new_tensor(0.0) for k in range(y.shape[1])])
+    ys = torch.stack([y[rows[:, k], k].std() if int(rows[:, k].sum()) > 1 else y.new_tensor(1.0)
+                      for k in range(y.shape[1])]).clamp(min=1e-12)
+    return ym, ys
+
+
 def latent_probe(latents: torch.Tensor, labels: torch.Tensor, groups: torch.Tensor, names: Sequence[str],
                  test_fraction: float = 0.3, seed: int = 0, mlp: bool = True) -> dict[str, dict[str, float]]:
     """R² on held-out groups of regressions from ``latents`` ``[S, D]`` to each label column of ``labels``
@@ -218,10 +227,7 @@ def latent_probe(latents: torch.Tensor, labels: torch.Tensor, groups: torch.Tens
     y = labels.double()
     ok = ~torch.isnan(y)
     fit_rows = ok & ~test[:, None]
-    ym = torch.stack([y[fit_rows[:, k], k].mean() if fit_rows[:, k].any() else y.new_tensor(0.0)
-                      for k in range(y.shape[1])])
-    ys = torch.stack([y[fit_rows[:, k], k].std() if int(fit_rows[:, k].sum()) > 1 else y.new_tensor(1.0)
-                      for k in range(y.shape[1])]).clamp(min=1e-12)
+    ym, ys = _label_scale(y, fit_rows)
     yz = (y - ym) / ys
     pred_mlp = _fit_mlp(x, yz, ~test, seed) if mlp else None
     for k, name in enumerate(names):
@@ -299,10 +305,7 @@ def _mlp_cv(x: torch.Tensor, y: torch.Tensor, fold: torch.Tensor, folds: int, na
                 per_fold[name].append(math.nan)
             continue
         mu, sd = x[fit].mean(0), x[fit].std(0).clamp(min=1e-12)
-        ym = torch.stack([y[known[:, k], k].mean() if known[:, k].any() else y.new_tensor(0.0)
-                          for k in range(y.shape[1])])
-        ys = torch.stack([y[known[:, k], k].std() if int(known[:, k].sum()) > 1 else y.new_tensor(1.0)
-                          for k in range(y.shape[1])]).clamp(min=1e-12)
+        ym, ys = _label_scale(y, known)
         z = _fit_mlp((x - mu) / sd, (y - ym) / ys, fit, seed + f)
         pred[held] = (z * ys + ym)[held]
         for k, name in enumerate(names):
