@@ -18,21 +18,28 @@ def _plt():
 
 
 def reconstruction_grid(targets: torch.Tensor, recons: torch.Tensor, path: str | pathlib.Path, signed: bool,
-                        title: str = "") -> None:
-    """Targets (top row) against reconstructions (bottom row), ``[N, 1, H, W]`` each."""
+                        title: str = "", events: torch.Tensor | None = None) -> None:
+    """Targets (top row) against reconstructions (bottom row), ``[N, 1, H, W]`` each; with ``events`` (the event
+    images a blurred target was made from) a row of those above, and the target and reconstruction rows drawn on
+    the scale of the targets' largest value (a blur spreads an event's value over its neighbours)."""
     plt = _plt()
     n = targets.shape[0]
-    fig, axes = plt.subplots(2, n, figsize=(1.6 * n, 3.6), squeeze=False)
-    vmin, cmap = (-1.0, "RdBu_r") if signed else (0.0, "magma")
+    rows = ([("events", events, 1.0)] if events is not None else []) + [
+        ("target", targets, 1.0), ("reconstruction", recons, 1.0)]
+    if events is not None:
+        top = float(targets.detach().abs().max()) if targets.numel() else 1.0
+        rows = [rows[0]] + [(name, imgs, top if top > 0 else 1.0) for name, imgs, _ in rows[1:]]
+    fig, axes = plt.subplots(len(rows), n, figsize=(1.6 * n, 1.8 * len(rows)), squeeze=False)
+    cmap = "RdBu_r" if signed else "magma"
     for i in range(n):
-        for row, img in enumerate((targets[i, 0], recons[i, 0])):
+        for row, (_, imgs, vmax) in enumerate(rows):
             ax = axes[row, i]
-            ax.imshow(img.detach().cpu().numpy(), vmin=vmin, vmax=1.0, cmap=cmap)
+            ax.imshow(imgs[i, 0].detach().cpu().numpy(), vmin=-vmax if signed else 0.0, vmax=vmax, cmap=cmap)
             ax.set_xticks([])
             ax.set_yticks([])
         axes[0, i].set_title(f"window {i}", fontsize=8)
-    axes[0, 0].set_ylabel("target")
-    axes[1, 0].set_ylabel("reconstruction")
+    for row, (name, _, _) in enumerate(rows):
+        axes[row, 0].set_ylabel(name)
     fig.suptitle(title or "eVAE: target event images vs reconstructions", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -62,6 +62,9 @@ def main(composed: DictConfig) -> dict:
     print(f"eVAE {ckpt}: recon/mean-image error " + ", ".join(f"{c} {m['recon_ratio']:.3f}" for c, m in rec.items())
           + f" (best rank-{model.config.latent_dim} linear code: "
           + ", ".join(f"{c} {m['rank_k_ratio']:.3f}" for c, m in rec.items()) + ")"
+          + (f" of the target blurred by {model.config.target_blur_px:g} px (against the event image itself: "
+             + ", ".join(f"{c} {m['recon_ratio_unblurred']:.3f}" for c, m in rec.items()) + ")"
+             if model.config.target_blur_px > 0 else "")
           + f"; event AUROC {rec['all']['auroc']:.3f}; bearing R² linear {probe['evae']['linear']['obstacle_bearing']:.3f}"
           f" (random eVAE {probe['random_evae']['linear']['obstacle_bearing']:.3f})" + _cv_summary(result)
           + f"; {out / 'evae_quality.json'}")

@@ -11,7 +11,7 @@ from omegaconf.errors import ValidationError
 
 from evrl.envs import ENV_ID
 from evrl.rl import as_dict, from_dict, resolve_ppo_config
-from evrl.rl.config import PPOBRPConfig, config_hash, register_configs, to_config
+from evrl.rl.config import EVAEConfig, PPOBRPConfig, config_hash, register_configs, to_config
 from evrl.rl.ppo import CHECKPOINT_FORMAT
 
 CONFIG = pathlib.Path(__file__).resolve().parents[1] / "recipes" / "config" / "ppo_brp"
@@ -94,6 +94,9 @@ def test_config_hash_names_the_config():
     a, b = to_config(composed()), to_config(composed("env.threshold=0.3"))
     assert config_hash(a.evae) == config_hash(to_config(composed()).evae) != config_hash(b.evae)
     assert len(config_hash(a.evae)) == 12
+    # a key added later leaves the hash of a config at its earlier behaviour alone: the cache keeps its name
+    assert config_hash(EVAEConfig()) == "4d614043279f"  # EVAEConfig()'s hash before target_blur_px existed
+    assert config_hash(EVAEConfig(target_blur_px=1.5)) != config_hash(EVAEConfig())
 
 
 def test_resume_refuses_an_evae_checkpoint(tmp_path):

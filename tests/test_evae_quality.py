@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import dataclasses
 import math
 import os
 import pathlib
@@ -169,6 +170,34 @@ def test_event_weight_weighs_the_event_pixels_of_the_loss():
     assert float(loss) == pytest.approx(15 * 0.125 / 20)
     with pytest.raises(ValueError, match="event_weight"):
         EventVAEConfig(event_weight=0.0)
+    with pytest.raises(ValueError, match="target_blur_px"):
+        EventVAEConfig(target_blur_px=-1.0)
+
+
+def test_a_blurred_target_is_learnt_with_the_event_pixels_weighted():
+    sigma = 1.0
+    vae = EventVAE(EventVAEConfig(sensor_size=(5, 5), widths=(8, 8, 8), event_weight=5.0, target_blur_px=sigma))
+    events_image = torch.zeros(1, 1, 5, 5)
+    events_image[0, 0, 2, 2] = 1.0
+    # the target by hand: exp(-d^2 / 2) over the 7x7 truncated kernel, normalised, zero outside the 5x5 image
+    w = {(dy, dx): math.exp(-(dy * dy + dx * dx) / 2) for dy in range(-3, 4) for dx in range(-3, 4)}
+    target = torch.zeros(1, 1, 5, 5)
+    for y in range(5):
+        for x in range(5):
+            target[0, 0, y, x] = w[(y - 2, x - 2)] / sum(w.values())
+    torch.testing.assert_close(vae.target(events_image), target)
+    recon = torch.zeros(1, 1, 5, 5)
+    # huber = x^2 / 2 per pixel (errors < 1); the one event pixel weighs 5, the 24 others 1 (nonzero targets too)
+    per_pixel = target.pow(2) / 2
+    want = (per_pixel.sum() + 4 * per_pixel[0, 0, 2, 2]) / (24 + 5)
+    loss = vae.loss(recon, events_image, torch.zeros(1, 8), torch.zeros(1, 8), 0.0)["recon"]
+    assert float(loss) == pytest.approx(float(want))
+    # the metrics score the reconstruction against the blurred target, and place it on the event pixels
+    m = reconstruction_metrics(target.expand(2, 1, 5, 5), target.expand(2, 1, 5, 5),
+                               hit=(events_image != 0).expand(2, 1, 5, 5))
+    assert m["event_pixel_fraction"] == pytest.approx(1 / 25) and m["auroc"] == 1.0
+    with pytest.raises(ValueError, match="hit"):
+        reconstruction_metrics(target, target, hit=torch.ones(1, 1, 4, 4, dtype=torch.bool))
     with pytest.raises(ValueError, match="target_mode"):
         EventVAEConfig(target_mode="count")
 
@@ -213,6 +242,12 @@ def test_evaluate_evae_reports_every_course_and_the_random_control(heldout):
     want = [a - b for a, b in zip(cv["evae"]["fold_r2"]["lateral"], cv["random_evae"]["fold_r2"]["lateral"])]
     assert gain == want and set(result["probe_cv_paired"]) == {"random_evae", "event_image_8x8"}
     assert "mlp" not in result["probe_cv_paired"]["random_evae"]
+    assert "recon_ratio_unblurred" not in result["reconstruction"]["all"]
+    blurred = evaluate_evae(EventVAE(dataclasses.replace(cfg, target_blur_px=1.5)), heldout, seed=0, mlp=False)
+    m = blurred["reconstruction"]["all"]
+    assert m["recon_ratio_unblurred"] > 0 and m["recon_ratio"] != m["recon_ratio_unblurred"]
+    # the event pixels are the event image's, not the blurred target's (nonzero around every event)
+    assert m["event_pixel_fraction"] == result["reconstruction"]["all"]["event_pixel_fraction"]
     unlabelled = EventDataset.create(heldout.path.parent / "plain", sensor_size=(16, 16))
     with pytest.raises(ValueError, match="no labels"):
         evaluate_evae(EventVAE(cfg), unlabelled)

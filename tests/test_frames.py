@@ -11,6 +11,7 @@ from torchrl.envs import Compose, ExcludeTransform, TransformedEnv, check_env_sp
 from evrl import events as ev
 from evrl.envs import MovingBarEnv
 from evrl.transforms import EventSimulator, EventsToFrame
+from evrl.transforms.frames import gaussian_blur
 
 W, H = 7, 5
 
@@ -137,3 +138,34 @@ def test_the_latest_event_is_the_latest_in_time_not_in_table_order():
     v, o, w = _one([[1.0, 0.0, 0.9, 1.0], [1.0, 0.0, 0.1, -1.0]])  # ON at 0.9 stored before OFF at 0.1
     assert event_frame(v, o, w, 2, 1, "time_weighted")[0, 0, 0].tolist() == pytest.approx([0.0, 0.9])
     assert event_frame(v, o, w, 2, 1, "recency")[0, 0, 0].tolist() == pytest.approx([0.0, 0.9])
+
+
+def _blur_by_hand(img: torch.Tensor, sigma: float) -> torch.Tensor:
+    """A brute-force 2-D Gaussian convolution, zero outside the image, truncated at ceil(3 sigma)."""
+    r = max(1, math.ceil(3 * sigma))
+    h, w = img.shape[-2:]
+    weights = {(dy, dx): math.exp(-(dy * dy + dx * dx) / (2 * sigma * sigma)) for dy in range(-r, r + 1)
+               for dx in range(-r, r + 1)}
+    total = sum(weights.values())
+    out = torch.zeros_like(img, dtype=torch.float64)
+    for y in range(h):
+        for x in range(w):
+            for (dy, dx), k in weights.items():
+                if 0 <= y + dy < h and 0 <= x + dx < w:
+                    out[..., y, x] += k / total * img[..., y + dy, x + dx].double()
+    return out
+
+
+@pytest.mark.parametrize("sigma", [0.5, 1.5, 3.0])
+def test_gaussian_blur_equals_the_brute_force_convolution(sigma):
+    img = (torch.rand(2, 1, 7, 9, generator=torch.Generator().manual_seed(1)) > 0.7).float()
+    img[1] *= -1  # signed images (an OFF event) blur the same way
+    out = gaussian_blur(img, sigma)
+    assert out.shape == img.shape
+    torch.testing.assert_close(out.double(), _blur_by_hand(img, sigma), rtol=0, atol=1e-6)
+    assert gaussian_blur(img, 0.0) is img
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="sigma_px"):
+            gaussian_blur(img, bad)
+    with pytest.raises(ValueError, match=r"\[\.\.\., H, W\]"):
+        gaussian_blur(torch.zeros(5), 1.0)

@@ -12,13 +12,16 @@ from torch.nn import functional as F
 
 from evrl import events as ev
 from evrl.modules.context import EventContextNetwork
+from evrl.transforms.frames import gaussian_blur
 
 RECON_LOSSES = ("huber", "mse", "bce")
 
 
-def reconstruction_loss(recon: torch.Tensor, target: torch.Tensor, kind: str, event_weight: float = 1.0) -> torch.Tensor:
-    """The per-pixel ``kind`` loss (huber, mse, bce), its mean weighted ``event_weight`` at pixels where the
-    target is nonzero (an event) and 1 elsewhere."""
+def reconstruction_loss(recon: torch.Tensor, target: torch.Tensor, kind: str, event_weight: float = 1.0,
+                        hit: torch.Tensor | None = None) -> torch.Tensor:
+    """The per-pixel ``kind`` loss (huber, mse, bce), its mean weighted ``event_weight`` at the pixels that had an
+    event and 1 elsewhere: ``hit`` (boolean, the target's shape), by default where the target is nonzero (a blurred
+    target is nonzero around its events too: pass the event image's own pixels)."""
     if recon.shape != target.shape:
         raise ValueError(f"recon {tuple(recon.shape)} and target {tuple(target.shape)} must have one shape.")
     if kind == "huber":
@@ -31,7 +34,11 @@ def reconstruction_loss(recon: torch.Tensor, target: torch.Tensor, kind: str, ev
         raise ValueError(f"kind must be one of {RECON_LOSSES}, got {kind!r}.")
     if event_weight == 1.0:
         return per_pixel.mean()
-    weight = 1.0 + (event_weight - 1.0) * (target != 0).to(per_pixel.dtype)
+    if hit is None:
+        hit = target != 0
+    elif hit.shape != target.shape:
+        raise ValueError(f"hit {tuple(hit.shape)} must have the target's shape {tuple(target.shape)}.")
+    weight = 1.0 + (event_weight - 1.0) * hit.to(per_pixel.dtype)
     return (weight * per_pixel).sum() / weight.sum()
 
 
@@ -41,9 +48,9 @@ def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
 
 
 def vae_loss(recon: torch.Tensor, target: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor, kl_weight: float,
-             kind: str, event_weight: float = 1.0) -> dict[str, torch.Tensor]:
+             kind: str, event_weight: float = 1.0, hit: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """``{"loss", "recon", "kl"}``: :func:`reconstruction_loss` + ``kl_weight`` x :func:`kl_divergence`."""
-    rec = reconstruction_loss(recon, target, kind, event_weight)
+    rec = reconstruction_loss(recon, target, kind, event_weight, hit)
     kl = kl_divergence(mu, logvar)
     return {"loss": rec + kl_weight * kl, "recon": rec, "kl": kl}
 
@@ -87,6 +94,10 @@ class EventVAEConfig:
         event_weight: the reconstruction loss's weight of the pixels that had an event, the others weighing 1
             (the loss is the weighted mean). A control period lights a few percent of the pixels, so at 1 the
             all-blank image is already a low loss; a larger weight makes missing an event cost more.
+        target_blur_px: the decoder's target is the ``target_mode`` event image blurred by a Gaussian of this
+            many pixels (:func:`~evrl.transforms.frames.gaussian_blur`; 0: none): the event density around each
+            pixel instead of which pixels fired in this one window, a draw that no code of the scene predicts
+            (docs/results/evae.md). ``event_weight`` still weighs the pixels that had an event.
         kl_warmup_steps, kl_anneal_steps, kl_max_weight: the KL weight is 0 for ``kl_warmup_steps`` steps,
             then rises linearly to ``kl_max_weight`` over ``kl_anneal_steps`` steps (the paper's code: 1000
             steps at 0, then up to 1e-5).
@@ -106,6 +117,7 @@ class EventVAEConfig:
     kl_anneal_steps: int = 4000
     kl_max_weight: float = 1e-5
     event_weight: float = 1.0
+    target_blur_px: float = 0.0
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -124,6 +136,9 @@ class EventVAEConfig:
             raise ValueError(f"latent_dim must be positive, got {self.latent_dim}.")
         if not self.event_weight > 0:
             raise ValueError(f"event_weight must be positive, got {self.event_weight}.")
+        self.target_blur_px = float(self.target_blur_px)
+        if not 0 <= self.target_blur_px <= 16:
+            raise ValueError(f"target_blur_px must lie in [0, 16] pixels (0: no blur), got {self.target_blur_px}.")
         from evrl.transforms.frames import MODES
 
         if self.target_mode not in MODES or self.target_mode in ("count", "time_surface", "voxel_grid"):
@@ -199,10 +214,17 @@ class EventVAE(nn.Module):
         mu, logvar = self.encode(values, offsets, window)
         return self.decode(reparameterise(mu, logvar, sample)), mu, logvar
 
-    def loss(self, recon: torch.Tensor, target: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor,
+    def target(self, events_image: torch.Tensor) -> torch.Tensor:
+        """The decoder's target from the ``target_mode`` event image ``[N, 1, H, W]`` of the windows: the image
+        itself, or blurred by ``target_blur_px``."""
+        return gaussian_blur(events_image, self.config.target_blur_px)
+
+    def loss(self, recon: torch.Tensor, events_image: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor,
              kl_weight: float) -> dict[str, torch.Tensor]:
-        """Reconstruction (mean per pixel) + ``kl_weight`` times the KL to N(0, I) (mean over windows)."""
-        return vae_loss(recon, target, mu, logvar, kl_weight, self.config.recon_loss, self.config.event_weight)
+        """Reconstruction of :meth:`target` (mean per pixel, the event pixels of ``events_image`` weighted
+        ``event_weight``) + ``kl_weight`` times the KL to N(0, I) (mean over windows)."""
+        return vae_loss(recon, self.target(events_image), mu, logvar, kl_weight, self.config.recon_loss,
+                        self.config.event_weight, hit=events_image != 0)
 
     # ------------------------------------------------------------------ TensorDict interfaces
     def encoder_module(self, in_keys=("events", "event_window"), out_keys=("latent",)) -> TensorDictModule:

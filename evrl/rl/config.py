@@ -159,6 +159,7 @@ class EVAEConfig:
     recon_loss: str | None = None       # huber | mse | bce; None: huber for signed targets, bce for unsigned ones
     target_mode: str | None = None      # the decoder's target (EventsToFrame mode); None: time_weighted / recency
     event_weight: float = 1.0           # loss weight of pixels that had an event (the others: 1); sparse targets
+    target_blur_px: float = 0.0         # the target event image blurred by a Gaussian of this sigma (px); 0: none
     widths: list[int] = field(default_factory=lambda: [64, 128, 1024])  # event context network (the paper's code)
     latent_dim: int = 8
     steps: int = 20000                  # optimiser steps
@@ -185,6 +186,8 @@ class EVAEConfig:
             raise ValueError(f"evae.recon_loss must be huber, mse, bce or null, got {self.recon_loss!r}.")
         if self.recon_loss == "bce" and self.use_polarity:
             raise ValueError("evae.recon_loss=bce needs targets in [0, 1]: use it with evae.use_polarity=false.")
+        if not 0 <= self.target_blur_px <= 16:
+            raise ValueError(f"evae.target_blur_px must lie in [0, 16] pixels (0: no blur), got {self.target_blur_px}.")
 
 
 @dataclass
@@ -573,6 +576,7 @@ def as_dict(cfg) -> dict:
 # default): a checkpoint that lacks them is read with these, exactly what it was trained with.
 IMPLIED_BEFORE_KEY = {"evae.use_time": True, "evae.context_norm": True, "evae.recon_loss": None,
                       "evae.target_mode": None, "evae.event_weight": 1.0, "evae.mixed_hz": [45.0, 400.0],
+                      "evae.target_blur_px": 0.0,
                       "evae_source": "pretrain", "representation.shared_cnn": False,
                       "env.dead_pixel_redraw": "episode", "env.background_per_active": 0.0,
                       "eval.fresh_test_episodes": 0,
@@ -612,7 +616,13 @@ def _leaf_keys(data: dict, prefix: str = "") -> set[str]:
     return keys
 
 
+# Keys added to a cached config after caches were written, left out of its hash at this value (what every config
+# before them had in effect), so a cache made before the key existed keeps its name.
+HASH_NEUTRAL = {"target_blur_px": 0.0}
+
+
 def config_hash(cfg) -> str:
     """A short content hash of a config (sorted JSON): the name of what it produces, e.g. a cached eVAE."""
     data = as_dict(cfg) if dataclasses.is_dataclass(cfg) else cfg
+    data = {k: v for k, v in data.items() if not (k in HASH_NEUTRAL and v == HASH_NEUTRAL[k])}
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]

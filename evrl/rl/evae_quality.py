@@ -43,20 +43,25 @@ from evrl import events as ev
 log = logging.getLogger(__name__)
 
 
-def reconstruction_metrics(recon: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+def reconstruction_metrics(recon: torch.Tensor, target: torch.Tensor, hit: torch.Tensor | None = None
+                           ) -> dict[str, float]:
     """Reconstructions against targets, both ``[N, C, H, W]``; see the module docstring for each number.
 
     ``recon_ratio`` divides by the error of the mean target image of these same ``N`` windows (the best constant
-    predictor of them), so it is strict: a constant learnt on other data scores >= 1. ``auroc`` is NaN when every
-    pixel (or none) had an event; ``iou_at_k`` averages the windows that have at least one event pixel.
+    predictor of them), so it is strict: a constant learnt on other data scores >= 1. ``auroc`` and ``iou_at_k``
+    score the pixels that had an event, ``hit`` (boolean, the target's shape; default: where the target is nonzero,
+    which a blurred target is around its events too). ``auroc`` is NaN when every pixel (or none) had an event;
+    ``iou_at_k`` averages the windows that have at least one event pixel.
     """
     if recon.shape != target.shape or recon.dim() != 4:
         raise ValueError(f"recon and target must be [N, C, H, W] of one shape, got {tuple(recon.shape)} and "
                          f"{tuple(target.shape)}.")
+    if hit is not None and hit.shape != target.shape:
+        raise ValueError(f"hit {tuple(hit.shape)} must have the target's shape {tuple(target.shape)}.")
     recon, target = recon.double(), target.double()
     mse = float((recon - target).pow(2).mean())
     baseline = float((target - target.mean(0, keepdim=True)).pow(2).mean())
-    hit = target.flatten(1) != 0
+    hit = (target != 0 if hit is None else hit).flatten(1)
     score = recon.flatten(1).abs()
     return {"recon_mse": mse, "mean_image_mse": baseline,
             "recon_ratio": mse / baseline if baseline > 0 else math.nan,
@@ -337,9 +342,9 @@ def paired_fold_gain(cv: dict[str, dict], model: str = "evae") -> dict[str, dict
 
 @torch.no_grad()
 def encode_steps(model, ds, index: torch.Tensor | None = None, chunk: int = 1024, decode: bool = True):
-    """``(mu [S, D], reconstruction [S, 1, H, W], target [S, 1, H, W])`` of the dataset's steps (one control period
-    each, as a policy's encoder sees them), targets of the eVAE's own ``target_mode``; ``decode=False``: ``mu``
-    alone (reconstruction and target None)."""
+    """``(mu [S, D], reconstruction [S, 1, H, W], events image [S, 1, H, W])`` of the dataset's steps (one control
+    period each, as a policy's encoder sees them), event images of the eVAE's own ``target_mode`` (its decoder's
+    target is ``model.target`` of them: the same, or blurred); ``decode=False``: ``mu`` alone (the others None)."""
     from evrl.transforms.frames import event_frame
 
     index = torch.arange(len(ds)) if index is None else torch.as_tensor(index)
@@ -403,11 +408,16 @@ def evaluate_evae(model, ds, random_model=None, seed: int = 0, mlp: bool = True)
     _, steps = ds.tensordict()
     labels, episodes = steps["labels"].clone(), steps["episode"].clone()
     course = course_of_steps(ds)
-    mu, recon, target = encode_steps(model, ds)
+    mu, recon, events_image = encode_steps(model, ds)
+    target, blurred = model.target(events_image), model.config.target_blur_px > 0
+
     def metrics(rows: torch.Tensor) -> dict:  # the reconstruction's numbers and both references on ``rows``
-        return {**reconstruction_metrics(recon[rows], target[rows]),
-                "rank_k_ratio": rank_k_ratio(target[rows], mu.shape[1]),
-                "previous_window_ratio": previous_window_ratio(target[rows], episodes[rows])}
+        out = {**reconstruction_metrics(recon[rows], target[rows], hit=events_image[rows] != 0),
+               "rank_k_ratio": rank_k_ratio(target[rows], mu.shape[1]),
+               "previous_window_ratio": previous_window_ratio(target[rows], episodes[rows])}
+        if blurred:  # the same reconstruction against the event image itself, unblurred
+            out["recon_ratio_unblurred"] = reconstruction_metrics(recon[rows], events_image[rows])["recon_ratio"]
+        return out
 
     result = {"reconstruction": {"all": metrics(torch.ones(len(course), dtype=torch.bool))}, "probe": {}}
     for c in dict.fromkeys(course):
@@ -468,12 +478,14 @@ def write_quality_figures(model, ds, result: dict, out: str | pathlib.Path, per_
         rows = torch.tensor([k == c for k in course]).nonzero().squeeze(1)
         busy = rows[steps["count"][rows] > 0]  # an empty window shows nothing either way
         pick = busy[torch.linspace(0, busy.numel() - 1, per_course).round().long()] if busy.numel() else rows[:0]
-        _, recon, target = encode_steps(model, ds, pick)
+        _, recon, events_image = encode_steps(model, ds, pick)
         m = result["reconstruction"][c]
         figs[f"reconstructions_{c}"] = out / f"reconstructions_{c}.png"
-        reconstruction_grid(target, recon, figs[f"reconstructions_{c}"], model.signed,
+        blurred = model.config.target_blur_px > 0
+        reconstruction_grid(model.target(events_image), recon, figs[f"reconstructions_{c}"], model.signed,
                             f"held-out {c}: target vs reconstruction (recon/mean-image error "
-                            f"{m['recon_ratio']:.2f}, AUROC {m['auroc']:.2f})")
+                            f"{m['recon_ratio']:.2f}, AUROC {m['auroc']:.2f})",
+                            events=events_image if blurred else None)
     figs["probe"] = out / "probe.png"
     probe_bars(result["probe"], figs["probe"])
     return figs

@@ -57,7 +57,7 @@ def build_model(cfg: EVAEConfig, sensor_size) -> EventVAE:
     return EventVAE(EventVAEConfig(
         sensor_size=sensor_size, use_polarity=cfg.use_polarity, widths=tuple(cfg.widths), latent_dim=cfg.latent_dim,
         use_time=cfg.use_time, context_norm=cfg.context_norm, recon_loss=cfg.recon_loss, target_mode=cfg.target_mode,
-        event_weight=cfg.event_weight,
+        event_weight=cfg.event_weight, target_blur_px=cfg.target_blur_px,
         kl_warmup_steps=cfg.kl_warmup_steps, kl_anneal_steps=cfg.kl_anneal_steps, kl_max_weight=cfg.kl_max_weight,
         extra=extra))
 
@@ -72,7 +72,9 @@ def write_figures(model: EventVAE, ds: EventDataset, cfg: EVAEConfig, out: pathl
         values, offsets = ev.to_csr(batch["events"])
         recon, _, _ = model(values, offsets, batch["event_window"], sample=False)
         figs["reconstructions"] = out / "reconstructions.png"
-        reconstruction_grid(batch["target"], recon, figs["reconstructions"], model.signed)
+        blurred = model.config.target_blur_px > 0
+        reconstruction_grid(model.target(batch["target"]), recon, figs["reconstructions"], model.signed,
+                            events=batch["target"] if blurred else None)
 
         # (b) latents along one flight: one latent per control step of the longest episode
         _, steps = ds.tensordict()

@@ -1,7 +1,10 @@
 """EventsToFrame: fixed-size event images (EIP input, eVAE targets) from ragged events."""
 from __future__ import annotations
 
+import math
+
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDictBase
 from torchrl.data import Bounded, Unbounded
 
@@ -41,6 +44,40 @@ def check_event_contents(values: torch.Tensor, seg: torch.Tensor, window: torch.
     if bool(out.any()):
         raise ValueError(f"event times must lie in their step's event_window; {int(out.sum())} events do not "
                          f"(e.g. t={float(t[out][0])} outside {w[out][0].tolist()}).")
+
+
+def gaussian_blur(image: torch.Tensor, sigma_px: float) -> torch.Tensor:
+    """``image`` ``[..., H, W]`` convolved with a normalised Gaussian of ``sigma_px`` pixels (truncated at 3 sigma),
+    zero outside the sensor (no events fall there); ``sigma_px=0`` returns ``image`` itself.
+
+    A short window's event image is a sparse draw from the scene's event rate: which pixels of an edge fire in
+    one control period is noise that no code of the scene predicts. Blurred, it estimates that rate (the density
+    of events near each pixel), the part of the image the scene does decide.
+
+    Examples:
+        >>> import torch
+        >>> from evrl.transforms.frames import gaussian_blur
+        >>> img = torch.zeros(1, 1, 9, 9)
+        >>> img[..., 4, 4] = 1.0
+        >>> out = gaussian_blur(img, 1.0)
+        >>> round(float(out.sum()), 4), bool(out[..., 4, 4] == out.max())  # mass kept away from the border
+        (1.0, True)
+    """
+    if not sigma_px >= 0 or sigma_px == float("inf"):
+        raise ValueError(f"sigma_px must be a finite number >= 0, got {sigma_px!r}.")
+    if image.dim() < 2:
+        raise ValueError(f"image must be [..., H, W], got shape {tuple(image.shape)}.")
+    if sigma_px == 0:
+        return image
+    radius = max(1, int(math.ceil(3 * sigma_px)))
+    taps = torch.arange(-radius, radius + 1, dtype=torch.float64)
+    kernel = torch.exp(-taps.pow(2) / (2 * sigma_px**2))
+    kernel = (kernel / kernel.sum()).to(image.dtype)
+    h, w = image.shape[-2:]
+    flat = image.reshape(-1, 1, h, w)
+    flat = F.conv2d(flat, kernel.view(1, 1, 1, -1), padding=(0, radius))  # along x, then along y
+    flat = F.conv2d(flat, kernel.view(1, 1, -1, 1), padding=(radius, 0))
+    return flat.reshape(image.shape)
 
 
 def event_frame(
