@@ -55,7 +55,7 @@ def batch_rates(num_envs: int, render_threads: int, steps: int, chunks: int = 6)
     """env steps/s of ``num_envs`` courses in a DroneBatchEnv + EventSimulator, cameras rendered serially and in
     ``render_threads`` threads, the two stepped in alternating chunks of ``steps // chunks`` batched steps."""
     envs = [TransformedEnv(DroneBatchEnv(num_envs, course="poles", control_hz=200, render_threads=k),
-                           Compose(EventSimulator(0.2), ExcludeTransform("events"))) for k in (1, render_threads)]
+                           EventSimulator(0.2)) for k in (1, render_threads)]
     tds, elapsed = [], [0.0, 0.0]
     for env in envs:
         env.set_seed(0)
