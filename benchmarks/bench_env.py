@@ -5,9 +5,7 @@ Run: python benchmarks/bench_env.py [--steps 600]
 Rows: each course single-process (render + pixels), the same with the EventSimulator composed (the BRP
 input path), SerialEnv / ParallelEnv of 2 (events included), and the physics-only floor (``camera=False``, as
 the blind control's courses run: kinematics + collision detection only). Actions are random; episodes reset on
-termination. Then ``--num-envs`` courses in one DroneBatchEnv (as ppo_brp.py steps them, events included) with
-the cameras rendered one after the other (the reference) and in ``--render-threads`` threads (RenderPool), in
-alternating chunks of steps so that a host whose speed drifts slows both alike; the frames are checked equal.
+termination.
 """
 from __future__ import annotations
 
@@ -22,7 +20,7 @@ import numpy as np
 import torch
 from torchrl.envs import Compose, ExcludeTransform, ParallelEnv, SerialEnv, TransformedEnv
 
-from evrl.envs import DroneBatchEnv, DroneObstacleEnv, make_drone_env
+from evrl.envs import DroneObstacleEnv, make_drone_env
 from evrl.transforms import EventSimulator
 
 
@@ -51,41 +49,9 @@ def torchrl_steps_per_s(env, steps: int) -> float:
     return td.numel() / (time.perf_counter() - t0)
 
 
-def batch_rates(num_envs: int, render_threads: int, steps: int, chunks: int = 6) -> tuple[float, float]:
-    """env steps/s of ``num_envs`` courses in a DroneBatchEnv + EventSimulator, cameras rendered serially and in
-    ``render_threads`` threads, the two stepped in alternating chunks of ``steps // chunks`` batched steps."""
-    envs = [TransformedEnv(DroneBatchEnv(num_envs, course="poles", control_hz=200, render_threads=k),
-                           EventSimulator(0.2)) for k in (1, render_threads)]
-    tds, elapsed = [], [0.0, 0.0]
-    for env in envs:
-        env.set_seed(0)
-        tds.append(env.reset())
-    per_chunk = max(1, steps // chunks)
-    gen = [torch.Generator().manual_seed(0) for _ in envs]
-    for _ in range(chunks):
-        frames = []
-        for j, env in enumerate(envs):
-            seen = []
-            t0 = time.perf_counter()
-            for _ in range(per_chunk):
-                tds[j]["action"] = torch.randint(3, (num_envs,), generator=gen[j])
-                out, tds[j] = env.step_and_maybe_reset(tds[j])
-                seen.append(out["next", "pixels"])
-            elapsed[j] += time.perf_counter() - t0
-            frames.append(torch.stack(seen))
-        if not torch.equal(frames[0], frames[1]):
-            raise AssertionError("threaded rendering gave other frames than the serial loop")
-    for env in envs:
-        env.close()
-    n = chunks * per_chunk * num_envs
-    return n / elapsed[0], n / elapsed[1]
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=600)
-    ap.add_argument("--num-envs", type=int, default=8)
-    ap.add_argument("--render-threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(1)
     rows = []
@@ -104,9 +70,6 @@ def main() -> None:
     for course, name, rate in rows:
         print(f"{course:>7} | {name:<34} | {rate:>11.0f} | {rate / floor[course]:>15.2f}x")
     print("(64x64 camera, 200 Hz, random actions, 2-core CPU; MUJOCO_GL=egl)")
-    serial, threaded = batch_rates(args.num_envs, args.render_threads, args.steps)
-    print(f"\nDroneBatchEnv({args.num_envs}) + events, poles: cameras rendered serially {serial:.0f} env steps/s, in "
-          f"{args.render_threads} threads {threaded:.0f} env steps/s: {threaded / serial:.2f}x (the same frames)")
 
 
 if __name__ == "__main__":

@@ -158,38 +158,3 @@ def test_evaluation_with_held_courses_flies_the_same_episodes_as_a_serial_env():
     assert a == b  # the same episodes, whether the finished courses fly on (serial) or are parked
     assert a["mean_distance_se"] > 0 and any(0 < int(m.sum()) < 3 for m in parked)  # some were parked early
     batched.close(), serial.close(raise_if_closed=False)
-
-
-def test_cameras_rendered_in_threads_give_the_serial_frames_through_resets_and_holds():
-    """Two render threads (the RenderPool hands each course's GL context between threads) fly the same frames as
-    single courses one after the other, through partial auto-resets (a lone course renders in the calling
-    thread, then in a worker), a parked course and a third-person render in between."""
-    threaded = DroneBatchEnv(3, render_threads=2, render_mode="rgb_array", **KW)
-    serial = SerialEnv(3, lambda: make_drone_env(**KW))
-    assert threaded.render_threads == 2 and DroneBatchEnv(3, render_threads=1, **KW).render_threads == 1
-    a, b = _fly(threaded, 80, seed=7), _fly(serial, 80, seed=7)
-    assert int(a["next", "done"].sum()) >= 3 and bool(a["next", "pixels"].any())
-    for key in a.keys(True, True):
-        assert torch.equal(a[key], b[key]), key
-    assert threaded.render().shape[0] == 3  # the chase cameras, in this thread, between the workers' renders
-    one = DroneBatchEnv(3, render_threads=1, **KW)
-    frames = []
-    for env in (threaded, one):  # a parked course: the others render in threads as they do serially
-        env.set_seed(2)
-        td = env.reset()
-        act = torch.tensor([1, 2, 0])
-        seen = []
-        for k in range(5):
-            if k == 2:
-                env.hold(torch.tensor([False, True, False]))
-            td = env.step(td.set("action", act))["next"]
-            seen.append(td["pixels"].clone())
-        frames.append(torch.stack(seen))
-    assert torch.equal(frames[0], frames[1]) and torch.equal(frames[0][2, 1], frames[0][4, 1])
-    threaded.close(), serial.close(raise_if_closed=False), one.close()
-
-
-@pytest.mark.parametrize("bad", [0, -1, 1.5, True])
-def test_bad_render_threads_is_refused(bad):
-    with pytest.raises(ValueError, match="render_threads must be None"):
-        DroneBatchEnv(2, render_threads=bad, **KW)

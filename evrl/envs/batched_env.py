@@ -10,7 +10,6 @@ from torchrl._utils import seed_generator  # the seed chain SerialEnv gives its 
 from torchrl.envs import EnvBase
 
 from evrl.envs.drone import DroneObstacleEnv
-from evrl.envs.render_pool import RenderPool, threaded_rendering_supported
 from evrl.envs.torchrl_env import drone_specs
 
 
@@ -27,15 +26,9 @@ class DroneBatchEnv(EnvBase):
     :meth:`hold` parks courses whose flight no longer matters (an evaluation's episode that is over while the
     others fly on): they are neither simulated nor rendered until their next reset.
 
-    The courses' cameras render side by side in ``render_threads`` threads (:class:`~evrl.envs.render_pool.RenderPool`:
-    the same frames as one after the other, on more cores).
-
     Args:
         num_envs: courses stepped together (>= 1).
         device: where the TensorDicts live.
-        render_threads: threads the cameras render in; ``None`` (default): torch's intra-op threads at construction
-            (the cores the process was given: ``threads=1`` for seeds side by side renders serially), at most
-            ``num_envs``; 1: serially. Threads need ``MUJOCO_GL=egl`` (other backends render serially).
         **kwargs: passed to every :class:`~evrl.envs.drone.DroneObstacleEnv` (course, variant, lane, ...).
 
     Examples:
@@ -46,20 +39,11 @@ class DroneBatchEnv(EnvBase):
         (torch.Size([2, 3, 32, 32, 3]), [0.015, 0.015])
     """
 
-    def __init__(self, num_envs: int, device: str | torch.device = "cpu", render_threads: int | None = None,
-                 **kwargs):
+    def __init__(self, num_envs: int, device: str | torch.device = "cpu", **kwargs):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}.")
-        if render_threads is not None and (isinstance(render_threads, bool) or not isinstance(render_threads, int)
-                                           or render_threads < 1):
-            raise ValueError(f"render_threads must be None (torch's threads) or an int >= 1, got {render_threads!r}.")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.gym_envs = [DroneObstacleEnv(**kwargs) for _ in range(num_envs)]
-        threads = min(num_envs, torch.get_num_threads() if render_threads is None else render_threads)
-        if threads > 1 and not threaded_rendering_supported():
-            threads = 1  # the pool hands EGL contexts between threads; other backends render serially
-        self.render_threads = threads if self.gym_envs[0].camera else 1
-        self._render_pool = RenderPool(self.render_threads) if self.render_threads > 1 else None
         obs, action, reward, done = drone_specs(self.gym_envs[0], device)
         shape = self.batch_size
         self.observation_spec = obs.expand(shape)
@@ -90,15 +74,11 @@ class DroneBatchEnv(EnvBase):
         mask = None
         if tensordict is not None and "_reset" in tensordict:
             mask = tensordict.get("_reset").reshape(n).tolist()
-        fresh = []
         for i, g in enumerate(self.gym_envs):
             if mask is None or mask[i] or self._last[i] is None:
                 seed, self._next_seeds[i] = self._next_seeds[i], None
-                g._reset_state(seed, None)
-                self._last[i] = (g._observe_state(), g._info())
+                self._last[i] = g.reset(seed=seed)
                 self._held[i] = False
-                fresh.append(i)
-        self._add_frames(fresh)
         out = self._batch()
         flags = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
         out.update({"done": flags, "terminated": flags.clone(), "truncated": flags.clone()})
@@ -109,36 +89,19 @@ class DroneBatchEnv(EnvBase):
         n = len(self.gym_envs)
         reward = np.empty((n, 1), dtype=np.float32)
         flags = np.empty((2, n, 1), dtype=bool)
-        moved = []
         for i, g in enumerate(self.gym_envs):
             if self._held[i]:  # parked: the same view a step later, no reward, never done (no auto-reset)
                 obs, info = self._last[i]
                 obs = {**obs, "time": obs["time"] + 1.0 / g.control_hz}
                 reward[i, 0], flags[:, i, 0] = 0.0, False
             else:
-                reward[i, 0], flags[0, i, 0], flags[1, i, 0], info = g._advance(actions[i])
-                obs = g._observe_state()
-                moved.append(i)
+                obs, reward[i, 0], flags[0, i, 0], flags[1, i, 0], info = g.step(actions[i])
             self._last[i] = (obs, info)
-        self._add_frames(moved)
         out = self._batch()
         terminated, truncated = torch.from_numpy(flags).to(self.device).unbind(0)
         out.update({"reward": torch.from_numpy(reward).to(self.device), "terminated": terminated,
                     "truncated": truncated, "done": terminated | truncated})
         return out
-
-    def _add_frames(self, courses: list[int]) -> None:
-        """Put the camera frame of each of ``courses`` (their state just observed) into its latest observation."""
-        if not courses or not self.gym_envs[0].camera:
-            return
-        envs = [self.gym_envs[i] for i in courses]
-        if self._render_pool is not None and len(envs) > 1:
-            frames = self._render_pool.frames(envs)
-        else:
-            frames = [g._camera_frame() for g in envs]
-        for i, frame in zip(courses, frames):
-            obs, info = self._last[i]
-            self._last[i] = ({"pixels": frame, **obs}, info)
 
     def hold(self, mask) -> None:
         """Park the courses ``mask`` (``[num_envs]`` bools) marks until their next reset: a parked course is not
@@ -193,8 +156,6 @@ class DroneBatchEnv(EnvBase):
         return np.stack([g.render() for g in self.gym_envs])
 
     def close(self, *, raise_if_closed: bool = True):
-        if self._render_pool is not None:
-            self._render_pool.close()
         for g in self.gym_envs:
             g.close()
         super().close(raise_if_closed=raise_if_closed)

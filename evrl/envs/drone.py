@@ -236,26 +236,17 @@ class DroneObstacleEnv(gym.Env):
         return self.data.ncon > 0
 
     def _observe(self) -> dict:
-        obs = self._observe_state()
-        if self._renderer is None:
-            return obs
-        return {"pixels": self._camera_frame(), **obs}
-
-    def _observe_state(self) -> dict:
-        """The observation without the camera's frame (time, lateral offset); culls the obstacles the frame of this
-        state is drawn with (:meth:`_camera_frame`, which may run in another thread: DroneBatchEnv's renders)."""
         self._cull()
         lateral = (self._pos[1] - self.layout.lane_y[self._lane_idx]) / (self.course_spec.lane_width / 2)
-        return {"time": np.array([self._steps / self.control_hz], dtype=np.float64),
-                "lateral": np.array([lateral], dtype=np.float32)}
-
-    def _camera_frame(self) -> np.ndarray:
-        """The forward camera's frame of the current state (after :meth:`_observe_state`)."""
+        obs = {"time": np.array([self._steps / self.control_hz], dtype=np.float64),
+               "lateral": np.array([lateral], dtype=np.float32)}
+        if self._renderer is None:
+            return obs
         self._renderer.update_scene(self.data, camera="fpv", scene_option=self._scene_option)
         rgb = self._renderer.render()
         if self.grayscale:
             rgb = np.rint(rgb @ np.array([0.299, 0.587, 0.114])).astype(np.uint8)
-        return rgb
+        return {"pixels": rgb, **obs}
 
     def _info(self, success=False, collision=False) -> dict:
         return {"distance": np.float64(self._pos[0] - self._x0), "success": np.bool_(success),
@@ -263,11 +254,6 @@ class DroneObstacleEnv(gym.Env):
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        self._reset_state(seed, options)
-        return self._observe(), self._info()
-
-    def _reset_state(self, seed: int | None, options: dict | None) -> None:
-        """:meth:`reset` without its observation."""
         super().reset(seed=seed)
         cs = self.course_spec
         if self.lane == "train":
@@ -292,6 +278,7 @@ class DroneObstacleEnv(gym.Env):
         self._done = False
         self._set_sweep(None)
         self._forward()
+        return self._observe(), self._info()
 
     def get_state(self) -> dict:
         """Everything a mid-episode env needs to continue exactly (a resumed run's envs): the drone, the episode
@@ -338,11 +325,6 @@ class DroneObstacleEnv(gym.Env):
         return a * math.pi / 4
 
     def step(self, action):
-        reward, terminated, truncated, info = self._advance(action)
-        return self._observe(), reward, terminated, truncated, info
-
-    def _advance(self, action) -> tuple[float, bool, bool, dict]:
-        """:meth:`step` without its observation: ``(reward, terminated, truncated, info)``."""
         if self._done:
             raise RuntimeError("step() called on a finished episode; call reset() first.")
         theta = self.heading(action)
@@ -357,7 +339,7 @@ class DroneObstacleEnv(gym.Env):
         terminated = collision or success
         truncated = (not terminated) and self._steps >= self.max_steps
         self._done = terminated or truncated
-        return reward, terminated, truncated, self._info(success, collision)
+        return self._observe(), reward, terminated, truncated, self._info(success, collision)
 
     def render(self):
         """A third-person view (``render_size`` squared, uint8 RGB) of the drone and the course."""
