@@ -24,11 +24,12 @@ def reconstruction_grid(targets: torch.Tensor, recons: torch.Tensor, path: str |
     the scale of the targets' largest value (a blur spreads an event's value over its neighbours)."""
     plt = _plt()
     n = targets.shape[0]
-    rows = ([("events", events, 1.0)] if events is not None else []) + [
-        ("target", targets, 1.0), ("reconstruction", recons, 1.0)]
+    scale = 1.0
     if events is not None:
-        top = float(targets.detach().abs().max()) if targets.numel() else 1.0
-        rows = [rows[0]] + [(name, imgs, top if top > 0 else 1.0) for name, imgs, _ in rows[1:]]
+        top = float(targets.detach().abs().max()) if targets.numel() else 0.0
+        scale = top if top > 0 else 1.0
+    rows = ([("events", events, 1.0)] if events is not None else []) + [
+        ("target", targets, scale), ("reconstruction", recons, scale)]
     fig, axes = plt.subplots(len(rows), n, figsize=(1.6 * n, 1.8 * len(rows)), squeeze=False)
     cmap = "RdBu_r" if signed else "magma"
     for i in range(n):

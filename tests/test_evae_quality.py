@@ -2,9 +2,9 @@
 held-out collection, and the whole evaluation of a tiny eVAE."""
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
-import dataclasses
 import math
 import os
 import pathlib
@@ -172,6 +172,8 @@ def test_event_weight_weighs_the_event_pixels_of_the_loss():
         EventVAEConfig(event_weight=0.0)
     with pytest.raises(ValueError, match="target_blur_px"):
         EventVAEConfig(target_blur_px=-1.0)
+    with pytest.raises(ValueError, match="target_mode"):
+        EventVAEConfig(target_mode="count")
 
 
 def test_a_blurred_target_is_learnt_with_the_event_pixels_weighted():
@@ -198,8 +200,6 @@ def test_a_blurred_target_is_learnt_with_the_event_pixels_weighted():
     assert m["event_pixel_fraction"] == pytest.approx(1 / 25) and m["auroc"] == 1.0
     with pytest.raises(ValueError, match="hit"):
         reconstruction_metrics(target, target, hit=torch.ones(1, 1, 4, 4, dtype=torch.bool))
-    with pytest.raises(ValueError, match="target_mode"):
-        EventVAEConfig(target_mode="count")
 
 
 @pytest.fixture(scope="module")

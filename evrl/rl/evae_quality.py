@@ -43,6 +43,12 @@ from evrl import events as ev
 log = logging.getLogger(__name__)
 
 
+def _squared_errors(recon: torch.Tensor, target: torch.Tensor) -> tuple[float, float]:
+    """The reconstruction's mean squared error and that of the mean target image of these windows (float64)."""
+    recon, target = recon.double(), target.double()
+    return float((recon - target).pow(2).mean()), float((target - target.mean(0, keepdim=True)).pow(2).mean())
+
+
 def reconstruction_metrics(recon: torch.Tensor, target: torch.Tensor, hit: torch.Tensor | None = None
                            ) -> dict[str, float]:
     """Reconstructions against targets, both ``[N, C, H, W]``; see the module docstring for each number.
@@ -58,11 +64,9 @@ def reconstruction_metrics(recon: torch.Tensor, target: torch.Tensor, hit: torch
                          f"{tuple(target.shape)}.")
     if hit is not None and hit.shape != target.shape:
         raise ValueError(f"hit {tuple(hit.shape)} must have the target's shape {tuple(target.shape)}.")
-    recon, target = recon.double(), target.double()
-    mse = float((recon - target).pow(2).mean())
-    baseline = float((target - target.mean(0, keepdim=True)).pow(2).mean())
+    mse, baseline = _squared_errors(recon, target)
     hit = (target != 0 if hit is None else hit).flatten(1)
-    score = recon.flatten(1).abs()
+    score = recon.double().flatten(1).abs()
     return {"recon_mse": mse, "mean_image_mse": baseline,
             "recon_ratio": mse / baseline if baseline > 0 else math.nan,
             "auroc": auroc(score.reshape(-1), hit.reshape(-1)), "iou_at_k": iou_at_k(score, hit),
@@ -416,7 +420,8 @@ def evaluate_evae(model, ds, random_model=None, seed: int = 0, mlp: bool = True)
                "rank_k_ratio": rank_k_ratio(target[rows], mu.shape[1]),
                "previous_window_ratio": previous_window_ratio(target[rows], episodes[rows])}
         if blurred:  # the same reconstruction against the event image itself, unblurred
-            out["recon_ratio_unblurred"] = reconstruction_metrics(recon[rows], events_image[rows])["recon_ratio"]
+            mse, baseline = _squared_errors(recon[rows], events_image[rows])
+            out["recon_ratio_unblurred"] = mse / baseline if baseline > 0 else math.nan
         return out
 
     result = {"reconstruction": {"all": metrics(torch.ones(len(course), dtype=torch.bool))}, "probe": {}}
