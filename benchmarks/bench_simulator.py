@@ -11,8 +11,11 @@ simulator in the style of Prophesee's CPU video-to-event converter, written here
 count pass and a fill pass over the pixels (log, threshold crossings, linearly interpolated times), then a
 sort by time, one env after the other (single-threaded), on the same frames and threshold: equal work, no
 TorchRL around it. ``ratio`` is our numba path's env-frames/s over the baseline's. ``kernel`` times the same
-work without the transform (torch's log and the numba step on bare arrays): what is left between the two ratios is
-the TorchRL transform's fixed cost per call (input checks, sensor state, the TensorDict and its event carrier).
+work without the transform (the pixels that changed or fired last step, torch's log of them and the numba step on
+bare arrays): what is left between the two ratios is the TorchRL transform's fixed cost per call (input checks,
+sensor state, the TensorDict and its event carrier). Like a drone course (85-99% of whose pixels keep their
+luminance from one 200 Hz frame to the next), "edges" has a static background (91% of pixels); every pixel of
+"texture" changes in every frame.
 The four paths step each frame in turn, in an order that rotates, so that a machine whose speed drifts during the
 run (other tenants on a shared host moved the baseline by 1.5x from one run to the next) slows them alike.
 """
@@ -72,22 +75,32 @@ def ours(frames: torch.Tensor, backend: str, hz: float = 200.0):
 
 
 def kernel(frames: torch.Tensor, hz: float = 200.0, c: float = 0.2, eps: float = 1e-3):
-    """Our step without the transform around it: torch's log of the frame and the numba step
-    (``simulator_kernels.step``) on bare arrays, no TensorDict, no checks: the same work as the baseline's."""
+    """Our step without the transform around it, on bare arrays, no TensorDict, no checks: the work of the lean env
+    step without a leak (the pixels that changed or fired last step, torch's log of them, the numba step at them),
+    the same work as the baseline's."""
     n_t, n_env = frames.shape[:2]
     flat = frames.reshape(n_t, n_env, -1)
-    ref = torch.log(flat[0] + eps)
-    last = ref.clone()
     n_pix = flat.shape[-1]
-    thresholds = (np.full(n_pix, c, np.float32), np.full(n_pix, c, np.float32),
-                  np.full(n_pix, 1 / np.float32(c), np.float32), np.full(n_pix, -1 / np.float32(c), np.float32))
-    leak, dt = np.zeros(n_env, np.float32), np.full(n_env, 1 / hz)
-
-    last, ref = last.numpy(), ref.numpy()
+    lum = (flat + eps).reshape(n_t, -1).numpy()
+    ref = torch.log(flat[0] + eps).reshape(-1).numpy()
+    last, last_lum = ref.copy(), lum[0].copy()
+    quiet = np.zeros(n_env * n_pix, np.bool_)
+    active, env_start = np.empty(n_env * n_pix, np.int64), np.empty(n_env + 1, np.int64)
+    mask = np.empty(n_env * n_pix, np.uint8)
+    log_a = torch.empty(n_env * n_pix)
+    th = np.stack([np.full(n_pix, c, np.float32), np.full(n_pix, c, np.float32),
+                   np.full(n_pix, 1 / np.float32(c), np.float32), np.full(n_pix, -1 / np.float32(c), np.float32)])
+    dt = np.full(n_env, 1 / hz)
+    t0 = np.zeros(n_env)
+    windows = [np.stack([np.full(n_env, (i - 1) / hz), np.full(n_env, i / hz)], -1) for i in range(n_t)]
+    log_np = log_a.numpy()
 
     def step(i):
-        values, _ = simulator_kernels.step(torch.log(flat[i] + eps).numpy(), last, ref, *thresholds, leak,
-                                           _LEVEL_TOL, np.full(n_env, (i - 1) / hz), dt, frames.shape[-1], 2 ** 40)
+        n = simulator_kernels.select_active(lum[i], last_lum, quiet, n_pix, active, log_np, env_start, mask)
+        log_a[:n].log_()
+        values, _ = simulator_kernels.step_active(active, log_np, env_start, last, ref, quiet, th, _LEVEL_TOL,
+                                                  t0, dt, windows[i], frames.shape[-1], 2 ** 40)
+        last_lum[:] = lum[i]
         return values.shape[0]
 
     return (lambda i: i), step
@@ -194,7 +207,8 @@ def main() -> None:
                   f"{kern['env_frames_s'] / base['env_frames_s']:>5.2f}x")
     print(f"(torch threads: {args.threads}; {args.frames} frames at 1 and 8 envs, {max(20, args.frames // 8)} at 64; "
           "ours: the EventSimulator env step path, sorted, noise off; baseline: numba count + fill per pixel, "
-          "sorted, single-threaded, no TorchRL; kernel: our torch log + numba step on bare arrays, the transform's "
+          "sorted, single-threaded, no TorchRL; kernel: our changed-pixel pass, torch log + numba step on bare "
+          "arrays, the transform's "
           "checks, state and TensorDict left out, its ratio over the baseline's; the four paths step each frame in "
           "turn, interleaved)")
 

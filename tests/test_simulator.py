@@ -520,6 +520,98 @@ def test_lean_env_step_falls_back_on_views_and_float64_and_keeps_to_the_referenc
     assert torch.equal(sim._state.ref, ref_state.ref) and torch.equal(sim._state.t, ref_state.t)
 
 
+def _partly_static(t_len: int, n_env: int, seed: int) -> torch.Tensor:
+    """Log frames ``[T, N, 12, 10]`` of a static background with a bright bar that moves one column every other step
+    (steps where no pixel changes, pixels that fire and then stay) and a pixel that flips between two values."""
+    g = torch.Generator().manual_seed(seed)
+    logs = (torch.rand(1, n_env, 12, 10, generator=g) * 2 - 4).repeat(t_len, 1, 1, 1)
+    for i in range(t_len):
+        logs[i, :, 2:9, (i // 2) % 10] += 1.3
+        logs[i, :, 11, 0] += 0.9 * (i % 3 == 0)
+    return logs
+
+
+@pytest.mark.parametrize("kind", ["float", "u8_rgb"])
+@pytest.mark.parametrize("kw", [{}, {"threshold_sigma": 0.1}])
+def test_lean_step_visits_only_pixels_that_can_fire_and_equals_the_reference(kind, kw):
+    """Without a leak the lean step logs and steps only the pixels whose luminance changed or that emitted events in
+    the last step. Through partial resets, a step the general path takes (a strided view), a step refused over the
+    event budget, its events, windows and sensor state stay the torch reference's bit for bit, and a step whose
+    frame repeats the last one visits only the last step's firing pixels."""
+    n_env, t_len = 3, 18
+    frames = _frames_as(kind, _partly_static(t_len, n_env, seed=1))
+    t = lambda i: torch.full((n_env, 1), i / 200.0, dtype=torch.float64)  # noqa: E731
+
+    def run(backend):
+        sim = EventSimulator(0.2, seed=0, backend=backend, **kw)
+        sim._reset(TensorDict(batch_size=[n_env]), TensorDict(pixels=frames[0], time=t(0), batch_size=[n_env]))
+        out, visited = [], []
+        for i in range(1, t_len):
+            if i == 7:  # a partial reset of env 1 on a dimmer frame, from which the next frame brightens everywhere
+                mask = torch.tensor([[False], [True], [False]])
+                dim = frames[i] // 2 if kind == "u8_rgb" else frames[i] / 2
+                sim._reset(TensorDict(_reset=mask, batch_size=[n_env]),
+                           TensorDict(pixels=dim, time=t(i), batch_size=[n_env]))
+                continue
+            px = frames[i]
+            if i == 11:  # the same frame as a strided view: the general path
+                px = torch.stack([px, px], 1)[:, 0]
+            if i == 13:  # a flash over the budget: refused, state untouched, then the run goes on
+                sim.max_events_per_step = 1
+                before = [getattr(sim._state, k).clone() for k in ("ref", "last_log", "t")]
+                with pytest.raises(RuntimeError, match="over the budget"):
+                    sim._call(TensorDict(pixels=1 - px if kind == "float" else 255 - px, time=t(i),
+                                         batch_size=[n_env]))
+                assert all(torch.equal(getattr(sim._state, k), v) for k, v in zip(("ref", "last_log", "t"), before))
+                sim.max_events_per_step = 1_000_000
+            td = sim._call(TensorDict(pixels=px, time=t(i), batch_size=[n_env]))
+            out.append((ev.to_csr(td["events"]), td["event_window"].clone()))
+            visited.append(None if sim._lean is None else int(sim._lean.env_start[-1]))
+        return out, sim._state, visited
+
+    ref, ref_state, _ = run("torch")
+    fast, fast_state, visited = run("numba")
+    assert sum(v.shape[0] for (v, _), _ in ref) > 300
+    for ((v_ref, o_ref), w_ref), ((v_fast, o_fast), w_fast) in zip(ref, fast, strict=True):
+        assert torch.equal(v_fast, v_ref) and torch.equal(o_fast, o_ref) and torch.equal(w_fast, w_ref)
+    for name in ("ref", "last_log", "t"):
+        assert torch.equal(getattr(fast_state, name), getattr(ref_state, name)), name
+    n_pix = n_env * 12 * 10
+    assert visited[0] == n_pix  # the first step after a reset knows no pixel's last luminance
+    assert visited[9] is None  # the strided view went the general way
+    # step 5 repeats step 4's frame (the bar moves at even steps, the flipping pixel is on at 3 and 6): only the
+    # pixels that fired at step 4 are visited, and none fires again
+    (v5, _), _ = fast[4]
+    fired_at_4 = torch.unique(_flat_pixels(*fast[3][0], 10)).numel()
+    assert v5.shape[0] == 0 and visited[4] == fired_at_4 and 0 < fired_at_4 < n_pix // 4
+
+
+def _flat_pixels(values, offsets, width):
+    env = torch.repeat_interleave(torch.arange(offsets.numel() - 1), offsets.diff())
+    return (env * values.new_tensor(12 * width).long() + values[:, ev.Y].long() * width + values[:, ev.X].long())
+
+
+def test_torchs_log_of_a_value_does_not_depend_on_where_it_lies():
+    """The lean step logs the active pixels gathered into a short tensor; that is the whole frame's log only if torch's
+    float32 log of a value is the same at any position, in any length of tensor (vector body or tail) and on any
+    number of threads."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(300_001, generator=g) + 1e-3
+    threads = torch.get_num_threads()
+    try:
+        for n_threads in (1, 2):
+            torch.set_num_threads(n_threads)
+            full = torch.log(x)
+            for n in (1, 3, 7, 15, 17, 100, 4097):
+                idx = torch.randperm(x.numel(), generator=g)[:n]
+                assert torch.equal(torch.log(x[idx]), full[idx])
+                for start in (0, 1, 5, 13):
+                    part = x[start:start + n].clone()
+                    assert torch.equal(part.log_(), full[start:start + n])
+    finally:
+        torch.set_num_threads(threads)
+
+
 @pytest.mark.parametrize("pixels, time, match", [
     (torch.full((2, 4, 4), float("nan")), 0.01, "NaN"),
     (torch.full((2, 4, 4), 1.5), 0.01, r"must lie in \[0, 1\]"),
@@ -588,7 +680,7 @@ def test_a_copied_simulator_steps_as_the_reference_after_lean_steps():
 
     ref = rest(started("torch"))
     fast = started("numba")
-    assert fast._lean_views is not None
+    assert fast._lean is not None
     for copied in (copy.deepcopy(fast), pickle.loads(pickle.dumps(fast)), fast):
         for (a, b), (c, d) in zip(rest(copied), ref, strict=True):
             assert torch.equal(a, c) and torch.equal(b, d)

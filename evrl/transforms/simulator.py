@@ -55,6 +55,50 @@ class _SensorState:
             self.last_event_t[rows] = -math.inf
 
 
+def _get(td: TensorDictBase, key) -> torch.Tensor | None:
+    """``td.get(key, None)``; a string key through TensorDict's own lookup of one level (~0.1 us, not ~1 us), as
+    TorchRL's transforms read theirs."""
+    return td._get_str(key, None) if isinstance(key, str) else td.get(key, None)
+
+
+class _LeanBuffers:
+    """The lean env step's numpy views of one sensor state (``.numpy()`` costs ~1 us a call: made once) and its
+    scratch, including what lets a step without a leak visit only the pixels that may cross a level: each pixel's
+    luminance + ``log_eps`` at the last step (NaN: unknown) and whether it emitted nothing then. Not state: made
+    again for each new state and after any step, reset or restore the lean path did not make."""
+
+    def __init__(self, state: _SensorState):
+        n_env, n_pix = state.last_log.shape
+        self.tensors = (state.last_log, state.ref, state.t)  # which state these views are of
+        self.last_log, self.ref, self.t0 = state.last_log.numpy(), state.ref.numpy(), state.t.numpy()
+        self.last_log_flat, self.ref_flat = self.last_log.reshape(-1), self.ref.reshape(-1)  # views, not copies
+        self.log = torch.empty(n_env * n_pix)  # the step's log intensities (all pixels, or the active ones first)
+        self.log_np = self.log.numpy()
+        lums = np.full((2, n_env * n_pix), np.nan, np.float32)  # this step's and the last step's, taking turns
+        self.quiet = np.zeros(n_env * n_pix, np.bool_)
+        self.active = np.empty(n_env * n_pix, np.int64)
+        self.env_start = np.empty(n_env + 1, np.int64)
+        scratch = (self.quiet, n_pix, self.active, self.log_np, self.env_start, np.empty(n_env * n_pix, np.uint8))
+        # the frame kernel's (out, selection) for each turn: select_active(lum, last_lum, *scratch)
+        self.frame_out = [(lums[i], (lums[1 - i], *scratch)) for i in (0, 1)]
+        self.turn = 0
+        self.dt = np.empty(n_env)
+        self._log_prefixes: dict[int, torch.Tensor] = {}
+
+    def of(self, state: _SensorState) -> bool:
+        last_log, ref, t = self.tensors
+        return last_log is state.last_log and ref is state.ref and t is state.t
+
+    def log_prefix(self, n: int) -> None:
+        """torch's log, in place, of ``log[:n]`` (and of the scratch up to the next multiple of 256: its views are
+        made once, a slice costs as much as the log of a thousand values)."""
+        k = -(-n // 256) * 256
+        view = self._log_prefixes.get(k)
+        if view is None:
+            view = self._log_prefixes[k] = self.log[:k]
+        view.log_()
+
+
 class EventSimulator(Transform):
     """Simulates a DVS event camera from rendered frames (ESIM / v2e per-pixel model).
 
@@ -169,7 +213,7 @@ class EventSimulator(Transform):
         self._last: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None  # last step's output
         self._flat: tuple | None = None  # the sensor's thresholds as the numba step takes them (not state)
         self._lean_input: tuple | None = None  # (input signature, (rgb, width)) of the last step the lean path took
-        self._lean_views: tuple | None = None  # the sensor state's numpy views, a scratch frame (not state)
+        self._lean: _LeanBuffers | None = None  # the lean step's views of the sensor state and scratch (not state)
         self._lean_eps = np.float32(self.log_eps)
 
     # ------------------------------------------------------------------ pixel model
@@ -247,14 +291,6 @@ class EventSimulator(Transform):
         nz = torch.nonzero(signed).squeeze(1)
         a = torch.take(last_log, nz) - torch.take(ref, nz)  # d0 = L0 - L_ref, at active pixels only
         b = torch.take(d1, nz)
-        if s["uniform"]:
-            ref.add_(n_on, alpha=self.threshold_on).sub_(n_off, alpha=self.threshold_off)
-        else:
-            ref.addcmul_(n_on, c_on).addcmul_(n_off, c_off, value=-1.0)
-        if leak is not None:
-            ref -= leak
-        state.last_log = log_i
-        state.t = t1.clone()
 
         # one row per active pixel, then one row per crossing k = 1..n of that pixel: the crossing sits at
         # frac_k = (k * C - d0) / (d1 - d0) of the window, written as gamma + i * alpha for the global event
@@ -274,7 +310,15 @@ class EventSimulator(Transform):
         gamma = torch.addcmul(-a * inv_slope, (1 - start).double(), alpha)
         n_events = int(start[-1] + cnt[-1]) if cnt.numel() else 0
         if n_events > self.max_events_per_step * n_env:  # counted before the event table is allocated
-            raise self._over_budget(n_events, n_env)
+            raise self._over_budget(n_events, n_env)  # and before the state moves: a refused step changes nothing
+        if s["uniform"]:
+            ref.add_(n_on, alpha=self.threshold_on).sub_(n_off, alpha=self.threshold_off)
+        else:
+            ref.addcmul_(n_on, c_on).addcmul_(n_off, c_off, value=-1.0)
+        if leak is not None:
+            ref -= leak
+        state.last_log = log_i
+        state.t = t1.clone()
         group = torch.repeat_interleave(torch.arange(nz.numel()), cnt, output_size=n_events)
         index = torch.arange(n_events, dtype=torch.float64)
         frac = torch.addcmul(torch.take(gamma, group), index, torch.take(alpha, group)).clamp_(0.0, 1.0)
@@ -331,8 +375,15 @@ class EventSimulator(Transform):
             leak = np.float32(self.leak_rate_hz) * dt.astype(np.float32)
         else:
             leak = np.zeros(n_env, np.float32)
-        values, offsets = simulator_kernels.step(log_i, last_log, ref, *self._kernel_thresholds(self._sensor), leak,
-                                                 _LEVEL_TOL, t0, dt, width, self.max_events_per_step * n_env)
+        return self._budgeted(simulator_kernels.step(log_i, last_log, ref, self._kernel_thresholds(self._sensor), leak,
+                                                     _LEVEL_TOL, t0, dt, width, self._budget(n_env)), n_env)
+
+    def _budget(self, n_env: int) -> int:
+        return self.max_events_per_step * n_env
+
+    def _budgeted(self, result: tuple, n_env: int) -> tuple[np.ndarray, np.ndarray]:
+        """A kernel's ``(values, offsets)``; its ``(events, None)`` over the budget raised as the budget's error."""
+        values, offsets = result
         if offsets is None:
             raise self._over_budget(values, n_env)
         return values, offsets
@@ -340,13 +391,16 @@ class EventSimulator(Transform):
     def _lean_step(self, td: TensorDictBase) -> tuple | None:
         """The numba backend's env step for the usual input: CPU frames of the size seen at reset, C-contiguous uint8
         or float32, grey or RGB, float64 times, the log response. The luminance + ``log_eps`` and the step's times
-        are one compiled pass into a scratch frame, torch's log runs on it in place, then the kernel: three calls
-        where the general path makes ~20 torch and TensorDict calls of a few us each (at one 64x64 env, together
-        as long as the kernel itself). Returns None, having changed nothing, for any other input or one the general
-        path refuses (which then raises its error); both give the same events bit for bit (tests/test_simulator.py).
+        are one compiled pass, torch's log runs in place, then the kernel: three or four calls where the general
+        path makes ~20 torch and TensorDict calls of a few us each (at one 64x64 env, together as long as the kernel
+        itself). Without a leak only the pixels whose luminance changed or that emitted events in the last step are
+        logged and stepped (:func:`~evrl.transforms.simulator_kernels.select_active`); torch's log of a value does
+        not depend on where it lies in a tensor (tested), so these are the same numbers. Returns None, having
+        changed nothing, for any other input or one the general path refuses (which then raises its error); both
+        give the same events bit for bit (tests/test_simulator.py).
         """
         pix_key, time_key = self.in_keys
-        pixels, t = td.get(pix_key, None), td.get(time_key, None)
+        pixels, t = _get(td, pix_key), _get(td, time_key)
         if pixels is None or t is None:
             return None
         signature = (pixels.shape, pixels.dtype, pixels.is_cpu, pixels.requires_grad, t.shape, t.dtype, t.is_cpu,
@@ -356,24 +410,33 @@ class EventSimulator(Transform):
         layout = self._lean_input[1]
         if layout is None or not pixels.is_contiguous():
             return None
-        rgb, width = layout
-        state = self._state
-        views = self._lean_views
-        if views is None or views[0] is not state.last_log or views[1] is not state.ref or views[2] is not state.t:
-            buf = torch.empty(state.last_log.shape)  # the scratch log frame, made for each new state
-            views = (state.last_log, state.ref, state.t, buf, state.last_log.numpy(), state.ref.numpy(),
-                     state.t.numpy(), buf.numpy())
-            self._lean_views = views  # ``.numpy()`` costs ~1 us a call: made once per state (not copied: below)
-        buf, last_log, ref, t0, log_i = views[3:]
+        frame_shape, width, frame_kernel, leading = layout
+        buf = self._lean
+        if buf is None or not buf.of(self._state):
+            buf = self._lean = _LeanBuffers(self._state)
+        t0, dt = buf.t0, buf.dt
         n_env = t0.shape[0]
-        px = pixels.numpy()
-        dt, window = np.empty(n_env), np.empty((n_env, 2))
-        if not simulator_kernels.prepare(px.reshape(-1, 3) if rgb else px.reshape(-1), rgb, self._lean_eps,
-                                         log_i.reshape(-1), t0, t.numpy().reshape(-1), dt, window):
+        window = np.empty((n_env, 2))
+        active = self.leak_rate_hz == 0
+        out, selection = buf.frame_out[buf.turn] if active else (buf.log_np, simulator_kernels.NO_SELECTION)
+        n = frame_kernel(pixels.numpy().reshape(frame_shape), *leading, self._lean_eps, out, t0, t.numpy().reshape(-1),
+                         dt, window, *selection)
+        if n < 0:
             return None  # NaN or out of [0, 1], or a time that does not increase: the general path says which
-        buf.log_()
-        values, offsets = self._run_kernel(log_i, last_log, ref, t0, dt, width)
-        t0[:] = window[:, 1]  # the sensor's time, in place
+        if active:
+            if n:
+                buf.log_prefix(n)
+            values, offsets = self._budgeted(simulator_kernels.step_active(
+                buf.active, buf.log_np, buf.env_start, buf.last_log_flat, buf.ref_flat, buf.quiet,
+                self._kernel_thresholds(self._sensor), _LEVEL_TOL, t0, dt, window, width, self._budget(n_env)), n_env)
+            buf.turn ^= 1  # this step's luminance is the next step's last (the pixels not visited kept theirs)
+        else:
+            buf.log.log_()
+            values, offsets = self._run_kernel(buf.log_np.reshape(buf.last_log.shape), buf.last_log, buf.ref, t0, dt,
+                                               width)
+            t0[:] = window[:, 1]  # the sensor's time, in place
+        if not td.batch_dims:
+            window = window.reshape(2)  # numpy's reshape: a third of torch's cost
         return torch.from_numpy(values), torch.from_numpy(offsets), torch.from_numpy(window)
 
     def __getstate__(self):
@@ -381,11 +444,12 @@ class EventSimulator(Transform):
         behind: a copied view is an array of its own, no longer the copied state's memory, so the copy makes them
         again from its own state."""
         state = super().__getstate__()
-        state["_lean_views"] = None
+        state["_lean"] = None
         return state
 
-    def _lean_layout(self, td: TensorDictBase, pixels: torch.Tensor, t: torch.Tensor) -> tuple[bool, int] | None:
-        """``(rgb, width)`` when the lean path takes frames and times shaped as these, else None."""
+    def _lean_layout(self, td: TensorDictBase, pixels: torch.Tensor, t: torch.Tensor) -> tuple | None:
+        """``(the frames' flat shape, width, frame kernel, its leading arguments)`` when the lean path takes frames
+        and times shaped as these, else None."""
         if (not self._uses_kernel(pixels) or self.intensity_response != "log" or pixels.device.type != "cpu"
                 or pixels.dtype not in (torch.uint8, torch.float32) or t.dtype != torch.float64
                 or t.device.type != "cpu" or pixels.requires_grad or t.requires_grad or self._state is None):
@@ -398,14 +462,14 @@ class EventSimulator(Transform):
                 or frame[0] * frame[1] != n_pix or math.prod(batch) != n_env
                 or tuple(t.shape) not in (batch, batch + (1,))):
             return None
-        return rgb, frame[1]
+        return ((-1, 3) if rgb else (-1,), frame[1], *simulator_kernels.frame_kernel(pixels.dtype == torch.uint8, rgb))
 
-    def _kernel_thresholds(self, s: dict) -> tuple:
-        """``c_on, c_off, 1 / c_on, -1 / c_off`` as flat numpy arrays, made once per sensor draw (a restored
-        checkpoint's draws are new tensors: they are made again)."""
+    def _kernel_thresholds(self, s: dict) -> np.ndarray:
+        """The sensor's thresholds as the numba step takes them (:func:`simulator_kernels.thresholds`), made once
+        per sensor draw (a restored checkpoint's draws are new tensors: they are made again)."""
         if self._flat is None or self._flat[0] is not s["c_on"]:
-            self._flat = (s["c_on"], tuple(s[k].reshape(-1).contiguous().numpy() for k in
-                                           ("c_on", "c_off", "inv_c_on", "neg_inv_c_off")))
+            self._flat = (s["c_on"], simulator_kernels.thresholds(s["c_on"], s["c_off"], s["inv_c_on"],
+                                                                  s["neg_inv_c_off"]))
         return self._flat[1]
 
     def _refractory(self, state, pix, group, cnt, k, frac, t0, dt, env) -> torch.Tensor:
@@ -459,6 +523,7 @@ class EventSimulator(Transform):
         if lean is not None:
             values, offsets, window = lean
         else:
+            self._lean = None  # the general path moves the state: the lean step's memo of it no longer holds
             log_i, t1, width = self._frame(next_tensordict)
             if log_i.shape[0] != self._state.t.shape[0]:
                 raise ValueError(
@@ -470,6 +535,7 @@ class EventSimulator(Transform):
         return self._write(next_tensordict, values, offsets, window)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        self._lean = None  # reset rows change the state in place: the lean step's memo of it no longer holds
         log_i, t, _ = self._frame(tensordict_reset)
         rows = reset_rows(tensordict, "_reset") if tensordict is not None else torch.ones(t.numel(), dtype=torch.bool)
         rows = rows.expand(t.numel()) if rows.numel() == 1 else rows
