@@ -77,7 +77,7 @@ class _LeanBuffers:
         lums = np.full((2, n_env * n_pix), np.nan, np.float32)  # this step's and the last step's, taking turns
         self.quiet = np.zeros(n_env * n_pix, np.bool_)
         self.active = np.empty(n_env * n_pix, np.int64)
-        self.env_start = np.empty(n_env + 1, np.int64)
+        self.env_start = np.zeros(n_env + 1, np.int64)  # zeros: a frame of no pixels selects none
         scratch = (self.quiet, n_pix, self.active, self.log_np, self.env_start, np.empty(n_env * n_pix, np.uint8))
         # the frame kernel's (out, selection) for each turn: select_active(lum, last_lum, *scratch)
         self.frame_out = [(lums[i], (lums[1 - i], *scratch)) for i in (0, 1)]
@@ -212,7 +212,7 @@ class EventSimulator(Transform):
         self._state: _SensorState | None = None
         self._last: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None  # last step's output
         self._flat: tuple | None = None  # the sensor's thresholds as the numba step takes them (not state)
-        self._lean_input: tuple | None = None  # (input signature, (rgb, width)) of the last step the lean path took
+        self._lean_input: tuple | None = None  # (input signature, its _lean_layout) of the last step the lean path saw
         self._lean: _LeanBuffers | None = None  # the lean step's views of the sensor state and scratch (not state)
         self._lean_eps = np.float32(self.log_eps)
 
@@ -390,11 +390,11 @@ class EventSimulator(Transform):
 
     def _lean_step(self, td: TensorDictBase) -> tuple | None:
         """The numba backend's env step for the usual input: CPU frames of the size seen at reset, C-contiguous uint8
-        or float32, grey or RGB, float64 times, the log response. The luminance + ``log_eps`` and the step's times
-        are one compiled pass, torch's log runs in place, then the kernel: three or four calls where the general
-        path makes ~20 torch and TensorDict calls of a few us each (at one 64x64 env, together as long as the kernel
-        itself). Without a leak only the pixels whose luminance changed or that emitted events in the last step are
-        logged and stepped (:func:`~evrl.transforms.simulator_kernels.select_active`); torch's log of a value does
+        or float32, grey or RGB, float64 times, the log response. The luminance + ``log_eps``, the step's times and,
+        without a leak, the pixels to visit (those whose luminance changed or that emitted events in the last step:
+        :func:`~evrl.transforms.simulator_kernels.select_active`) are one compiled pass, torch's log runs in place on
+        those pixels, then the kernel at them: three calls where the general path makes ~20 torch and TensorDict
+        calls of a few us each (at one 64x64 env, together as long as the kernel itself). Torch's log of a value does
         not depend on where it lies in a tensor (tested), so these are the same numbers. Returns None, having
         changed nothing, for any other input or one the general path refuses (which then raises its error); both
         give the same events bit for bit (tests/test_simulator.py).
