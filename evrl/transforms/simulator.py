@@ -133,7 +133,8 @@ class EventSimulator(Transform):
             working memory is about ``BYTES_PER_EVENT`` (52) bytes per event, so the default of one million is
             ~50 MB per env step (a 64x64 drone flight emits hundreds to thousands per step).
         backend: ``"auto"`` (default), ``"numba"`` or ``"torch"``. ``"numba"`` runs a step as two fused passes
-            over each env's pixels (:mod:`evrl.transforms.simulator_kernels`: count, then fill and sort), with
+            over each env's pixels (:mod:`evrl.transforms.simulator_kernels`: count, then fill and sort; in an
+            env step without a leak, over the pixels whose luminance changed or that fired in the last step), with
             the torch path's arithmetic, so both give the same events; it does not model the refractory period
             or shot and hot-pixel noise. ``"torch"`` is the reference, in vectorised torch ops, and takes every
             option and device. ``"auto"`` uses numba on the CPU when no option needs torch.
