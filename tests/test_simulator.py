@@ -582,13 +582,14 @@ def test_lean_step_visits_only_pixels_that_can_fire_and_equals_the_reference(kin
     # step 5 repeats step 4's frame (the bar moves at even steps, the flipping pixel is on at 3 and 6): only the
     # pixels that fired at step 4 are visited, and none fires again
     (v5, _), _ = fast[4]
-    fired_at_4 = torch.unique(_flat_pixels(*fast[3][0], 10)).numel()
+    fired_at_4 = torch.unique(_flat_pixels(*fast[3][0], 12, 10)).numel()
     assert v5.shape[0] == 0 and visited[4] == fired_at_4 and 0 < fired_at_4 < n_pix // 4
 
 
-def _flat_pixels(values, offsets, width):
+def _flat_pixels(values, offsets, height, width):
+    """Each event's flat pixel index ``e * H * W + y * W + x`` over the envs of a CSR table."""
     env = torch.repeat_interleave(torch.arange(offsets.numel() - 1), offsets.diff())
-    return (env * values.new_tensor(12 * width).long() + values[:, ev.Y].long() * width + values[:, ev.X].long())
+    return env * (height * width) + values[:, ev.Y].long() * width + values[:, ev.X].long()
 
 
 def test_torchs_log_of_a_value_does_not_depend_on_where_it_lies():
