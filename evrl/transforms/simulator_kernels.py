@@ -72,19 +72,23 @@ def _count_active(active, log_a, env_start, ref, th, tol, n_pix, counts):
     for e in prange(n_env):
         total, big = 0, False
         k0 = env_start[e]
-        if env_start[e + 1] - k0 == n_pix:  # every pixel active (a busy frame): in order, a loop that vectorises
+        if env_start[e + 1] - k0 == n_pix:  # every pixel active (a busy frame): in order, on views (indices a
+            # loop variable, not a sum, so no negative-index test), a loop that vectorises
+            log_e, ref_e, counts_e = log_a[k0:k0 + n_pix], ref[e * n_pix:(e + 1) * n_pix], counts[k0:k0 + n_pix]
             for p in range(n_pix):
-                c, over = _pixel_count(log_a[k0 + p] - ref[e * n_pix + p], th[2, p], th[3, p], tol)
+                c, over = _pixel_count(log_e[p] - ref_e[p], th[2, p], th[3, p], tol)
                 big |= over
-                counts[k0 + p] = c
+                counts_e[p] = c
                 total += abs(c)
         else:
-            for k in range(k0, env_start[e + 1]):
-                g = active[k]
+            k1 = env_start[e + 1]
+            active_e, log_e, counts_e = active[k0:k1], log_a[k0:k1], counts[k0:k1]
+            for j in range(k1 - k0):
+                g = active_e[j]
                 p = g - e * n_pix
-                c, over = _pixel_count(log_a[k] - ref[g], th[2, p], th[3, p], tol)
+                c, over = _pixel_count(log_e[j] - ref[g], th[2, p], th[3, p], tol)
                 big |= over
-                counts[k] = c
+                counts_e[j] = c
                 total += abs(c)
         per_env[e] = -1 if big else total
     return per_env
@@ -217,10 +221,12 @@ def _fill_active(active, log_a, env_start, last_log, ref, quiet, th, counts, sta
                 p, r = g - e * n_pix, ref[g]
                 i, ref[g] = _pixel_crossings(keys, i, p, n, last_log[g] - r, log_a[k] - r, r, th[0, p], th[1, p],
                                              code_bits)
-        if k1 - k0 == n_pix:  # every pixel active: in order, a loop that vectorises
+        if k1 - k0 == n_pix:  # every pixel active: in order, on views, a loop that vectorises
+            quiet_e, last_e = quiet[e * n_pix:(e + 1) * n_pix], last_log[e * n_pix:(e + 1) * n_pix]
+            counts_e, log_e = counts[k0:k1], log_a[k0:k1]
             for p in range(n_pix):
-                quiet[e * n_pix + p] = counts[k0 + p] == 0
-                last_log[e * n_pix + p] = log_a[k0 + p]
+                quiet_e[p] = counts_e[p] == 0
+                last_e[p] = log_e[p]
         else:
             for k in range(k0, k1):
                 quiet[active[k]] = counts[k] == 0
