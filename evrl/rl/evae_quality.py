@@ -43,10 +43,12 @@ from evrl import events as ev
 log = logging.getLogger(__name__)
 
 
-def _squared_errors(recon: torch.Tensor, target: torch.Tensor) -> tuple[float, float]:
-    """The reconstruction's mean squared error and that of the mean target image of these windows (float64)."""
+def _squared_errors(recon: torch.Tensor, target: torch.Tensor) -> tuple[float, float, float]:
+    """The reconstruction's mean squared error, that of the mean target image of these windows (float64), and their
+    ratio (NaN when the targets do not vary)."""
     recon, target = recon.double(), target.double()
-    return float((recon - target).pow(2).mean()), float((target - target.mean(0, keepdim=True)).pow(2).mean())
+    mse, baseline = float((recon - target).pow(2).mean()), float((target - target.mean(0, keepdim=True)).pow(2).mean())
+    return mse, baseline, mse / baseline if baseline > 0 else math.nan
 
 
 def reconstruction_metrics(recon: torch.Tensor, target: torch.Tensor, hit: torch.Tensor | None = None
@@ -64,11 +66,11 @@ def reconstruction_metrics(recon: torch.Tensor, target: torch.Tensor, hit: torch
                          f"{tuple(target.shape)}.")
     if hit is not None and hit.shape != target.shape:
         raise ValueError(f"hit {tuple(hit.shape)} must have the target's shape {tuple(target.shape)}.")
-    mse, baseline = _squared_errors(recon, target)
+    mse, baseline, ratio = _squared_errors(recon, target)
     hit = (target != 0 if hit is None else hit).flatten(1)
     score = recon.double().flatten(1).abs()
     return {"recon_mse": mse, "mean_image_mse": baseline,
-            "recon_ratio": mse / baseline if baseline > 0 else math.nan,
+            "recon_ratio": ratio,
             "auroc": auroc(score.reshape(-1), hit.reshape(-1)), "iou_at_k": iou_at_k(score, hit),
             "event_pixel_fraction": float(hit.double().mean()), "windows": int(target.shape[0])}
 
@@ -420,8 +422,7 @@ def evaluate_evae(model, ds, random_model=None, seed: int = 0, mlp: bool = True)
                "rank_k_ratio": rank_k_ratio(target[rows], mu.shape[1]),
                "previous_window_ratio": previous_window_ratio(target[rows], episodes[rows])}
         if blurred:  # the same reconstruction against the event image itself, unblurred
-            mse, baseline = _squared_errors(recon[rows], events_image[rows])
-            out["recon_ratio_unblurred"] = mse / baseline if baseline > 0 else math.nan
+            out["recon_ratio_unblurred"] = _squared_errors(recon[rows], events_image[rows])[2]
         return out
 
     result = {"reconstruction": {"all": metrics(torch.ones(len(course), dtype=torch.bool))}, "probe": {}}

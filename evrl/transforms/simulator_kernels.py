@@ -399,25 +399,19 @@ NO_SELECTION = (np.empty(0, np.float32), np.empty(0, np.bool_), 1, np.empty(0, n
 
 
 def frame_kernel(uint8: bool, rgb: bool) -> tuple:
-    """``(kernel, leading arguments)`` of the frame kernel for uint8 or float32, RGB or grey frames: it is called as
-    ``kernel(pixels, *leading, eps, out, t0, t1, dt, window, *selection)`` (see :func:`prepare`)."""
+    """``(kernel, leading arguments)`` of the frame kernel for uint8 or float32, RGB or grey frames, called as
+    ``kernel(pixels, *leading, eps, out, t0, t1, dt, window, *selection)``: one pass over a step's frames and times,
+    ``out`` ``[M]`` (float32) = the frames' luminance + ``eps``, the torch path's float32 operations in its order
+    (so ``log(out)`` is its ``log(luminance + eps)`` bit for bit); ``dt = t1 - t0`` and ``window`` ``[N, 2]`` =
+    (t0, t1). ``pixels``: C-contiguous ``[M]`` / ``[M, 3]``, uint8 or float32 (``u8 / 255`` and the channel weights
+    tabled as torch computes them). ``selection``: :func:`select_active`'s arguments after ``lum`` (``last_lum,
+    quiet, n_pix, active, lum_a, env_start, mask``), to choose the active pixels in the same call, or
+    :data:`NO_SELECTION`. The kernel returns how many are active (0 without a selection), or -1 / -2, leaving the
+    caller to raise its error, when float frames hold a NaN or a value outside [0, 1] / a time does not increase
+    strictly or is not finite."""
     if uint8:
         return (_prepare_rgb8, (_RGB8_TABLE,)) if rgb else (_prepare_gray8, (_GRAY8_TABLE,))
     return (_prepare_rgb, (_BT601_NP,)) if rgb else (_prepare_gray, ())
-
-
-def prepare(pixels: np.ndarray, rgb: bool, eps: np.float32, out: np.ndarray, t0: np.ndarray, t1: np.ndarray,
-            dt: np.ndarray, window: np.ndarray, selection: tuple = NO_SELECTION) -> int:
-    """One pass over a step's frames and times: ``out`` ``[M]`` (float32) = the frames' luminance + ``eps``, the
-    torch path's float32 operations in its order (so ``log(out)`` is its ``log(luminance + eps)`` bit for bit);
-    ``dt = t1 - t0`` and ``window`` ``[N, 2]`` = (t0, t1). ``pixels``: C-contiguous ``[M]`` / ``[M, 3]``, uint8
-    or float32 (``u8 / 255`` and the channel weights tabled as torch computes them). ``selection``:
-    :func:`select_active`'s arguments after ``lum`` (``last_lum, quiet, n_pix, active, lum_a, env_start, mask``),
-    to choose the active pixels in the same call. Returns how many are active (0 without a selection), or -1 / -2,
-    leaving the caller to raise its error, when float frames hold a NaN or a value outside [0, 1] / a time does not
-    increase strictly or is not finite."""
-    kernel, leading = frame_kernel(pixels.dtype == np.uint8, rgb)
-    return kernel(pixels, *leading, eps, out, t0, t1, dt, window, *selection)
 
 
 def _run(kernels: tuple, n_env: int, n_pix: int, budget: int, *args):
