@@ -53,6 +53,7 @@ from evrl.rl import (
     start_run,
     untrained_baseline,
 )
+from evrl.rl.background_eval import InlineEvaluator
 from evrl.rl.config import FRESH_TEST_SEED, register_configs, value
 from evrl.rl.evaluation import result_name
 
@@ -97,38 +98,43 @@ def main(composed: DictConfig) -> dict:
     actor(probe.reset())  # materialise parameters before the collector copies the policy
     max_steps = probe.base_env.gym_env.max_steps
     probe.close()
-    test_env = factory.make("heldout", seed=10_000 + cfg.seed, num_envs=cfg.env.num_envs)
-    validation_env = factory.make("heldout", seed=10_000 + cfg.seed, num_envs=cfg.env.num_envs, fresh_layouts=True) \
-        if cfg.eval.select == "validation" else test_env
+    make_test_env = functools.partial(factory.make, "heldout", seed=10_000 + cfg.seed, num_envs=cfg.env.num_envs)
+    make_fresh_env = functools.partial(make_test_env, fresh_layouts=True)  # fresh layouts, never the test's
 
     # 4. PPO: collect, GAE, clipped surrogate; validate, select, checkpoint (a checkpoint flies anywhere alone)
     config = as_dict(cfg)
     meta = {"config": config, "env_id": ENV_ID, "evae": evae, "obs_norm": factory.obs_norm}
-    trainer = PPOTrainer(cfg, actor, critic, make_train_env, validation_env, out, meta, max_steps, resume)
+    validating = cfg.eval.select == "validation"  # on fresh layouts, else on the test's lane (other seeds)
+    trainer = PPOTrainer(cfg, actor, critic, make_train_env, make_fresh_env if validating else make_test_env, out,
+                         meta, max_steps, resume)
     atomic_write_bytes(json.dumps(config, indent=2).encode(), out / "config.json")
     trainer.train()
 
-    # 5. the test: the held-out lane's episodes, flown by the selected policy, and by the last one when that is another
+    # 5. the tests: the test of seeing, the delivered policy on fresh held-out layouts as evaluate_brp.py
+    # layouts=fresh flies them (the fixed lane's one layout has straight gaps a blind policy flies through), flown
+    # by the validation's evaluator meanwhile; the held-out lane's episodes, flown by the last policy and by the
+    # selected one when that is another
+    selected, weights = trainer.selected_checkpoint(), trainer.selected_weights()
+    fresh_flier = None
+    if cfg.eval.fresh_test_episodes:
+        fresh_flier = trainer.evaluator if validating else InlineEvaluator(make_fresh_env, actor)
+        fresh_flier.submit(weights, cfg.eval.fresh_test_episodes, FRESH_TEST_SEED)
+    test_env = make_test_env()
+
     def test() -> dict:
         return evaluate(test_env, actor, cfg.eval.final_eval_episodes, cfg.seed * 1000 + 500, max_steps)
 
     last = test()
-    selected = trainer.selected_checkpoint()
     best = trainer.best if selected.name == "best.pt" else None
     if best and best["frames"] != trainer.frames:
-        trainer.loss_module.load_state_dict(torch.load(selected, weights_only=False)["loss_module"])
+        actor.load_state_dict(weights)
         final = test()
     else:
         final = last
-    # 5b. the test of seeing: the delivered policy on fresh held-out layouts, as evaluate_brp.py layouts=fresh
-    # flies them (the fixed lane's one layout has straight gaps a blind policy flies through)
-    fresh = None
-    if cfg.eval.fresh_test_episodes:
-        fresh_env = validation_env if validation_env is not test_env else \
-            factory.make("heldout", seed=10_000 + cfg.seed, num_envs=cfg.env.num_envs, fresh_layouts=True)
-        fresh = evaluate(fresh_env, actor, cfg.eval.fresh_test_episodes, FRESH_TEST_SEED)
-        if fresh_env is not validation_env:
-            fresh_env.close()
+    fresh = fresh_flier.get()[0] if fresh_flier else None
+    for flier in {trainer.evaluator, fresh_flier or trainer.evaluator}:
+        flier.close()
+    if fresh:
         fresh.update(lane="heldout", layouts="fresh", policy="greedy", seed=FRESH_TEST_SEED, checkpoint=str(selected))
         atomic_write_bytes(json.dumps(fresh, indent=2).encode(), out / result_name("heldout", "fresh", selected))
 

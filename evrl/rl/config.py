@@ -298,6 +298,9 @@ class EvalConfig:
     # evaluate_brp.py layouts=fresh num_envs=<env.num_envs> flies them); 0: none. The fixed lane's one layout has
     # straight gaps a blind policy flies through (docs/results/blind_corridor.md)
     fresh_test_episodes: int = 40
+    # fly validations (and the fresh-layout test) in a second process while training goes on, this process giving
+    # it one of its intra-op threads meanwhile (evrl.rl.background_eval); the same numbers as in line (false)
+    background: bool = True
 
     def __post_init__(self):
         _positive("eval.eval_every", self.eval_every)

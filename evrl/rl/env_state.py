@@ -59,7 +59,9 @@ def transforms_state(env: TransformedEnv) -> list[dict]:
     states = []
     for t in env.transform:
         state = {k: _capture(v) for k, v in vars(t).items() if k in _STATE_ATTRS}
-        state["buffers"] = {k: v.clone() for k, v in t._buffers.items() if v is not None}
+        # a lazy buffer not yet materialised (CatFrames' before its first reset) holds no state
+        state["buffers"] = {k: v.clone() for k, v in t._buffers.items()
+                            if v is not None and not isinstance(v, torch.nn.parameter.UninitializedBuffer)}
         states.append(state)
     return states
 

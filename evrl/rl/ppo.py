@@ -6,9 +6,15 @@ schedules, a KL stop, validation-based policy selection, atomic checkpoints that
 ``logger.checkpoint_every`` rollouts and ``checkpoints/best.pt`` at every new best validation (``eval.select``).
 A checkpoint also holds the training envs mid-episode and the RNG states (:mod:`evrl.rl.env_state`), so a run
 resumed from it continues exactly as the uninterrupted run would have.
+
+Validations fly in a second process while training goes on (``eval.background``, :mod:`evrl.rl.background_eval`)
+or in line: the same numbers either way. A validation's result is recorded when it arrives (its scalars logged at
+the step it was asked at, best.pt written from the trainer's state of that step); a checkpoint taken meanwhile
+carries the validations still in flight, and a run resumed from it flies them again.
 """
 from __future__ import annotations
 
+import collections
 import logging
 import pathlib
 import time
@@ -24,10 +30,10 @@ from tqdm.auto import tqdm
 
 from evrl.checkpoints import atomic_save
 from evrl.loggers import RunLoggers
+from evrl.rl.background_eval import BackgroundEvaluator, InlineEvaluator, actor_weights, dumps, loads
 from evrl.rl.collectors import local_envs, make_collector, sync_weights
 from evrl.rl.config import PPOBRPConfig, PPOConfig, value
-from evrl.rl.env_state import collector_state, restore_collector_state, restore_transforms_state, transforms_state
-from evrl.rl.evaluation import evaluate
+from evrl.rl.env_state import collector_state, restore_collector_state
 
 log = logging.getLogger(__name__)
 
@@ -94,7 +100,7 @@ def schedule_decay(frames: int, total_frames: int) -> float:
 
 
 class PPOTrainer:
-    """PPO on ``make_env``'s envs, validated on ``validation_env``; state and checkpoints in ``out``.
+    """PPO on ``make_env``'s envs, validated on ``make_validation_env``'s; state and checkpoints in ``out``.
 
     Args:
         cfg: the run's config (``ppo``, ``eval`` and ``logger`` are read; all of it is saved in checkpoints).
@@ -102,17 +108,23 @@ class PPOTrainer:
         make_env: a picklable factory of the training envs, ``make_env(seed=..., num_envs=...)`` (e.g.
             ``functools.partial(EnvFactory.make, "train")``): the collector (``collector.kind``,
             :mod:`evrl.rl.collectors`) builds them in this process or in each of its workers.
-        validation_env: the env periodic validations fly (greedy).
+        make_validation_env: a picklable ``() -> env``, the env periodic validations fly (greedy), built in the
+            evaluation worker (``eval.background``) or here; :attr:`evaluator` flies it.
         out: the run directory.
         meta: what every checkpoint carries besides the trainer's state (config, eVAE, observation norm...).
         max_steps: bound of an evaluation round (the env's truncation).
         resume: a loaded checkpoint to continue (weights, optimiser, history, RNG, selection).
     """
 
-    def __init__(self, cfg: PPOBRPConfig, actor, critic, make_env: Callable, validation_env, out: pathlib.Path,
-                 meta: dict, max_steps: int, resume: dict | None = None):
+    def __init__(self, cfg: PPOBRPConfig, actor, critic, make_env: Callable, make_validation_env: Callable,
+                 out: pathlib.Path, meta: dict, max_steps: int, resume: dict | None = None):
         self.cfg, self.p, self.actor, self.out, self.meta = cfg, cfg.ppo, actor, pathlib.Path(out), meta
-        self.validation_env, self.max_steps = validation_env, max_steps
+        self.max_steps = max_steps
+        self.evaluator = BackgroundEvaluator(make_validation_env, actor) if cfg.eval.background \
+            else InlineEvaluator(make_validation_env, actor)
+        # the validation env's state after the latest recorded validation (None: as built); the validations asked
+        # and not yet recorded: (frames, policy weights, the trainer's state then)
+        self.validation_state, self.in_flight = None, collections.deque()
         self.select_on_validation = cfg.eval.select == "validation"
         self.advantage = GAE(gamma=self.p.gamma, lmbda=self.p.gae_lambda, value_network=critic, average_gae=False)
         self.loss_module = make_loss(self.p, actor, critic)
@@ -141,7 +153,8 @@ class PPOTrainer:
             else:
                 log.warning("resuming a finished run (or one collected by workers): its envs start new episodes "
                             "(its last checkpoint holds no mid-episode state)")
-            restore_transforms_state(validation_env, resume["validation_state"])
+            self.validation_state = resume["validation_state"]
+            self.evaluator.restore(self.validation_state)
             self.buffer.sampler.load_state_dict(resume["sampler"])
             torch.set_rng_state(resume["torch_rng"])
         self.logs = RunLoggers(self.out, "ppo_brp", value(cfg.logger.wandb_mode), config=meta["config"],
@@ -150,40 +163,72 @@ class PPOTrainer:
         self.frames, self.last_loss = self.start_frames, float("nan")
         self.t_start = time.perf_counter()
         self.fresh = resume is None
+        for v in (resume or {}).get("pending_validations", []):  # in flight when the checkpoint was written
+            self._ask_validation(v["frames"], v["weights"], v["state"])
 
     def wall_s(self) -> float:
         """Training wall time over this run and the runs it resumes."""
         return self.wall_before + time.perf_counter() - self.t_start
 
-    def save(self, frames: int, name: str = "last.pt") -> pathlib.Path:
-        """Write a checkpoint (atomically): what it takes to resume, and to fly the policy anywhere."""
-        path = self.checkpoints / name
+    def state(self, frames: int) -> dict:
+        """The trainer's state after ``frames`` env steps (a checkpoint less the run's meta and validations)."""
         envs = local_envs(self.collector)
-        atomic_save({"kind": "ppo", "format": CHECKPOINT_FORMAT, **self.meta, "frames": frames,
-                     "loss_module": self.loss_module.state_dict(), "optimizer": self.optimizer.state_dict(),
-                     "history": self.history, "torch_rng": torch.get_rng_state(), "wandb_run_id": self.logs.run_id,
-                     "runs": self.runs, "best": self.best, "wall_s": self.wall_s(),
-                     # a finished collector has closed its envs: a run extended from its last checkpoint restarts the
-                     # episodes (only a checkpoint taken mid-run continues them exactly)
-                     # (workers hold their envs: a run they collected resumes with new episodes)
-                     "collector_state": None if envs is None or envs.is_closed else collector_state(self.collector),
-                     "validation_state": transforms_state(self.validation_env),
-                     # SamplerWithoutReplacement draws the next pass's permutation when a pass ends: keep it
-                     "sampler": self.buffer.sampler.state_dict()}, path)
+        return {"frames": frames, "loss_module": self.loss_module.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "history": self.history, "torch_rng": torch.get_rng_state(),
+                "wandb_run_id": self.logs.run_id, "runs": self.runs, "best": self.best, "wall_s": self.wall_s(),
+                # a finished collector has closed its envs: a run extended from its last checkpoint restarts the
+                # episodes (only a checkpoint taken mid-run continues them exactly)
+                # (workers hold their envs: a run they collected resumes with new episodes)
+                "collector_state": None if envs is None or envs.is_closed else collector_state(self.collector),
+                # SamplerWithoutReplacement draws the next pass's permutation when a pass ends: keep it
+                "sampler": self.buffer.sampler.state_dict()}
+
+    def save(self, frames: int, name: str = "last.pt", state: dict | None = None) -> pathlib.Path:
+        """Write a checkpoint (atomically): what it takes to resume, and to fly the policy anywhere; ``state``:
+        :meth:`state` of an earlier step (default: now's)."""
+        path = self.checkpoints / name
+        atomic_save({"kind": "ppo", "format": CHECKPOINT_FORMAT, **self.meta, **(state or self.state(frames)),
+                     "validation_state": self.evaluator.initial_state if self.validation_state is None
+                     else self.validation_state,
+                     "pending_validations": [{"frames": at, "weights": w, "state": s} for at, w, s in self.in_flight]},
+                    path)
         return path
 
-    def validate(self, at: int) -> dict:
-        """Greedy episodes on the validation env; a new best (ties: the later policy) is saved as best.pt."""
-        e = self.cfg.eval
-        ev = evaluate(self.validation_env, self.actor, e.eval_episodes, self.cfg.seed * 1000, self.max_steps)
-        self.history["eval_frames"].append(at)
-        self.history["success"].append(ev["success_rate"])
-        self.history["distance"].append(ev["mean_distance"])
-        score = (ev["success_rate"], ev["mean_distance"])
-        if self.select_on_validation and (self.best is None or score >= (self.best["success"], self.best["distance"])):
-            self.best = {"frames": at, "success": score[0], "distance": score[1]}
-            self.save(at, "best.pt")
-        return {f"eval_{k}": ev[k] for k in ("success_rate", "mean_distance")}
+    def validate(self, at: int) -> None:
+        """Ask for greedy episodes of the current policy on the validation env (:meth:`collect_validations`
+        records them)."""
+        self._ask_validation(at, actor_weights(self.actor), dumps(self.state(at)))
+        self.collect_validations(block=False)
+
+    def _ask_validation(self, at: int, weights: dict, state: bytes) -> None:
+        self.in_flight.append((at, weights, state))
+        self.evaluator.submit(weights, self.cfg.eval.eval_episodes, self.cfg.seed * 1000, self.max_steps)
+
+    def collect_validations(self, block: bool) -> None:
+        """Record the validations that are done (``block``: all of them, waiting): history, logs, and a new best
+        (ties: the later policy) saved as best.pt, the trainer's state when it was asked."""
+        while self.in_flight and (done := self.evaluator.get(block)) is not None:
+            (at, _, state), (ev, self.validation_state) = self.in_flight.popleft(), done
+            self.history["eval_frames"].append(at)
+            self.history["success"].append(ev["success_rate"])
+            self.history["distance"].append(ev["mean_distance"])
+            score = (ev["success_rate"], ev["mean_distance"])
+            if self.select_on_validation and (self.best is None
+                                              or score >= (self.best["success"], self.best["distance"])):
+                self.best = {"frames": at, "success": score[0], "distance": score[1]}
+                state = loads(state)  # as it was then, with the validations up to this one
+                state["history"].update({k: list(self.history[k]) for k in ("eval_frames", "success", "distance")})
+                self.save(at, "best.pt", {**state, "best": self.best})
+            self.logs.log({f"eval_{k}": ev[k] for k in ("success_rate", "mean_distance")}, at)
+
+    def selected_weights(self) -> dict:
+        """The delivered policy's weights (:meth:`selected_checkpoint`'s), the live actor left as it is."""
+        path = self.selected_checkpoint()
+        if path.name == "last.pt":
+            return actor_weights(self.actor)
+        prefix = "actor_network."
+        state = torch.load(path, weights_only=False)["loss_module"]
+        return {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
 
     def update(self, data) -> dict:
         """PPO's epochs over one rollout (stopped early by the KL rule); returns the rollout's scalars."""
@@ -221,7 +266,7 @@ class PPOTrainer:
         """Collect, update, validate, checkpoint (a fresh run first validates the untrained policy: the baseline)."""
         p, cfg = self.p, self.cfg
         if self.fresh:
-            self.logs.log(self.validate(0), 0)
+            self.validate(0)
         bar = tqdm(total=p.total_frames, initial=self.start_frames, desc="PPO", unit="step",
                    disable=not cfg.logger.progress)
         for it, data in enumerate(self.collector, start=self.start_frames // p.frames_per_batch):
@@ -242,9 +287,10 @@ class PPOTrainer:
                 scalars["train_success"] = float(data["next", "success"][done].float().mean())
                 self.history["frames"].append(self.frames)
                 self.history["train_return"].append(scalars["train_return"])
-            if (it + 1) % cfg.eval.eval_every == 0 or self.frames >= p.total_frames:
-                scalars.update(self.validate(self.frames))
             self.logs.log(scalars, self.frames)
+            self.collect_validations(block=False)
+            if (it + 1) % cfg.eval.eval_every == 0 or self.frames >= p.total_frames:
+                self.validate(self.frames)
             bar.update(data.numel())
             # ret: the mean return of the episodes that ended in the latest rollout that ended any (none: "-")
             ret = f"{self.history['train_return'][-1]:.1f}" if self.history["train_return"] else "-"
@@ -256,6 +302,7 @@ class PPOTrainer:
                             p.max_minutes, self.frames, self.checkpoints / "last.pt")
                 break
         bar.close()
+        self.collect_validations(block=True)
         self.save(self.frames)
         self.collector.shutdown()
 
