@@ -106,6 +106,7 @@ def test_ppo_brp_quick_iterations(ppo_run, tmp_path):
     history = ckpt["history"]
     assert ckpt["frames"] == 256 and ckpt["config"]["ppo"]["total_frames"] == 256
     assert history["eval_frames"] == [0, 256]  # the untrained baseline, then the validation
+    assert ckpt["pending_validations"] == []  # the run waited for its validations (flown by a second process)
     # the delivered policy is the best validation's (ties: the later one), saved when it was evaluated
     i = max(range(2), key=lambda k: (history["success"][k], history["distance"][k], k))
     best = ckpt["best"]
@@ -243,13 +244,17 @@ def test_no_recipe_imports_another():
 
 @pytest.mark.slow
 def test_a_run_killed_after_a_checkpoint_and_resumed_equals_the_uninterrupted_run(evae_run, tmp_path):
-    """kill -9 after the checkpoint of rollout 2, resume: the same weights, bit for bit, and the same test."""
+    """kill -9 after the checkpoint of rollout 2, resume: the same weights, bit for bit, and the same test. The
+    uninterrupted run validates in line at one thread, the killed one in a second process at two (one given to the
+    worker while it flies), whose checkpoint may hold the validation of its step 256 still in flight: the resumed
+    run flies it again."""
     import signal
 
     args = [*PPO_TINY, "ppo.total_frames=384", "eval.final_eval_episodes=2", "logger.checkpoint_every=2",
             "logger.wandb_mode=disabled", f"representation.evae={evae_run / 'checkpoints' / 'last.pt'}", "threads=1"]
-    run_recipe("ppo_brp", *args, f"out={tmp_path / 'whole'}")
-    child = subprocess.Popen([sys.executable, str(RECIPES / "ppo_brp.py"), *args, f"out={tmp_path / 'killed'}"],
+    run_recipe("ppo_brp", *args, "eval.background=false", f"out={tmp_path / 'whole'}")
+    killed = [a for a in args if a != "threads=1"] + ["threads=2"]  # two threads: one to give the worker
+    child = subprocess.Popen([sys.executable, str(RECIPES / "ppo_brp.py"), *killed, f"out={tmp_path / 'killed'}"],
                              cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ckpt, deadline = tmp_path / "killed" / "checkpoints" / "last.pt", time.time() + 300
     while time.time() < deadline:  # the checkpoint is replaced atomically: whenever it exists, it loads

@@ -244,8 +244,13 @@ class EventVAE(nn.Module):
 
     @classmethod
     def from_payload(cls, payload: dict) -> EventVAE:
-        """The model of a :meth:`payload` dict (a checkpoint's, or one embedded in a policy checkpoint)."""
-        model = cls(EventVAEConfig.from_dict(payload["config"]))
+        """The model of a :meth:`payload` dict (a checkpoint's, or one embedded in a policy checkpoint).
+
+        The caller's torch RNG is left as it was (the layers' random initial weights, which the payload's replace,
+        draw from a fork of it): building an env that embeds the eVAE, here or in another process, draws nothing
+        from the run's stream."""
+        with torch.random.fork_rng(devices=[]):
+            model = cls(EventVAEConfig.from_dict(payload["config"]))
         model.load_state_dict(payload["state_dict"])
         return model
 

@@ -144,7 +144,10 @@ class EventImageVAE(nn.Module):
 
     @classmethod
     def from_payload(cls, payload: dict) -> EventImageVAE:
-        vae = cls(EventImageVAEConfig(**payload["config"]))
+        """The model of a :meth:`payload` dict; the caller's torch RNG left as it was (as
+        :meth:`evrl.modules.EventVAE.from_payload`)."""
+        with torch.random.fork_rng(devices=[]):
+            vae = cls(EventImageVAEConfig(**payload["config"]))
         vae.load_state_dict(payload["state_dict"])
         return vae
 

@@ -5,7 +5,9 @@ a default run's wall time when done in line (docs/benchmarks.md). The training p
 busy for most of that time, so :class:`BackgroundEvaluator` flies the rounds in a spawned process on its own env
 while training goes on, and this process gives that process's core back while a round is in flight (its intra-op
 threads drop by the worker's and return when the last round in flight is collected). :class:`InlineEvaluator`
-has the same interface and flies each round in this process when it is asked (``eval.background=false``).
+has the same interface and flies each round in this process when it is asked: :func:`make_evaluator` picks it
+where there is no core to give (a process of one thread: runs side by side at ``threads=1``, a multirun's jobs)
+or no process to spawn from (a joblib/loky worker), and for ``eval.background=false``.
 
 Both fly :func:`~evrl.rl.evaluation.evaluate`'s rounds with the weights a request carries, in the order asked,
 and return each result with the env's transform state after it (what a checkpoint keeps to resume exactly,
@@ -21,6 +23,8 @@ from __future__ import annotations
 import collections
 import io
 import logging
+import multiprocessing
+import os
 import queue
 import traceback
 from collections.abc import Callable
@@ -105,13 +109,23 @@ class InlineEvaluator:
         self.env.close()
 
 
-def _serve(make_env: Callable, actor_bytes: bytes, threads: int, requests, results) -> None:
+def _next_request(requests, parent: int):
+    """The next request; None when told to stop or when the process that asked is gone (killed, say)."""
+    while True:
+        try:
+            return requests.get(timeout=_POLL_S)
+        except queue.Empty:
+            if os.getppid() != parent:
+                return None
+
+
+def _serve(make_env: Callable, actor_bytes: bytes, threads: int, requests, results, parent: int) -> None:
     """The worker: build the env and the policy, then fly requests in order until a ``None``."""
     try:
         _use_threads(threads)
         inline = InlineEvaluator(make_env, loads(actor_bytes))
         results.put(("ready", dumps(inline.initial_state)))
-        while (request := requests.get()) is not None:
+        while (request := _next_request(requests, parent)) is not None:
             kind, payload = request
             if kind == "restore":
                 inline.restore(loads(payload))
@@ -121,6 +135,21 @@ def _serve(make_env: Callable, actor_bytes: bytes, threads: int, requests, resul
         inline.close()
     except BaseException:  # the parent raises it, with this traceback
         results.put(("error", traceback.format_exc()))
+
+
+def make_evaluator(make_env: Callable, actor: torch.nn.Module, background: bool = True):
+    """A :class:`BackgroundEvaluator` when ``background`` and this process has a core to give it (two or more
+    intra-op threads) and can spawn one; else an :class:`InlineEvaluator`."""
+    method = multiprocessing.get_start_method(allow_none=True)
+    why = ("eval.background=false" if not background
+           else "this process runs one intra-op thread, no core to share" if torch.get_num_threads() < 2
+           else f"this process's start method {method!r} (a joblib worker?) cannot spawn a worker"
+           if method not in (None, "fork", "spawn", "forkserver") else None)
+    if why:
+        log.info("validations fly in this process: %s", why)
+        return InlineEvaluator(make_env, actor)
+    log.info("validations fly in a second process, beside training")
+    return BackgroundEvaluator(make_env, actor)
 
 
 class BackgroundEvaluator:
@@ -157,7 +186,8 @@ class BackgroundEvaluator:
     def __init__(self, make_env: Callable, actor: torch.nn.Module, threads: int = 1):
         ctx = mp.get_context("spawn")  # a forked MuJoCo renderer is not safe
         self._requests, self._results = ctx.Queue(), ctx.Queue()
-        self._proc = ctx.Process(target=_serve, args=(make_env, dumps(actor), threads, self._requests, self._results),
+        self._proc = ctx.Process(target=_serve, args=(make_env, dumps(actor), threads, self._requests, self._results,
+                                                      os.getpid()),
                                  daemon=True, name="evrl-evaluator")
         self._proc.start()
         self.threads, self.pending, self._own_threads = threads, 0, None

@@ -299,7 +299,8 @@ class EvalConfig:
     # straight gaps a blind policy flies through (docs/results/blind_corridor.md)
     fresh_test_episodes: int = 40
     # fly validations (and the fresh-layout test) in a second process while training goes on, this process giving
-    # it one of its intra-op threads meanwhile (evrl.rl.background_eval); the same numbers as in line (false)
+    # it one of its intra-op threads meanwhile (in line where it runs one: evrl.rl.background_eval); the same
+    # numbers as in line (false)
     background: bool = True
 
     def __post_init__(self):

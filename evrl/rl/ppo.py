@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 from evrl.checkpoints import atomic_save
 from evrl.loggers import RunLoggers
-from evrl.rl.background_eval import BackgroundEvaluator, InlineEvaluator, actor_weights, dumps, loads
+from evrl.rl.background_eval import actor_weights, dumps, loads, make_evaluator
 from evrl.rl.collectors import local_envs, make_collector, sync_weights
 from evrl.rl.config import PPOBRPConfig, PPOConfig, value
 from evrl.rl.env_state import collector_state, restore_collector_state
@@ -109,7 +109,8 @@ class PPOTrainer:
             ``functools.partial(EnvFactory.make, "train")``): the collector (``collector.kind``,
             :mod:`evrl.rl.collectors`) builds them in this process or in each of its workers.
         make_validation_env: a picklable ``() -> env``, the env periodic validations fly (greedy), built in the
-            evaluation worker (``eval.background``) or here; :attr:`evaluator` flies it.
+            evaluation worker or here (``eval.background``, :func:`~evrl.rl.background_eval.make_evaluator`);
+            :attr:`evaluator` flies it.
         out: the run directory.
         meta: what every checkpoint carries besides the trainer's state (config, eVAE, observation norm...).
         max_steps: bound of an evaluation round (the env's truncation).
@@ -120,8 +121,7 @@ class PPOTrainer:
                  out: pathlib.Path, meta: dict, max_steps: int, resume: dict | None = None):
         self.cfg, self.p, self.actor, self.out, self.meta = cfg, cfg.ppo, actor, pathlib.Path(out), meta
         self.max_steps = max_steps
-        self.evaluator = BackgroundEvaluator(make_validation_env, actor) if cfg.eval.background \
-            else InlineEvaluator(make_validation_env, actor)
+        self.evaluator = make_evaluator(make_validation_env, actor, cfg.eval.background)
         # the validation env's state after the latest recorded validation (None: as built); the validations asked
         # and not yet recorded: (frames, policy weights, the trainer's state then)
         self.validation_state, self.in_flight = None, collections.deque()
