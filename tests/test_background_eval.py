@@ -1,9 +1,14 @@
 """evrl.rl.background_eval: the worker flies the rounds that evaluate() flies here, keeps its env's state in the
-order asked (and takes a checkpoint's back), gives this process's thread back while it flies, and reports a
-failure with the worker's own error."""
+order asked (and takes a checkpoint's back), gives this process's thread back while it flies, reports a failure
+with the worker's own error, and exits when the process it serves is killed."""
 from __future__ import annotations
 
 import functools
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
 import torch
@@ -105,3 +110,45 @@ def test_a_worker_that_fails_raises_here_with_its_error():
             evaluator.initial_state
     finally:
         evaluator.close()
+
+
+WORKER_OF_A_KILLED_PARENT = """
+import functools, os, signal, sys, torch
+from tensordict.nn import TensorDictModule
+from torchrl.data import Categorical
+from torchrl.modules import ProbabilisticActor
+from evrl.rl.background_eval import BackgroundEvaluator, actor_weights
+from evrl.rl.config import EnvConfig, RepresentationConfig
+from evrl.rl.env_factory import EnvFactory
+
+if __name__ == "__main__":
+    factory = EnvFactory(EnvConfig(control_hz=50.0, background_rate_hz=20.0), RepresentationConfig(name="eip"))
+    actor = ProbabilisticActor(TensorDictModule(torch.nn.Linear(1, 3), ["lateral"], ["logits"]), ["logits"],
+                               spec=Categorical(3, shape=(8,)), distribution_class=torch.distributions.Categorical)
+    evaluator = BackgroundEvaluator(functools.partial(factory.make, "heldout", seed=7, num_envs=8), actor)
+    evaluator.initial_state
+    evaluator.submit(actor_weights(actor), 8, 0, 80)  # its result (8 envs' state) is larger than a pipe's buffer
+    print(evaluator._proc.pid, flush=True)
+    os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def _gone(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"  # a zombie has exited
+    except FileNotFoundError:
+        return True
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads process states from /proc")
+def test_the_worker_of_a_killed_process_exits(tmp_path):
+    script, out = tmp_path / "killed.py", tmp_path / "out.txt"
+    script.write_text(WORKER_OF_A_KILLED_PARENT)
+    with open(out, "w") as f:  # a file, not a pipe: a worker that outlives the script would hold a pipe open
+        proc = subprocess.run([sys.executable, str(script)], stdout=f, stderr=subprocess.STDOUT, timeout=300)
+    assert proc.returncode == -signal.SIGKILL, out.read_text()[-2000:]
+    pid, deadline = int(out.read_text().split()[-1]), time.time() + 60
+    while not _gone(pid) and time.time() < deadline:
+        time.sleep(0.2)
+    assert _gone(pid)

@@ -33,9 +33,9 @@ import torch
 import torch.multiprocessing as mp
 from torchrl.envs import TransformedEnv
 
-from evrl._numba_pool import size_numba_pool
 from evrl.rl.env_state import restore_transforms_state, transforms_state
 from evrl.rl.evaluation import evaluate
+from evrl.rl.threads import use_threads
 
 log = logging.getLogger(__name__)
 
@@ -52,11 +52,6 @@ def dumps(obj) -> bytes:
 def loads(data: bytes):
     """:func:`dumps`'s object back."""
     return torch.load(io.BytesIO(data), weights_only=False)
-
-
-def _use_threads(n: int) -> None:
-    torch.set_num_threads(n)
-    size_numba_pool()
 
 
 def _env_state(env) -> list:
@@ -122,7 +117,7 @@ def _next_request(requests, parent: int):
 def _serve(make_env: Callable, actor_bytes: bytes, threads: int, requests, results, parent: int) -> None:
     """The worker: build the env and the policy, then fly requests in order until a ``None``."""
     try:
-        _use_threads(threads)
+        use_threads(threads)
         inline = InlineEvaluator(make_env, loads(actor_bytes))
         results.put(("ready", dumps(inline.initial_state)))
         while (request := _next_request(requests, parent)) is not None:
@@ -133,6 +128,10 @@ def _serve(make_env: Callable, actor_bytes: bytes, threads: int, requests, resul
             inline.submit(**loads(payload))
             results.put(("result", dumps(inline.get())))
         inline.close()
+        # stopped, or the parent is gone: exit without waiting to hand over results no one will read (a pipe's
+        # buffer holds less than an env state, and this process holds the pipe's reading end too, so the wait
+        # would be for ever)
+        results.cancel_join_thread()
     except BaseException:  # the parent raises it, with this traceback
         results.put(("error", traceback.format_exc()))
 
@@ -232,7 +231,7 @@ class BackgroundEvaluator:
                                                 "max_steps": max_steps})))
         if self.pending == 0:  # the worker takes its core: this process gives it up until the rounds are collected
             self._own_threads = torch.get_num_threads()
-            _use_threads(max(1, self._own_threads - self.threads))
+            use_threads(max(1, self._own_threads - self.threads))
         self.pending += 1
 
     def get(self, block: bool = True) -> tuple[dict, list] | None:
@@ -252,7 +251,7 @@ class BackgroundEvaluator:
                 return self.get(block)
         self.pending -= 1
         if self.pending == 0:
-            _use_threads(self._own_threads)
+            use_threads(self._own_threads)
         return loads(data)
 
     def close(self) -> None:

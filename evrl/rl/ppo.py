@@ -34,6 +34,8 @@ from evrl.rl.background_eval import actor_weights, dumps, loads, make_evaluator
 from evrl.rl.collectors import local_envs, make_collector, sync_weights
 from evrl.rl.config import PPOBRPConfig, PPOConfig, value
 from evrl.rl.env_state import collector_state, restore_collector_state
+from evrl.rl.representations import REPRESENTATIONS
+from evrl.rl.threads import at_most_threads
 
 log = logging.getLogger(__name__)
 
@@ -231,7 +233,12 @@ class PPOTrainer:
         return {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
 
     def update(self, data) -> dict:
-        """PPO's epochs over one rollout (stopped early by the KL rule); returns the rollout's scalars."""
+        """PPO's epochs over one rollout (stopped early by the KL rule), at the representation's
+        ``update_threads``; returns the rollout's scalars."""
+        with at_most_threads(REPRESENTATIONS[self.cfg.representation.name].update_threads):
+            return self._update(data)
+
+    def _update(self, data) -> dict:
         p = self.p
         steps_done, kls, entropies = 0, [], []
         for _ in range(p.epochs):

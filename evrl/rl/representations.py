@@ -65,6 +65,13 @@ class Representation:
         return True
 
     @property
+    def update_threads(self) -> int | None:
+        """Intra-op threads of PPO's update: one for the small MLPs on vector observations (a 64-row minibatch
+        through 25-64-64 layers ran 1.2-1.8x slower split over two threads, docs/benchmarks.md 2026-12-21), None
+        (the run's) where the update is a CNN's."""
+        return 1
+
+    @property
     def label(self) -> str:
         """The short name of figures and summaries: the description up to its colon ("BRP-full")."""
         return self.description.split(":")[0]
@@ -160,6 +167,10 @@ class ImageRepresentation(Representation):
     @property
     def uses_events(self) -> bool:
         return self.source == "events"
+
+    @property
+    def update_threads(self) -> int | None:
+        return None  # the CNN's update splits over the run's threads
 
     @property
     def needs_evae(self) -> bool:

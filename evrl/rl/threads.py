@@ -10,6 +10,7 @@ and numba's (the eVAE's table kernel) get the same count.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import time
@@ -83,6 +84,36 @@ def choose_threads(threads: int | str = "auto") -> int:
     if given is not None:
         return max(1, min(allowed, given))
     return max(1, min(allowed, allowed - int(round(busy_cores()))))
+
+
+def use_threads(n: int) -> None:
+    """Set torch's intra-op threads, and numba's pool to match, to ``n``."""
+    torch.set_num_threads(n)
+    size_numba_pool()
+
+
+@contextlib.contextmanager
+def at_most_threads(n: int | None):
+    """Run the block with at most ``n`` intra-op threads (None: as set), then put the count back.
+
+    Examples:
+        >>> import torch
+        >>> from evrl.rl.threads import at_most_threads
+        >>> before = torch.get_num_threads()
+        >>> with at_most_threads(1):
+        ...     torch.get_num_threads()
+        1
+        >>> torch.get_num_threads() == before
+        True
+    """
+    before = torch.get_num_threads()
+    if n is not None and n < before:
+        use_threads(n)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != before:
+            use_threads(before)
 
 
 def set_threads(threads: int | str = "auto") -> int:
