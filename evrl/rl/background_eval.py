@@ -190,8 +190,7 @@ class BackgroundEvaluator:
                                  daemon=True, name="evrl-evaluator")
         self._proc.start()
         self.threads, self.pending, self._own_threads = threads, 0, None
-        self._initial = None
-        self._early = collections.deque()  # results that arrived while waiting for the worker's first message
+        self._initial = None  # the worker's first message: its env's state as built
 
     def _receive(self, block: bool):
         """The worker's next message (None if ``block`` is false and none is there); raises on its failure."""
@@ -212,12 +211,9 @@ class BackgroundEvaluator:
     @property
     def initial_state(self) -> list:
         """The worker env's transform state before any request (waits for the worker to be built)."""
-        while self._initial is None:
-            kind, data = self._receive(block=True)
-            if kind == "ready":
-                self._initial = loads(data)
-            else:
-                self._early.append(data)
+        if self._initial is None:
+            _, data = self._receive(block=True)  # "ready", the first message
+            self._initial = loads(data)
         return self._initial
 
     def restore(self, state: list) -> None:
@@ -239,20 +235,18 @@ class BackgroundEvaluator:
         ready (or none was asked)."""
         if self.pending == 0:
             return None
-        if self._early:
-            data = self._early.popleft()
-        else:
-            message = self._receive(block)
-            if message is None:
+        if self._initial is None:  # the worker's first message, its env as built, comes before any result
+            first = self._receive(block)
+            if first is None:
                 return None
-            kind, data = message
-            if kind == "ready":
-                self._initial = loads(data)
-                return self.get(block)
+            self._initial = loads(first[1])
+        message = self._receive(block)
+        if message is None:
+            return None
         self.pending -= 1
         if self.pending == 0:
             use_threads(self._own_threads)
-        return loads(data)
+        return loads(message[1])
 
     def close(self) -> None:
         """Stop the worker (after the requests already asked)."""
