@@ -192,7 +192,9 @@ class PPOTrainer:
         atomic_save({"kind": "ppo", "format": CHECKPOINT_FORMAT, **self.meta, **(state or self.state(frames)),
                      "validation_state": self.evaluator.initial_state if self.validation_state is None
                      else self.validation_state,
-                     "pending_validations": [{"frames": at, "weights": w, "state": s} for at, w, s in self.in_flight]},
+                     # (an earlier step's state: the validations asked after it are not its own)
+                     "pending_validations": [] if state else [{"frames": at, "weights": w, "state": s}
+                                                              for at, w, s in self.in_flight]},
                     path)
         return path
 
