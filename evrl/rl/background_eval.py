@@ -31,7 +31,6 @@ from collections.abc import Callable
 
 import torch
 import torch.multiprocessing as mp
-from torchrl.envs import TransformedEnv
 
 from evrl.rl.env_state import restore_transforms_state, transforms_state
 from evrl.rl.evaluation import evaluate
@@ -54,10 +53,6 @@ def loads(data: bytes):
     return torch.load(io.BytesIO(data), weights_only=False)
 
 
-def _env_state(env) -> list:
-    return transforms_state(env) if isinstance(env, TransformedEnv) else []
-
-
 def actor_weights(actor: torch.nn.Module) -> dict:
     """A copy of the policy's weights, which a request carries (the module keeps training meanwhile)."""
     return {k: v.detach().clone() for k, v in actor.state_dict().items()}
@@ -73,7 +68,7 @@ class InlineEvaluator:
 
     def __init__(self, make_env: Callable, actor: torch.nn.Module):
         self.env, self.actor = make_env(), actor
-        self.initial_state = _env_state(self.env)
+        self.initial_state = transforms_state(self.env)
         self._done = collections.deque()
 
     @property
@@ -83,8 +78,7 @@ class InlineEvaluator:
 
     def restore(self, state: list) -> None:
         """Put a checkpoint's env state back (before the requests that follow)."""
-        if isinstance(self.env, TransformedEnv):
-            restore_transforms_state(self.env, state)
+        restore_transforms_state(self.env, state)
 
     def submit(self, weights: dict, episodes: int, seed: int, max_steps: int | None = None) -> None:
         """Fly :func:`~evrl.rl.evaluation.evaluate`'s rounds with ``weights``; the result waits for :meth:`get`."""
@@ -94,7 +88,7 @@ class InlineEvaluator:
             result = evaluate(self.env, self.actor, episodes, seed, max_steps)
         finally:
             self.actor.load_state_dict(own)
-        self._done.append((result, _env_state(self.env)))
+        self._done.append((result, transforms_state(self.env)))
 
     def get(self, block: bool = True) -> tuple[dict, list] | None:
         """The oldest uncollected ``(result, env state after it)``; None when there is none."""

@@ -54,10 +54,15 @@ def _restore(current, saved):
 _STATE_ATTRS = ("_state", "_last", "_generator", "_sensor", "dead", "_streams")
 
 
-def transforms_state(env: TransformedEnv) -> list[dict]:
-    """Each transform's state attributes and buffers (its configuration is rebuilt from the run's config)."""
+def _transforms(env) -> list:
+    return list(env.transform) if isinstance(env, TransformedEnv) else []  # an env without transforms: none
+
+
+def transforms_state(env) -> list[dict]:
+    """Each transform's state attributes and buffers (its configuration is rebuilt from the run's config); ``[]``
+    for an env without transforms."""
     states = []
-    for t in env.transform:
+    for t in _transforms(env):
         state = {k: _capture(v) for k, v in vars(t).items() if k in _STATE_ATTRS}
         # a lazy buffer not yet materialised (CatFrames' before its first reset) holds no state
         state["buffers"] = {k: v.clone() for k, v in t._buffers.items()
@@ -66,11 +71,12 @@ def transforms_state(env: TransformedEnv) -> list[dict]:
     return states
 
 
-def restore_transforms_state(env: TransformedEnv, states: list[dict]) -> None:
+def restore_transforms_state(env, states: list[dict]) -> None:
     """Put :func:`transforms_state`'s capture back into an env built with the same config."""
-    if len(states) != len(env.transform):
-        raise ValueError(f"the checkpoint holds {len(states)} transform states, the env has {len(env.transform)}.")
-    for t, saved in zip(env.transform, states):
+    transforms = _transforms(env)
+    if len(states) != len(transforms):
+        raise ValueError(f"the checkpoint holds {len(states)} transform states, the env has {len(transforms)}.")
+    for t, saved in zip(transforms, states):
         for k, v in saved.items():
             if k == "buffers":
                 for name, buf in v.items():
