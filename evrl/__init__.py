@@ -10,4 +10,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # compete with torch for the cores (1.5-1.7 against 2.3 ms per drone step with rendering, measured on 2 cores).
 os.environ.setdefault("LP_NUM_THREADS", "0")
 
+from evrl import _tensordict_fastpath  # noqa: E402  (after the environment above)
+
+_tensordict_fastpath.install()
+
 __version__ = "0.1.0"

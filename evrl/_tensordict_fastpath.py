@@ -1,0 +1,43 @@
+"""A fast path for ``TensorDict.from_any`` on a plain tensor, the call every ``TensorDictModule`` makes per output.
+
+tensordict 0.14's ``TensorDictBase.from_any`` runs ``importlib.util.find_spec("pandas")`` before it returns a
+tensor unchanged (the DataFrame check added with its tabular import, pytorch/tensordict#1679). Without pandas
+installed, that lookup walks the import system's path finders on every call: ~80-150 us here, per policy, value
+and encoder output, so 3% of a BRP PPO run's time (py-spy over a run of 15 rollouts). For a ``torch.Tensor``
+(exactly that type) the function returns its argument whatever the other arguments; :func:`install` makes it do
+so before the checks, and leaves every other input to tensordict's own code. Installed by ``import evrl``.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> import evrl  # installs the fast path
+    >>> x = torch.zeros(3)
+    >>> TensorDict.from_any(x) is x
+    True
+    >>> TensorDict.from_any({"a": x}, batch_size=[3])["a"] is x
+    True
+"""
+from __future__ import annotations
+
+import functools
+
+import torch
+from tensordict import TensorDictBase
+
+_MARK = "_evrl_tensor_fast_path"
+
+
+def install() -> None:
+    """Give ``TensorDictBase.from_any`` (and every subclass's) an early return for a ``torch.Tensor``; idempotent."""
+    original = TensorDictBase.__dict__["from_any"].__func__
+    if getattr(original, _MARK, False):
+        return
+
+    @functools.wraps(original)
+    def from_any(cls, obj, *args, **kwargs):
+        if type(obj) is torch.Tensor:  # not a subclass: those may be tensor collections or other types it converts
+            return obj
+        return original(cls, obj, *args, **kwargs)
+
+    setattr(from_any, _MARK, True)
+    TensorDictBase.from_any = classmethod(from_any)

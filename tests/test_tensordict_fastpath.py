@@ -1,0 +1,57 @@
+"""The ``TensorDict.from_any`` fast path: a plain tensor returns at once, everything else as tensordict does."""
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+
+import pytest
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+
+import evrl  # noqa: F401  (installs the fast path)
+from evrl import _tensordict_fastpath
+
+
+def test_a_tensor_skips_the_lookups(monkeypatch):
+    """The fast path returns the tensor itself without the module lookup that made the call slow."""
+    def no_lookup(*args, **kwargs):
+        raise AssertionError("from_any looked a module up for a plain tensor")
+
+    monkeypatch.setattr(importlib.util, "find_spec", no_lookup)
+    x = torch.arange(4.0)
+    assert TensorDict.from_any(x) is x
+    assert TensorDict.from_any(x, batch_size=[4]) is x
+    module = TensorDictModule(torch.nn.Linear(4, 2), in_keys=["x"], out_keys=["y"])
+    out = module(TensorDict(x=x.reshape(1, 4), batch_size=[1]))
+    assert torch.equal(out["y"], module.module(x.reshape(1, 4)))
+
+
+@dataclasses.dataclass
+class Pair:
+    a: torch.Tensor
+    b: torch.Tensor
+
+
+@pytest.mark.parametrize("make", [
+    lambda: {"a": torch.ones(2, 3), "b": {"c": torch.zeros(2)}},
+    lambda: (torch.ones(2), torch.zeros(2)),
+    lambda: Pair(torch.ones(2), torch.zeros(2)),
+    lambda: torch.nn.Parameter(torch.ones(3)),
+    lambda: TensorDict(a=torch.ones(2), batch_size=[2]),
+], ids=["dict", "tuple", "dataclass", "parameter", "tensordict"])
+def test_other_inputs_convert_as_tensordict_does(make):
+    original = TensorDictBase.from_any.__func__.__wrapped__
+    ours, theirs = TensorDict.from_any(make(), auto_batch_size=True), original(TensorDict, make(), auto_batch_size=True)
+    assert type(ours) is type(theirs)
+    if isinstance(theirs, TensorDictBase):
+        assert ours.batch_size == theirs.batch_size
+        assert (ours == theirs).all()
+    else:
+        assert torch.equal(ours, theirs)
+
+
+def test_install_is_idempotent():
+    before = TensorDictBase.__dict__["from_any"]
+    _tensordict_fastpath.install()
+    assert TensorDictBase.__dict__["from_any"] is before
