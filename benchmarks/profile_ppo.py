@@ -9,7 +9,8 @@ single-course envs for the reference, ``--steps`` batched steps), then one PPO u
 clipping, Adam) on the collected frames, and prints a table of ms per env step and the share of each part: evrl's
 paths (the eVAE's table kernel, the simulator's numba step, the batched env, ppo_brp.py's loss module and
 optimiser) beside the reference paths (``backend="dense"`` for the context network, ``backend="torch"`` for the
-simulator, a ``SerialEnv``, TorchRL's functional ClipPPOLoss with the per-tensor Adam), measured in the same run.
+simulator, a ``SerialEnv``, TorchRL's functional ClipPPOLoss with the per-tensor Adam, tensordict's own
+``TensorDict.from_any`` without evrl's fast path for tensors), measured in the same run.
 """
 from __future__ import annotations
 
@@ -29,6 +30,7 @@ from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
+from evrl import _tensordict_fastpath
 from evrl.envs import make_drone_env
 from evrl.modules import EventVAE
 from evrl.rl.config import PPOConfig
@@ -56,7 +58,9 @@ def main() -> None:
     ap.add_argument("--num-envs", type=int, default=8, help="courses stepped together, as ppo_brp.py")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    runs = {name: profile(args, reference) for name, reference in (("evrl", False), ("reference", True))}
+    runs = {"evrl": profile(args, False)}
+    with _tensordict_fastpath.disabled():
+        runs["reference"] = profile(args, True)
     print(f"{'part':<40} {'evrl ms/step':>12} {'share':>6} | {'reference ms/step':>17} {'share':>6} | {'ratio':>6}")
     print("-" * 96)
     ours, ref = runs["evrl"], runs["reference"]
@@ -68,7 +72,7 @@ def main() -> None:
           f"{ref['total'] / ours['total']:>5.1f}x")
     print(f"env steps/s end to end: evrl {1e3 / ours['total']:.0f}, reference {1e3 / ref['total']:.0f} "
           f"({ours['steps']} steps each; torch threads {args.threads}; reference: context backend='dense', "
-          f"simulator backend='torch', SerialEnv, functional ClipPPOLoss + per-tensor Adam)")
+          f"simulator backend='torch', SerialEnv, functional ClipPPOLoss + per-tensor Adam, tensordict's from_any)")
 
 
 def profile(args, reference: bool) -> dict:

@@ -5,7 +5,8 @@ tensor unchanged (the DataFrame check added with its tabular import, pytorch/ten
 installed, that lookup walks the import system's path finders on every call: ~80-150 us here, per policy, value
 and encoder output, so 3% of a BRP PPO run's time (py-spy over a run of 15 rollouts). For a ``torch.Tensor``
 (exactly that type) the function returns its argument whatever the other arguments; :func:`install` makes it do
-so before the checks, and leaves every other input to tensordict's own code. Installed by ``import evrl``.
+so before the checks, and leaves every other input to tensordict's own code. Installed by ``import evrl``;
+:func:`disabled` runs a block with tensordict's own function (the reference of ``benchmarks/profile_ppo.py``).
 
 Examples:
     >>> import torch
@@ -19,7 +20,9 @@ Examples:
 """
 from __future__ import annotations
 
+import contextlib
 import functools
+from collections.abc import Iterator
 
 import torch
 from tensordict import TensorDictBase
@@ -41,3 +44,16 @@ def install() -> None:
 
     setattr(from_any, _MARK, True)
     TensorDictBase.from_any = classmethod(from_any)
+
+
+@contextlib.contextmanager
+def disabled() -> Iterator[None]:
+    """Run the block with tensordict's own ``from_any`` (the fast path put back after it, if it was installed)."""
+    current = TensorDictBase.__dict__["from_any"]
+    installed = getattr(current.__func__, _MARK, False)
+    if installed:
+        TensorDictBase.from_any = classmethod(current.__func__.__wrapped__)
+    try:
+        yield
+    finally:
+        TensorDictBase.from_any = current

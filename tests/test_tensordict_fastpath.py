@@ -55,3 +55,15 @@ def test_install_is_idempotent():
     before = TensorDictBase.__dict__["from_any"]
     _tensordict_fastpath.install()
     assert TensorDictBase.__dict__["from_any"] is before
+
+
+def test_disabled_runs_tensordicts_own_function(monkeypatch):
+    looked = []
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: looked.append(name) or real(name, *a))
+    x = torch.zeros(2)
+    with _tensordict_fastpath.disabled():
+        assert TensorDict.from_any(x) is x
+    assert "pandas" in looked
+    looked.clear()
+    assert TensorDict.from_any(x) is x and not looked  # installed again after the block
