@@ -60,14 +60,15 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     env = brp_env(8)
-    actor, critic = models(env.observation_spec["observation"].shape[-1], env.action_spec)
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    actor, critic = models(obs_dim, env.action_spec)
     with torch.no_grad():
         env.rollout(5, actor)
-    obs = TensorDict(observation=torch.randn(8, actor.module[0].module[0].in_features), batch_size=[8])
+    obs = TensorDict(observation=torch.randn(8, obs_dim), batch_size=[8])
     n = 2048
-    rollout = TensorDict({"observation": torch.randn(n, obs["observation"].shape[-1]),
+    rollout = TensorDict({"observation": torch.randn(n, obs_dim),
                           "action": torch.randint(0, 3, (n,)), "action_log_prob": torch.full((n,), -1.1),
-                          ("next", "observation"): torch.randn(n, obs["observation"].shape[-1]),
+                          ("next", "observation"): torch.randn(n, obs_dim),
                           ("next", "reward"): torch.randn(n, 1), ("next", "done"): torch.zeros(n, 1, dtype=bool),
                           ("next", "terminated"): torch.zeros(n, 1, dtype=bool)}, [n])
     cfg = PPOConfig()
