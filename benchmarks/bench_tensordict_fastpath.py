@@ -1,9 +1,11 @@
 """evrl's fast path for ``TensorDict.from_any`` on a tensor (``evrl/_tensordict_fastpath.py``) against tensordict's
-own function (the reference), alternating in one run: the call alone, the BRP policy's forward on a batch of 8
-courses, the trainer's PPO update of one 2048-step rollout, and a rollout of the composed BRP env (drone courses,
-render, events, eVAE encoder, CatFrames) under the policy.
+own function (the reference), alternating in one run: the call alone and the BRP policy's forward on a batch of 8
+courses (timed), then how many calls the trainer's PPO update of one 2048-step rollout and one batched step of the
+composed BRP env (drone courses, render, events, eVAE encoder, CatFrames) under the policy make (counted), and the
+time the fast path saves on them (calls x the per-call difference). A whole update or env rollout is not timed
+here: on this host they move by 10-30% between two runs, more than the saving.
 
-Run: python benchmarks/bench_tensordict_fastpath.py [--repeats 3] [--env-steps 256] [--threads 1]
+Run: python benchmarks/bench_tensordict_fastpath.py [--repeats 3] [--env-steps 64] [--threads 1]
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
 from _ppo_update import time_update
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.envs import CatFrames, Compose, ExcludeTransform, TransformedEnv
@@ -54,7 +56,7 @@ def brp_env(num_envs: int) -> TransformedEnv:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=3, help="alternating pairs of each measurement")
-    ap.add_argument("--env-steps", type=int, default=256, help="batched steps of 8 courses per env rollout")
+    ap.add_argument("--env-steps", type=int, default=64, help="batched steps of 8 courses counted")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -90,20 +92,25 @@ def main() -> None:
                 actor(obs.clone(False))
         return (time.perf_counter() - t0) / 2_000 * 1e6
 
-    def update() -> float:
-        return time_update(actor, loss, opt, gae, rollout, 64, 8, cfg.max_grad_norm)
+    def calls(fn) -> int:
+        """How many times ``fn`` calls ``from_any`` (counted through tensordict's own function)."""
+        count = [0]
+        with _tensordict_fastpath.disabled():
+            own = TensorDictBase.__dict__["from_any"]
 
-    def env_steps() -> float:
-        with torch.no_grad():
-            t0 = time.perf_counter()
-            env.rollout(args.env_steps, actor, break_when_any_done=False)
-        return 8 * args.env_steps / (time.perf_counter() - t0)
+            def counted(cls, obj, *a, **k):
+                count[0] += 1
+                return own.__func__(cls, obj, *a, **k)
 
-    cases = [("TensorDict.from_any(tensor)", "us", call, min), ("policy forward, 8 courses", "us", policy, min),
-             ("PPO update, 2048 steps x 8 epochs", "s", update, min),
-             ("BRP env rollout", "env steps/s", env_steps, max)]
-    rows = []
-    for name, unit, fn, best in cases:
+            TensorDictBase.from_any = classmethod(counted)
+            try:
+                fn()
+            finally:
+                TensorDictBase.from_any = own
+        return count[0]
+
+    timed = []
+    for name, fn in (("TensorDict.from_any(tensor)", call), ("policy forward, 8 courses", policy)):
         fn()  # warm-up
         fast, ref = [], []
         for r in range(args.repeats):  # alternating, each first in turn
@@ -113,14 +120,30 @@ def main() -> None:
                 else:
                     with _tensordict_fastpath.disabled():
                         ref.append(fn())
-        a, b = best(fast), best(ref)
-        rows.append((name, unit, a, b, a / b if unit == "env steps/s" else b / a))
-    print(f"{'measurement':<36} {'unit':<12} {'evrl (fast path)':>17} {'tensordict':>12} {'ratio':>7}")
-    print("-" * 88)
-    for name, unit, a, b, ratio in rows:
-        print(f"{name:<36} {unit:<12} {a:>17.4g} {b:>12.4g} {ratio:>6.2f}x")
-    print(f"(best of {args.repeats} alternating runs each after a warm-up; torch threads {args.threads}; ratio > 1: "
-          f"the fast path is faster)")
+        timed.append((name, min(fast), min(ref)))
+    saved_us = timed[0][2] - timed[0][1]
+    print(f"{'timed (us, best of ' + str(args.repeats) + ')':<44} {'evrl (fast path)':>17} {'tensordict':>12} "
+          f"{'ratio':>7}")
+    print("-" * 84)
+    for name, a, b in timed:
+        print(f"{name:<44} {a:>17.4g} {b:>12.4g} {b / a:>6.2f}x")
+
+    def one_update() -> None:
+        time_update(actor, loss, opt, gae, rollout, 64, 8, cfg.max_grad_norm)
+
+    def env_rollout() -> None:
+        with torch.no_grad():
+            env.rollout(args.env_steps, actor, break_when_any_done=False)
+
+    per_update, per_env = calls(one_update), calls(env_rollout) / args.env_steps
+    print(f"\n{'counted':<44} {'calls':>10} {'saved by the fast path':>24}")
+    print("-" * 84)
+    print(f"{'PPO update, 2048 steps x 8 epochs of 64':<44} {per_update:>10} {per_update * saved_us / 1e3:>20.1f} ms")
+    print(f"{'one batched step of 8 courses, under the policy':<44} {per_env:>10.2f} "
+          f"{per_env * saved_us:>20.1f} us")
+    print(f"(torch threads {args.threads}; a default ppo_brp.py rollout: one update and 256 batched steps, so "
+          f"~{(per_update * saved_us / 1e3 + 256 * per_env * saved_us / 1e3):.0f} ms saved per rollout, "
+          f"{245 * (per_update * saved_us + 256 * per_env * saved_us) / 1e6:.0f} s over the run's 245 rollouts)")
 
 
 if __name__ == "__main__":

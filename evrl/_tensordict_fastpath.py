@@ -3,8 +3,8 @@
 tensordict 0.14's ``TensorDictBase.from_any`` runs ``importlib.util.find_spec("pandas")`` before it returns a
 tensor unchanged (the DataFrame check added with its tabular import, pytorch/tensordict#1679). Without pandas
 installed, that lookup walks the import system's path finders on every call: ~0.1 ms here, per policy, value
-and encoder output (3.4% of a BRP PPO run's training process in a py-spy sample; without it PPO's update of a
-rollout runs 1.32x faster: ``benchmarks/bench_tensordict_fastpath.py``, docs/benchmarks.md). For a ``torch.Tensor``
+and encoder output: 776 calls in PPO's update of a rollout, 2 per batched env step, ~30 s of a default BRP run
+(``benchmarks/bench_tensordict_fastpath.py``; 3.4% of the training process in a py-spy sample). For a ``torch.Tensor``
 (exactly that type) the function returns its argument whatever the other arguments; :func:`install` makes it do
 so before the checks, and leaves every other input to tensordict's own code. Installed by ``import evrl``;
 :func:`disabled` runs a block with tensordict's own function (the reference of ``benchmarks/profile_ppo.py``).
