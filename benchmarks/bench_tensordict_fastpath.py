@@ -18,28 +18,16 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import torch
 from _ppo_update import time_update
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule
-from torch import nn
 from torchrl.envs import CatFrames, Compose, ExcludeTransform, TransformedEnv
-from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
 from torchrl.objectives.value import GAE
 
 from evrl import _tensordict_fastpath
 from evrl.envs import make_drone_env
 from evrl.modules import EventVAE
-from evrl.rl.config import PPOConfig
+from evrl.rl.config import PPOConfig, RepresentationConfig
 from evrl.rl.ppo import make_loss, make_optimizer
+from evrl.rl.representations import REPRESENTATIONS
 from evrl.transforms import EventEncoder, EventSimulator
-
-
-def models(obs_dim: int, action_spec):
-    actor = ProbabilisticActor(TensorDictModule(MLP(in_features=obs_dim, out_features=3, num_cells=[64, 64],
-                                                    activation_class=nn.Tanh), ["observation"], ["logits"]),
-                               in_keys=["logits"], spec=action_spec,
-                               distribution_class=torch.distributions.Categorical, return_log_prob=True)
-    critic = ValueOperator(MLP(in_features=obs_dim, out_features=1, num_cells=[64, 64], activation_class=nn.Tanh),
-                           in_keys=["observation"])
-    return actor, critic
 
 
 def brp_env(num_envs: int) -> TransformedEnv:
@@ -63,7 +51,8 @@ def main() -> None:
 
     env = brp_env(8)
     obs_dim = env.observation_spec["observation"].shape[-1]
-    actor, critic = models(obs_dim, env.action_spec)
+    # the policy and value MLPs ppo_brp.py builds for BRP-full
+    actor, critic = REPRESENTATIONS["full"].make_models(RepresentationConfig(), env.observation_spec, env.action_spec)
     with torch.no_grad():
         env.rollout(5, actor)
     obs = TensorDict(observation=torch.randn(8, obs_dim), batch_size=[8])
