@@ -53,7 +53,7 @@ from evrl.rl import (
     start_run,
     untrained_baseline,
 )
-from evrl.rl.background_eval import InlineEvaluator
+from evrl.rl.background_eval import InlineEvaluator, make_evaluator
 from evrl.rl.config import FRESH_TEST_SEED, register_configs, value
 from evrl.rl.evaluation import result_name
 
@@ -110,29 +110,25 @@ def main(composed: DictConfig) -> dict:
     atomic_write_bytes(json.dumps(config, indent=2).encode(), out / "config.json")
     trainer.train()
 
-    # 5. the tests: the test of seeing, the delivered policy on fresh held-out layouts as evaluate_brp.py
-    # layouts=fresh flies them (the fixed lane's one layout has straight gaps a blind policy flies through), flown
-    # by the validation's evaluator meanwhile; the held-out lane's episodes, flown by the last policy and by the
-    # selected one when that is another
+    # 5. the tests, each on an env of its own, flown side by side: the held-out lane's episodes, flown by the last
+    # policy here and by the selected one, when that is another, in a second evaluator; the test of seeing, the
+    # delivered policy on fresh held-out layouts as evaluate_brp.py layouts=fresh flies them (the fixed lane's one
+    # layout has straight gaps a blind policy flies through), by the validation's evaluator
     selected, weights = trainer.selected_checkpoint(), trainer.selected_weights()
+    best = trainer.best if selected.name == "best.pt" else None
+    test_seed = cfg.seed * 1000 + 500
+    selected_flier = None
+    if best and best["frames"] != trainer.frames:
+        selected_flier = make_evaluator(make_test_env, actor, cfg.eval.background, "the selected policy's test")
+        selected_flier.submit(weights, cfg.eval.final_eval_episodes, test_seed, max_steps)
     fresh_flier = None
     if cfg.eval.fresh_test_episodes:
         fresh_flier = trainer.evaluator if validating else InlineEvaluator(make_fresh_env, actor)
         fresh_flier.submit(weights, cfg.eval.fresh_test_episodes, FRESH_TEST_SEED)
-    test_env = make_test_env()
-
-    def test() -> dict:
-        return evaluate(test_env, actor, cfg.eval.final_eval_episodes, cfg.seed * 1000 + 500, max_steps)
-
-    last = test()
-    best = trainer.best if selected.name == "best.pt" else None
-    if best and best["frames"] != trainer.frames:
-        actor.load_state_dict(weights)
-        final = test()
-    else:
-        final = last
+    last = evaluate(make_test_env(), actor, cfg.eval.final_eval_episodes, test_seed, max_steps)
+    final = selected_flier.get()[0] if selected_flier else last
     fresh = fresh_flier.get()[0] if fresh_flier else None
-    for flier in {trainer.evaluator, fresh_flier or trainer.evaluator}:
+    for flier in {trainer.evaluator, fresh_flier or trainer.evaluator, selected_flier or trainer.evaluator}:
         flier.close()
     if fresh:
         fresh.update(lane="heldout", layouts="fresh", policy="greedy", seed=FRESH_TEST_SEED, checkpoint=str(selected))

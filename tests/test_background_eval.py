@@ -103,6 +103,28 @@ def test_this_process_gives_the_worker_a_thread_while_it_flies(flown):
         torch.set_num_threads(before)
 
 
+def test_two_workers_in_flight_take_a_thread_each_and_give_them_back_in_either_order(flown):
+    _, background, requests, here, _ = flown
+    other = BackgroundEvaluator(MAKE_ENV, _actor())
+    before = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        for first, second in ((background, other), (other, background)):
+            first.submit(*requests[0])
+            assert torch.get_num_threads() == 2
+            second.submit(*requests[0])
+            assert torch.get_num_threads() == 1
+            assert first.get()[0] == here[0][0]
+            assert torch.get_num_threads() == 2  # the second still flies
+            assert second.get()[0] == here[0][0]
+            assert torch.get_num_threads() == 3
+        other.submit(*requests[0])
+        other.close()  # closed before its result was collected: its thread comes back
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_a_worker_that_fails_raises_here_with_its_error():
     evaluator = BackgroundEvaluator(functools.partial(make_drone_env, course="moon"), None)
     try:

@@ -271,7 +271,9 @@ def test_a_run_killed_after_a_checkpoint_and_resumed_equals_the_uninterrupted_ru
     assert all(torch.equal(whole["loss_module"][k], resumed["loss_module"][k]) for k in whole["loss_module"])
     assert whole["history"] == resumed["history"]
     a, b = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("whole", "killed"))
-    assert (a["final_mean_distance"], a["last_mean_distance"]) == (b["final_mean_distance"], b["last_mean_distance"])
+    # the tests: in line at one thread; at two, the selected policy's in a second worker beside the last's
+    keys = ("final_mean_distance", "last_mean_distance", "fresh_mean_distance", "selected_frames")
+    assert [a[k] for k in keys] == [b[k] for k in keys]
 
 
 @pytest.mark.slow

@@ -41,6 +41,28 @@ log = logging.getLogger(__name__)
 _POLL_S = 1.0  # how often a blocking wait checks that the worker is still alive
 
 
+class _LentThreads:
+    """The intra-op threads this process has lent to its evaluation workers with requests in flight, process-wide
+    (the thread count is): the first loan records the count to come back to; every loan and return sets this
+    process's threads to it less what is still lent (at least one), whichever worker returns first."""
+
+    def __init__(self):
+        self.lent, self.own = 0, 1
+
+    def lend(self, threads: int) -> None:
+        if self.lent == 0:
+            self.own = torch.get_num_threads()
+        self.lent += threads
+        use_threads(max(1, self.own - self.lent))
+
+    def give_back(self, threads: int) -> None:
+        self.lent -= threads
+        use_threads(max(1, self.own - self.lent))
+
+
+_LENT = _LentThreads()
+
+
 def dumps(obj) -> bytes:
     """``torch.save`` into bytes (a copy of every tensor it holds)."""
     buf = io.BytesIO()
@@ -130,18 +152,18 @@ def _serve(make_env: Callable, actor_bytes: bytes, threads: int, requests, resul
         results.put(("error", traceback.format_exc()))
 
 
-def make_evaluator(make_env: Callable, actor: torch.nn.Module, background: bool = True):
+def make_evaluator(make_env: Callable, actor: torch.nn.Module, background: bool = True, what: str = "validations"):
     """A :class:`BackgroundEvaluator` when ``background`` and this process has a core to give it (two or more
-    intra-op threads) and can spawn one; else an :class:`InlineEvaluator`."""
+    intra-op threads) and can spawn one; else an :class:`InlineEvaluator`. ``what`` names its rounds in the log."""
     method = multiprocessing.get_start_method(allow_none=True)
     why = ("eval.background=false" if not background
            else "this process runs one intra-op thread, no core to share" if torch.get_num_threads() < 2
            else f"this process's start method {method!r} (a joblib worker?) cannot spawn a worker"
            if method not in (None, "fork", "spawn", "forkserver") else None)
     if why:
-        log.info("validations fly in this process: %s", why)
+        log.info("%s fly in this process: %s", what, why)
         return InlineEvaluator(make_env, actor)
-    log.info("validations fly in a second process, beside training")
+    log.info("%s fly in a process of their own, beside this one", what)
     return BackgroundEvaluator(make_env, actor)
 
 
@@ -149,7 +171,8 @@ class BackgroundEvaluator:
     """Flies requests in a spawned worker process, in the order asked, while this process goes on.
 
     While a request is in flight this process runs with ``threads`` fewer intra-op threads (at least one), the
-    worker's: two processes spinning threads over the same cores slow both several-fold (docs/design.md).
+    worker's (with several workers in flight, theirs together): two processes spinning threads over the same cores
+    slow both several-fold (docs/design.md).
 
     Args:
         make_env: a picklable ``() -> env`` (e.g. ``functools.partial(EnvFactory.make, "heldout", ...)``),
@@ -183,7 +206,7 @@ class BackgroundEvaluator:
                                                       os.getpid()),
                                  daemon=True, name="evrl-evaluator")
         self._proc.start()
-        self.threads, self.pending, self._own_threads = threads, 0, None
+        self.threads, self.pending = threads, 0
         self._initial = None  # the worker's first message: its env's state as built
 
     def _receive(self, block: bool):
@@ -220,8 +243,7 @@ class BackgroundEvaluator:
         self._requests.put(("evaluate", dumps({"weights": weights, "episodes": episodes, "seed": seed,
                                                 "max_steps": max_steps})))
         if self.pending == 0:  # the worker takes its core: this process gives it up until the rounds are collected
-            self._own_threads = torch.get_num_threads()
-            use_threads(max(1, self._own_threads - self.threads))
+            _LENT.lend(self.threads)
         self.pending += 1
 
     def get(self, block: bool = True) -> tuple[dict, list] | None:
@@ -239,11 +261,15 @@ class BackgroundEvaluator:
             return None
         self.pending -= 1
         if self.pending == 0:
-            use_threads(self._own_threads)
+            _LENT.give_back(self.threads)
         return loads(message[1])
 
     def close(self) -> None:
-        """Stop the worker (after the requests already asked)."""
+        """Stop the worker (after the requests already asked; this process takes back the thread of any whose
+        result was not collected)."""
+        if self.pending:
+            _LENT.give_back(self.threads)
+            self.pending = 0
         if self._proc.is_alive():
             self._requests.put(None)
             self._proc.join(timeout=30)
