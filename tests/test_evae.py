@@ -47,6 +47,36 @@ def test_overfits_a_tiny_dataset(use_polarity):
     assert final < first / 20, (first, final)
 
 
+def test_a_frozen_encoder_keeps_its_weights_and_statistics_while_the_decoder_learns():
+    torch.manual_seed(0)
+    values, offsets, window = _bars()
+    vae = EventVAE(sensor_size=(16, 16), widths=(16, 32, 64), encoder_hidden=32, decoder_hidden=(32, 64))
+    vae(values, offsets, window)  # one batch in train mode: the context's batch norm has running statistics
+    before = {k: v.clone() for k, v in vae.state_dict().items()}
+    vae.freeze_encoder().train()
+    assert not vae.context.training and not vae.encoder_head.training and vae.decoder.training
+    mu0, _ = vae.encode(values, offsets, window)
+    target = event_frame(values, offsets, window, 16, 16, vae.config.target_mode)
+    opt = torch.optim.Adam([p for p in vae.parameters() if p.requires_grad], lr=1e-2)
+    for _ in range(20):
+        recon, mu, logvar = vae(values, offsets, window)
+        loss = vae.loss(recon, target, mu, logvar, 1e-3)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = vae.state_dict()
+    frozen = [k for k in before if not k.startswith("decoder.")]
+    assert any("running_mean" in k for k in frozen)  # the batch norm's statistics are among what stays
+    assert all(torch.equal(before[k], after[k]) for k in frozen)
+    assert not all(torch.equal(before[k], after[k]) for k in before if k.startswith("decoder."))
+    # the latent is the one the eval-mode encoder gives (what a policy's EventEncoder sees)
+    assert torch.equal(vae.encode(values, offsets, window)[0], mu0)
+    copy = EventVAE(vae.config)
+    copy.load_state_dict(before)
+    with torch.no_grad():
+        assert torch.equal(copy.eval().encode(values, offsets, window)[0], mu0)
+
+
 def test_kl_schedule():
     cfg = EventVAEConfig(kl_warmup_steps=1000, kl_anneal_steps=4000, kl_max_weight=1e-5)
     assert cfg.kl_weight(0) == 0.0 and cfg.kl_weight(999) == 0.0

@@ -77,6 +77,23 @@ def test_train_evae_resume_continues_the_run(evae_run, tmp_path):
     assert [resumed["history"]["recon"][i] for i in (0, 2, 3)] == unbroken["history"]["recon"]
 
 
+@pytest.mark.slow
+def test_train_evae_refits_the_decoder_of_a_trained_evae_for_another_target(evae_run, tmp_path):
+    init = evae_run / "checkpoints" / "last.pt"
+    run_recipe("train_evae", *TINY_EVAE, f"out={tmp_path / 'refit'}", "evae.steps=10", f"evae.data={evae_run / 'data'}",
+               f"evae.init={init}", "evae.train_encoder=false", "evae.target_blur_px=1", "logger.wandb_mode=disabled")
+    start, refit = (torch.load(p, weights_only=False)["state_dict"]
+                    for p in (init, tmp_path / "refit" / "checkpoints" / "last.pt"))
+    encoder = [k for k in start if not k.startswith("decoder.")]
+    assert all(torch.equal(start[k], refit[k]) for k in encoder)  # weights and batch-norm statistics
+    assert not all(torch.equal(start[k], refit[k]) for k in start if k.startswith("decoder."))
+    assert EventVAE.load(tmp_path / "refit" / "checkpoints" / "last.pt").config.target_blur_px == 1.0
+    # an eVAE of another architecture is refused, naming the field
+    proc = run_recipe("train_evae", *TINY_EVAE, f"out={tmp_path / 'other'}", f"evae.data={evae_run / 'data'}",
+                      f"evae.init={init}", "evae.widths=[16,32,128]", check=False)
+    assert proc.returncode != 0 and "evae.init=" in proc.stderr and "widths=(16, 32, 64)" in proc.stderr
+
+
 # env.speed=80: a flight is a quarter of the steps at 20 m/s (the speed is no camera key: the 200 Hz eVAE still fits)
 PPO_TINY = ["preset=quick", "ppo.total_frames=256", "ppo.frames_per_batch=128", "ppo.minibatch_size=64",
             "ppo.epochs=2", "eval.eval_every=2", "eval.eval_episodes=1", "eval.final_eval_episodes=3", "env.num_envs=2",

@@ -193,6 +193,23 @@ class EventVAE(nn.Module):
         self.decoder = nn.Sequential(nn.Linear(c.latent_dim, c.decoder_hidden[0]), nn.ReLU(),
                                      nn.Linear(c.decoder_hidden[0], c.decoder_hidden[1]), nn.ReLU(),
                                      nn.Linear(c.decoder_hidden[1], w * h))
+        self.encoder_frozen = False
+
+    def freeze_encoder(self) -> EventVAE:
+        """Keep the encoder (the context network and its head) as it is from now on: its weights get no gradient
+        and it stays in ``eval()`` mode whatever :meth:`train` is asked (its batch norm uses the running
+        statistics, as a policy's encoder does), so only the decoder learns. Returns the model."""
+        self.encoder_frozen = True
+        for p in (*self.context.parameters(), *self.encoder_head.parameters()):
+            p.requires_grad_(False)
+        return self.train(self.training)
+
+    def train(self, mode: bool = True) -> EventVAE:
+        super().train(mode)
+        if self.encoder_frozen:
+            self.context.eval()
+            self.encoder_head.eval()
+        return self
 
     @property
     def signed(self) -> bool:

@@ -160,6 +160,8 @@ class EVAEConfig:
     target_mode: str | None = None      # the decoder's target (EventsToFrame mode); None: time_weighted / recency
     event_weight: float = 1.0           # loss weight of pixels that had an event (the others: 1); sparse targets
     target_blur_px: float = 0.0         # the target event image blurred by a Gaussian of this sigma (px); 0: none
+    init: str | None = None             # an eVAE checkpoint (or shipped:NAME) whose weights training starts from
+    train_encoder: bool = True          # false: the encoder stays as built (or as init), only the decoder learns
     widths: list[int] = field(default_factory=lambda: [64, 128, 1024])  # event context network (the paper's code)
     latent_dim: int = 8
     steps: int = 20000                  # optimiser steps
@@ -622,7 +624,7 @@ def _leaf_keys(data: dict, prefix: str = "") -> set[str]:
 
 # Keys added to a cached config after caches were written, left out of its hash at this value (what every config
 # before them had in effect), so a cache made before the key existed keeps its name.
-HASH_NEUTRAL = {"target_blur_px": 0.0}
+HASH_NEUTRAL = {"target_blur_px": 0.0, "init": None, "train_encoder": True}
 
 
 def config_hash(cfg) -> str:

@@ -62,6 +62,26 @@ def build_model(cfg: EVAEConfig, sensor_size) -> EventVAE:
         extra=extra))
 
 
+# the EventVAEConfig fields that fix the shapes of an eVAE's weights: an evae.init checkpoint must have this run's
+ARCHITECTURE_KEYS = ("sensor_size", "use_polarity", "widths", "encoder_hidden", "latent_dim", "decoder_hidden",
+                     "use_time", "context_norm")
+
+
+def load_initial_weights(model: EventVAE, init: str | pathlib.Path) -> None:
+    """Load the weights of the eVAE checkpoint ``init`` (a path or ``shipped:NAME``, its SHA-256 verified) into
+    ``model``: a ``ValueError`` naming the field where its architecture differs from ``model``'s."""
+    from evrl.rl.encoders import evae_payload  # (encoders runs this module's pretraining)
+
+    payload = evae_payload(init)
+    theirs = EventVAEConfig.from_dict(payload["config"])
+    for key in ARCHITECTURE_KEYS:
+        if getattr(theirs, key) != getattr(model.config, key):
+            raise ValueError(f"evae.init={str(init)!r} is an eVAE with {key}={getattr(theirs, key)!r}, but this run "
+                             f"builds {key}={getattr(model.config, key)!r}: set evae.{key} to match, or init from "
+                             f"another eVAE.")
+    model.load_state_dict(payload["state_dict"])
+
+
 def write_figures(model: EventVAE, ds: EventDataset, cfg: EVAEConfig, out: pathlib.Path) -> dict:
     """Reconstructions, latent traces along the longest flight, and the latent's sparsity invariance."""
     model.eval()
@@ -129,6 +149,10 @@ def train_evae(cfg: EVAEConfig, out: str | pathlib.Path, logger: LoggerConfig | 
     # 2. model and optimiser (or the stopped run's, with its RNG states)
     ckpt = load_checkpoint(resume, "evae") if resume else None
     model = EventVAE.from_payload(ckpt) if ckpt else build_model(cfg, ds.sensor_size)
+    if cfg.init and not ckpt:  # start from another eVAE's weights (with a decoder for another target, say)
+        load_initial_weights(model, cfg.init)
+    if not cfg.train_encoder:
+        model.freeze_encoder()
     sampler = make_sampler(cfg, ds, cfg.batch_size, model.config.target_mode, seed=cfg.seed)
 
     # 3. training: reconstruction + annealed KL

@@ -26,7 +26,7 @@ def fit_vae(model, sampler, forward: Callable, cfg, out: pathlib.Path, logger: L
     at the end, and ``training_curves.png``; returns the history and the (open) loggers.
     """
     ckpt_path = out / "checkpoints" / "last.pt"
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)  # not a frozen part
     start = 0
     if ckpt:
         optimizer.load_state_dict(ckpt["optimizer"])
