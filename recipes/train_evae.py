@@ -4,6 +4,8 @@
     python recipes/train_evae.py preset=quick                  # a couple of minutes on 2 CPU cores
     python recipes/train_evae.py evae.use_polarity=false evae.steps=5000 out=outputs/evae_xy
     python recipes/train_evae.py resume=outputs/evae/checkpoints/last.pt   # continue a stopped run
+    python recipes/train_evae.py evae.init=shipped:evae_full_notime_mixed evae.train_encoder=false \
+        evae.use_time=false evae.window=mixed evae.target_mode=recency evae.target_blur_px=2  # a decoder, frozen latent
 
 Method: (1) events are collected by flying the training courses with an exploratory policy through the
 EventSimulator (or read from ``evae.data=PATH``); (2) windows of consecutive events are sampled with their
