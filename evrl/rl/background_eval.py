@@ -161,9 +161,9 @@ def make_evaluator(make_env: Callable, actor: torch.nn.Module, background: bool 
            else f"this process's start method {method!r} (a joblib worker?) cannot spawn a worker"
            if method not in (None, "fork", "spawn", "forkserver") else None)
     if why:
-        log.info("%s fly in this process: %s", what, why)
+        log.info("%s: flown in this process (%s)", what, why)
         return InlineEvaluator(make_env, actor)
-    log.info("%s fly in a process of their own, beside this one", what)
+    log.info("%s: flown in a process of their own, beside this one", what)
     return BackgroundEvaluator(make_env, actor)
 
 
