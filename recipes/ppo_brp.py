@@ -125,7 +125,9 @@ def main(composed: DictConfig) -> dict:
     if cfg.eval.fresh_test_episodes:
         fresh_flier = trainer.evaluator if validating else InlineEvaluator(make_fresh_env, actor)
         fresh_flier.submit(weights, cfg.eval.fresh_test_episodes, FRESH_TEST_SEED)
-    last = evaluate(make_test_env(), actor, cfg.eval.final_eval_episodes, test_seed, max_steps)
+    test_env = make_test_env()
+    last = evaluate(test_env, actor, cfg.eval.final_eval_episodes, test_seed, max_steps)
+    test_env.close()
     final = selected_flier.get()[0] if selected_flier else last
     fresh = fresh_flier.get()[0] if fresh_flier else None
     for flier in {trainer.evaluator, fresh_flier or trainer.evaluator, selected_flier or trainer.evaluator}:
