@@ -229,10 +229,13 @@ def test_segment_argmax_kernel_finds_the_first_winner_as_brute_force(parallel):
     t = torch.rand(60, generator=g)
     freq = torch.linspace(0.5, 40.0, 16)
     table = k.split_pairs(natural).contiguous()
-    run = k._segment_argmax if parallel else k._segment_argmax_serial
+    def run(*args):  # parallel: the jobs (window, channel block) split between two strided callers, as two threads
+        blocks, stride = (2, 2) if parallel else (1, 1)
+        for first in range(stride):
+            k._segment_argmax(*args[:6], blocks, *args[6:], first, stride)
+
     out, arg = torch.zeros(3, 32), torch.full((3, 32), -1, dtype=torch.int64)
-    run(table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), freq.numpy(), False, 2 if parallel else 1,
-        out.numpy(), arg.numpy())
+    run(table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), freq.numpy(), False, out.numpy(), arg.numpy())
     for w in range(3):
         lo, hi = int(offsets[w]), int(offsets[w + 1])
         for c in range(32):
@@ -243,8 +246,7 @@ def test_segment_argmax_kernel_finds_the_first_winner_as_brute_force(parallel):
     assert (arg[1] == -1).all() and (out[1] == 0).all()
 
     out, arg = torch.zeros(3, 32), torch.full((3, 32), -1, dtype=torch.int64)
-    run(table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), freq.numpy(), True, 2 if parallel else 1,
-        out.numpy(), arg.numpy())
+    run(table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), freq.numpy(), True, out.numpy(), arg.numpy())
     assert torch.equal(out, k.segment_max(table, rows, t, offsets, freq, True, torch.zeros(3, 32)))
     s, c = k._sincos_array((t[:, None] * freq).reshape(-1).numpy())
     code = torch.stack([torch.from_numpy(s), torch.from_numpy(c)], -1).reshape(60, 32)  # natural (interleaved)
@@ -269,9 +271,10 @@ def test_segment_max_kernel_equals_brute_force_for_every_window_length(parallel,
     freq = torch.linspace(0.5, 90.0, 24)
     table = k.split_pairs(natural).contiguous()
     out = torch.full((10, 48), -0.5)
-    run = k._segment_max if parallel else k._segment_max_serial
-    run(table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), freq.numpy(), use_time, 3 if parallel else 1,
-        out.numpy())
+    blocks, stride = (3, 2) if parallel else (1, 1)  # parallel: channel blocks, jobs split between two callers
+    for first in range(stride):
+        k._segment_max(table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), freq.numpy(), use_time, blocks,
+                       out.numpy(), first, stride)
     s, c = k._sincos_array((t[:, None] * freq).reshape(-1).numpy())
     code = torch.stack([torch.from_numpy(s), torch.from_numpy(c)], -1).reshape(-1, 48) if use_time else 0.0
     value = natural[rows] + code
@@ -279,6 +282,36 @@ def test_segment_max_kernel_equals_brute_force_for_every_window_length(parallel,
         lo, hi = int(offsets[w]), int(offsets[w + 1])
         want = torch.full((48,), -0.5) if hi == lo else value[lo:hi].max(0).values.clamp(min=-0.5)
         assert torch.equal(out[w], want), w
+
+
+def test_segment_max_on_two_threads_equals_one_thread():
+    """Above PARALLEL_WORK at two torch threads the jobs run on the calling thread and a helper thread (GIL
+    released): the same maxima and winners, bit for bit, as on one thread, for one window (split by channel blocks)
+    and for many; torch's thread count is left as it was."""
+    import threading
+
+    from evrl.modules import context_kernels as k
+
+    g = torch.Generator().manual_seed(11)
+    table = k.split_pairs(torch.randn(300, 256, generator=g)).contiguous()
+    before = torch.get_num_threads()
+    try:
+        for lengths in ([9_000], [2_000, 0, 3_001, 1_500, 2_999, 7]):
+            offsets = torch.tensor([0, *lengths]).cumsum(0)
+            rows = torch.randint(0, 300, (int(offsets[-1]),), generator=g)
+            t = torch.rand(rows.shape[0], generator=g)
+            freq = torch.linspace(0.5, 90.0, 128)
+            assert rows.shape[0] * 256 >= k.PARALLEL_WORK
+            results = []
+            for threads in (1, 2):
+                torch.set_num_threads(threads)
+                out, arg = torch.zeros(len(lengths), 256), torch.full((len(lengths), 256), -1, dtype=torch.int64)
+                k.segment_argmax(table, rows, t, offsets, freq, True, out, arg)
+                results.append((k.segment_max(table, rows, t, offsets, freq, True, torch.zeros_like(out)), out, arg))
+            assert all(torch.equal(a, b) for a, b in zip(*results))
+            assert any(th.name.startswith("evrl-context") for th in threading.enumerate())
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_unknown_backend_is_refused():

@@ -78,18 +78,18 @@ def test_serial_twin_of_an_orchestrating_body_calls_the_substituted_kernels(tmp_
 def test_serial_twin_computes_what_the_kernel_computes():
     import numpy as np
 
-    from evrl.modules import context_kernels as ck
+    from evrl.transforms import simulator_kernels as sk
 
     rng = np.random.default_rng(0)
-    table = rng.normal(size=(16, 64)).astype(np.float32)
-    rows = rng.integers(0, 16, 300)
-    t = rng.random(300).astype(np.float32)
-    offsets = np.array([0, 100, 250, 300])
-    freq = (100 / 1000 ** (np.arange(32) / 64)).astype(np.float32)
+    log_i, ref = (rng.normal(size=(3, 500)).astype(np.float32) for _ in range(2))
+    c = np.full(500, 0.2, np.float32)
+    th = np.stack([c, c, 1 / c, -1 / c])
     outs = []
-    for kernel in (ck._segment_max, ck._segment_max_serial):
-        out = np.full((3, 64), -np.inf, dtype=np.float32)
-        kernel(table, rows, t, offsets, freq, True, 2, out)
-        outs.append(out)
-    assert ck._segment_max_serial.py_func.__qualname__ == "_segment_max_serial"
-    np.testing.assert_array_equal(outs[0], outs[1])
+    for kernel in (sk._count, sk._count_serial):
+        counts = np.zeros((3, 500), np.int32)
+        per_env = kernel(log_i, ref, th, np.zeros(3, np.float32), np.float32(1e-6), counts)
+        outs.append((per_env, counts))
+    assert sk._count_serial.py_func.__qualname__ == "_count_serial"
+    assert np.abs(outs[0][1]).sum() > 0
+    for a, b in zip(*outs):
+        np.testing.assert_array_equal(a, b)

@@ -295,6 +295,45 @@ def test_policy_kl_is_zero_for_log_probs_one_rounding_apart():
     assert policy_kl(actor, batch, keys) > 1e-5
 
 
+@pytest.mark.filterwarnings("ignore:No target network updater")
+def test_the_loss_keeps_the_ratio_the_kl_check_reads():
+    """The trainer's KL check reads the loss's own pass: on a rollout of the BRP policy (after a step, so that the
+    policy moved) the kept log-ratio's KL is policy_kl's (a second forward of the actor) to the last bit, the losses
+    are TorchRL's ClipPPOLoss's, and a loss with a delayed actor is refused."""
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+
+    from evrl.rl.config import PPOConfig
+    from evrl.rl.ppo import RatioKeepingClipPPOLoss, kl_from_log_ratio, make_loss, policy_kl
+
+    cfg, p = RepresentationConfig(name="none"), PPOConfig()
+    env = EnvFactory(EnvConfig(), cfg).make("heldout", seed=0)
+    torch.manual_seed(0)
+    actor, critic = REPRESENTATIONS["none"].make_models(cfg, env.observation_spec, env.action_spec)
+    with torch.no_grad():
+        batch = env.rollout(32, actor)
+        GAE(gamma=p.gamma, lmbda=p.gae_lambda, value_network=critic, average_gae=False)(batch)
+    env.close()
+    loss = make_loss(p, actor, critic)
+    assert isinstance(loss, RatioKeepingClipPPOLoss)
+    opt = torch.optim.SGD(loss.parameters(), lr=0.5)
+    out = loss(batch)
+    assert kl_from_log_ratio(loss.last_log_ratio) == policy_kl(actor, batch, loss.tensor_keys) < 1e-12
+    (out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]).backward()
+    opt.step()
+    out = loss(batch)
+    kl = kl_from_log_ratio(loss.last_log_ratio)
+    assert kl > 1e-6 and kl == policy_kl(actor, batch, loss.tensor_keys)
+    reference = ClipPPOLoss(actor, critic, clip_epsilon=p.clip_epsilon, entropy_coeff=p.entropy_coeff,
+                            critic_coeff=p.critic_coeff, loss_critic_type="smooth_l1", normalize_advantage=True,
+                            functional=False)(batch)
+    for k in ("loss_objective", "loss_critic", "loss_entropy"):
+        assert torch.equal(out[k], reference[k])
+    delayed = RatioKeepingClipPPOLoss(actor, critic, delay_actor=True)
+    with pytest.raises(NotImplementedError, match="delayed"):
+        delayed(batch)
+
+
 def test_the_loss_module_loads_a_functional_mode_state_and_computes_what_torchrls_default_does():
     """make_loss builds ClipPPOLoss with functional=False (faster); a checkpoint written by the functional default
     (``actor_network_params.*`` keys) loads into it, and both give the same losses on a batch."""

@@ -17,13 +17,12 @@ phases of the code (``|t f| <= 100``), the order of torch's own float32 ``sin``.
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 
-import numba
 import numpy as np
 import torch
-from numba import njit, prange
-
-from evrl._numba_pool import serial_twin, size_numba_pool
+from numba import njit
 
 _F = np.float32
 # 'reassoc' is left out on purpose: it would let LLVM fold the three-part reduction back into one product.
@@ -100,11 +99,13 @@ def _four(table, rows, t, e, a, b, half):
             table[r3, half + a:half + b], t[e], t[e + 1], t[e + 2], t[e + 3])
 
 
-@njit(parallel=True, fastmath=_FASTMATH, cache=True)
-def _segment_max(table, rows, t, offsets, frequency, use_time, blocks, out):
+@njit(fastmath=_FASTMATH, cache=True, nogil=True)
+def _segment_max(table, rows, t, offsets, frequency, use_time, blocks, out, first, stride):
+    """Jobs ``first, first + stride, ...`` of the segment max, job ``j`` being window ``j // blocks``'s channel
+    block ``j % blocks``; without the GIL, so that ``stride`` threads run it side by side (:func:`_launch`)."""
     half = table.shape[1] // 2
     size = (half + blocks - 1) // blocks
-    for job in prange((offsets.size - 1) * blocks):
+    for job in range(first, (offsets.size - 1) * blocks, stride):
         w = job // blocks
         a = (job % blocks) * size
         b = min(a + size, half)
@@ -166,12 +167,13 @@ def _keep(acc, arg, i, value, event):
 # windows x 2000 events x 1024 channels with the time code, the same maxima and winners). Four events per pass, as
 # in the max kernel: the four's winner is the earliest of its ties and replaces the kept one only if strictly
 # larger, so the winner is the first in table order, as one event at a time finds it.
-@njit(parallel=True, fastmath=_FASTMATH, cache=True)
-def _segment_argmax(table, rows, t, offsets, frequency, use_time, blocks, out, arg):
+@njit(fastmath=_FASTMATH, cache=True, nogil=True)
+def _segment_argmax(table, rows, t, offsets, frequency, use_time, blocks, out, arg, first, stride):
+    """:func:`_segment_max`'s jobs that also record the winners in ``arg``."""
     half = table.shape[1] // 2
     size = (half + blocks - 1) // blocks
     zero = _F(0.0)
-    for job in prange((offsets.size - 1) * blocks):
+    for job in range(first, (offsets.size - 1) * blocks, stride):
         w = job // blocks
         a = (job % blocks) * size
         b = min(a + size, half)
@@ -242,13 +244,10 @@ def prepare(values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor, s
     return codes, t_norm, int(bad)
 
 
-# Serial twins (prange runs as range): a parallel region costs a wake-up of the pool's threads, and on a loaded
-# machine it waits for a free core (measured on 2 busy cores: 1.2-2 ms per call, against 0.1 ms of work), and
-# OpenMP's idle threads spin after it, slowing what runs next. Below this much work (events x channels) the
-# serial kernel runs.
+# Below this much work (events x channels) a call runs on the calling thread alone: handing jobs to another thread
+# costs a wake-up, and on a loaded machine a wait for a free core (measured on 2 busy cores with numba's OpenMP pool:
+# 1.2-2 ms per call against 0.1 ms of work).
 PARALLEL_WORK = 2 * 2 ** 20
-_segment_max_serial = serial_twin(_segment_max, fastmath=_FASTMATH)
-_segment_argmax_serial = serial_twin(_segment_argmax, fastmath=_FASTMATH)
 
 
 def split_pairs(x: torch.Tensor) -> torch.Tensor:
@@ -256,25 +255,46 @@ def split_pairs(x: torch.Tensor) -> torch.Tensor:
     return torch.cat([x[..., 0::2], x[..., 1::2]], -1)
 
 
-def _blocks(num_windows: int, half: int) -> int:
+def _blocks(num_windows: int, half: int, threads: int) -> int:
     """Channel blocks per window so that every thread has work (a single window splits its channels)."""
-    threads = numba.get_num_threads()
     if num_windows >= 2 * threads:
         return 1
     return max(1, min(half // 16, -(-2 * threads // max(num_windows, 1))))
 
-def _launch(run, serial: bool, num_windows: int, half: int) -> None:
-    """``run(blocks)``: serially (one block), or on numba's pool sized as torch's (:func:`size_numba_pool`) with
-    ``blocks`` from :func:`_blocks`."""
-    if serial:
-        run(1)
+
+class _Helpers:
+    """The threads that run a kernel's jobs beside the calling thread: a pool made on first use, made anew in a
+    forked child (a pool's threads do not survive a fork) or for another size."""
+
+    def __init__(self):
+        self.pool, self.size, self.pid = None, 0, 0
+
+    def get(self, size: int) -> ThreadPoolExecutor:
+        if self.pool is None or self.size != size or self.pid != os.getpid():
+            if self.pool is not None and self.pid == os.getpid():
+                self.pool.shutdown(wait=True)
+            self.pool = ThreadPoolExecutor(max_workers=size, thread_name_prefix="evrl-context")
+            self.size, self.pid = size, os.getpid()
+        return self.pool
+
+
+_HELPERS = _Helpers()
+
+
+def _launch(kernel, args: tuple, outs: tuple, work: int, num_windows: int, half: int) -> None:
+    """``kernel(*args, blocks, *outs, first, stride)`` over all its jobs: on this thread alone below
+    ``PARALLEL_WORK`` or at one torch thread, else on as many threads as torch's intra-op pool, thread ``i`` taking
+    jobs ``i, i + T, ...`` (the kernels release the GIL). A job writes only its own window's channel block, so the
+    result is the same at any thread count."""
+    threads = torch.get_num_threads()
+    if work < PARALLEL_WORK or threads == 1:
+        kernel(*args, 1, *outs, 0, 1)
         return
-    size_numba_pool()
-    run(_blocks(num_windows, half))
-
-
-def _serial(work: int) -> bool:
-    return work < PARALLEL_WORK or torch.get_num_threads() == 1
+    blocks = _blocks(num_windows, half, threads)
+    helpers = [_HELPERS.get(threads - 1).submit(kernel, *args, blocks, *outs, i, threads) for i in range(1, threads)]
+    kernel(*args, blocks, *outs, 0, threads)
+    for h in helpers:
+        h.result()
 
 
 def segment_max(table: torch.Tensor, rows: torch.Tensor, t: torch.Tensor, offsets: torch.Tensor,
@@ -283,12 +303,10 @@ def segment_max(table: torch.Tensor, rows: torch.Tensor, t: torch.Tensor, offset
 
     ``table`` ``[R, C]`` in the split-pairs layout and ``out`` ``[N, C]`` (natural layout), float32, contiguous, CPU;
     ``rows`` ``[E]`` int64 in ``[0, R)``; ``t`` ``[E]`` float32; ``offsets`` ``[N + 1]``; ``frequency`` ``[C / 2]``.
-    Parallel over windows and channel blocks from ``PARALLEL_WORK`` events x channels on, serial below.
+    Parallel over windows and channel blocks (:func:`_launch`) from ``PARALLEL_WORK`` events x channels on.
     """
     args = (table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), frequency.numpy(), use_time)
-    serial = _serial(rows.shape[0] * table.shape[1])
-    kernel = _segment_max_serial if serial else _segment_max
-    _launch(lambda blocks: kernel(*args, blocks, out.numpy()), serial, out.shape[0], table.shape[1] // 2)
+    _launch(_segment_max, args, (out.numpy(),), rows.shape[0] * table.shape[1], out.shape[0], table.shape[1] // 2)
     return out
 
 
@@ -301,7 +319,5 @@ def segment_argmax(table: torch.Tensor, rows: torch.Tensor, t: torch.Tensor, off
         raise ValueError(f"segment_argmax takes fewer than 2**31 events per call, got {rows.shape[0]}; "
                          f"split the batch of {out.shape[0]} windows.")
     args = (table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), frequency.numpy(), use_time)
-    serial = _serial(rows.shape[0] * table.shape[1])
-    kernel = _segment_argmax_serial if serial else _segment_argmax
-    _launch(lambda blocks: kernel(*args, blocks, out.numpy(), arg.numpy()), serial, out.shape[0],
+    _launch(_segment_argmax, args, (out.numpy(), arg.numpy()), rows.shape[0] * table.shape[1], out.shape[0],
             table.shape[1] // 2)

@@ -55,11 +55,31 @@ def make_loss(cfg: PPOConfig, actor, critic) -> ClipPPOLoss:
     tensordict, so the head reads the features of that pass and both losses train the trunk through it (one trunk
     pass per minibatch, as Stable-Baselines3 does, instead of two).
     """
-    loss = ClipPPOLoss(actor, loss_critic(actor, critic), clip_epsilon=cfg.clip_epsilon,
+    loss = RatioKeepingClipPPOLoss(actor, loss_critic(actor, critic), clip_epsilon=cfg.clip_epsilon,
                        entropy_coeff=cfg.entropy_coeff, critic_coeff=cfg.critic_coeff,
                        loss_critic_type=value(cfg.critic_loss), normalize_advantage=True, functional=False)
     loss.register_load_state_dict_pre_hook(_legacy_loss_keys)
     return loss
+
+
+class RatioKeepingClipPPOLoss(ClipPPOLoss):
+    """TorchRL's ClipPPOLoss that keeps its last forward's per-sample ``log(pi_new(a) / pi_old(a))`` (detached,
+    ``last_log_ratio``), so that the KL check of a minibatch (:func:`kl_from_log_ratio`) reads the loss's own pass
+    instead of running the actor again (one forward of the minibatch fewer: ~12% of PPO's update here).
+
+    Only a policy whose proximal policy is the behaviour policy (no delayed actor, no ratio cap: PPO as built by
+    :func:`make_loss`) has that ratio as the loss's log-weight; anything else is refused.
+    """
+
+    last_log_ratio: torch.Tensor | None = None
+
+    def _log_weight(self, tensordict, adv_shape):
+        log_weight, dist, kl_approx, log_is_weight = super()._log_weight(tensordict, adv_shape)
+        if log_is_weight is not None or not isinstance(log_weight, torch.Tensor):
+            raise NotImplementedError("RatioKeepingClipPPOLoss keeps the behaviour ratio of a loss without a delayed "
+                                      "actor or ratio cap, whose log-weight is that ratio.")
+        self.last_log_ratio = log_weight.detach()
+        return log_weight, dist, kl_approx, log_is_weight
 
 
 def loss_critic(actor, critic):
@@ -88,12 +108,18 @@ def make_optimizer(cfg: PPOConfig, loss: ClipPPOLoss) -> torch.optim.Adam:
 def policy_kl(actor, batch, keys) -> float:
     """KL(collecting policy || current policy) on a minibatch, by the k3 estimator mean((r - 1) - log r) with
     r = pi_new(a) / pi_old(a): unbiased and never negative (the k1 estimator, -mean(log r), can be). ``keys``: the
-    loss module's ``tensor_keys``, so the action and its log-prob are read where the loss reads them."""
+    loss module's ``tensor_keys``, so the action and its log-prob are read where the loss reads them. (The trainer
+    reads the ratio from its loss's pass instead: :class:`RatioKeepingClipPPOLoss`, the same numbers.)"""
     with torch.no_grad():
-        log_r = (actor.get_dist(batch).log_prob(batch[keys.action]) - batch[keys.sample_log_prob]).double()
-        # in float64 with expm1: in float32, exp(x) - 1 - x cancels to ~1e-8 noise for log-prob differences of
-        # one rounding (the collector's batch and a minibatch round the policy's matmul differently)
-        return float((torch.expm1(log_r) - log_r).mean())
+        return kl_from_log_ratio(actor.get_dist(batch).log_prob(batch[keys.action]) - batch[keys.sample_log_prob])
+
+
+def kl_from_log_ratio(log_r: torch.Tensor) -> float:
+    """:func:`policy_kl`'s k3 estimate from the per-sample ``log r = log pi_new(a) - log pi_old(a)``."""
+    log_r = log_r.detach().double()
+    # in float64 with expm1: in float32, exp(x) - 1 - x cancels to ~1e-8 noise for log-prob differences of
+    # one rounding (the collector's batch and a minibatch round the policy's matmul differently)
+    return float((torch.expm1(log_r) - log_r).mean())
 
 
 def schedule_decay(frames: int, total_frames: int) -> float:
@@ -249,11 +275,11 @@ class PPOTrainer:
             self.buffer.extend(data.reshape(-1))
             stopped = False
             for batch in self.buffer:
-                kls.append(policy_kl(self.actor, batch, self.loss_module.tensor_keys))
+                losses = self.loss_module(batch)  # the KL check reads this pass's ratio; over the bound, no step
+                kls.append(kl_from_log_ratio(self.loss_module.last_log_ratio))
                 if p.target_kl is not None and kls[-1] > 1.5 * p.target_kl:
                     stopped = True
                     break
-                losses = self.loss_module(batch)
                 loss = losses["loss_objective"] + losses["loss_critic"] + losses.get("loss_entropy", 0.0)
                 self.optimizer.zero_grad()
                 loss.backward()
