@@ -8,7 +8,8 @@
         evae.use_time=false evae.window=mixed evae.target_mode=recency evae.target_blur_px=2  # a decoder, frozen latent
 
 Method: (1) events are collected by flying the training courses with an exploratory policy through the
-EventSimulator (or read from ``evae.data=PATH``); (2) windows of consecutive events are sampled with their
+EventSimulator (each lane's one layout, or ``evae.collect_fresh_layouts=true``: obstacles placed afresh every
+episode; or read from ``evae.data=PATH``); (2) windows of consecutive events are sampled with their
 target event images; (3) the eVAE (event context network -> 8-d latent -> image decoder) is trained with
 a reconstruction loss plus an annealed KL term; (4) figures: reconstructions, latent traces along a
 flight, and the latent's invariance to the number of events seen.

@@ -97,6 +97,7 @@ def test_config_hash_names_the_config():
     # a key added later leaves the hash of a config at its earlier behaviour alone: the cache keeps its name
     assert config_hash(EVAEConfig()) == "4d614043279f"  # EVAEConfig()'s hash before target_blur_px existed
     assert config_hash(EVAEConfig(target_blur_px=1.5)) != config_hash(EVAEConfig())
+    assert config_hash(EVAEConfig(collect_fresh_layouts=True)) != config_hash(EVAEConfig())
 
 
 def test_resume_refuses_an_evae_checkpoint(tmp_path):

@@ -229,10 +229,11 @@ def test_segment_argmax_kernel_finds_the_first_winner_as_brute_force(parallel):
     t = torch.rand(60, generator=g)
     freq = torch.linspace(0.5, 40.0, 16)
     table = k.split_pairs(natural).contiguous()
-    def run(*args):  # parallel: the jobs (window, channel block) split between two strided callers, as two threads
-        blocks, stride = (2, 2) if parallel else (1, 1)
-        for first in range(stride):
-            k._segment_argmax(*args[:6], blocks, *args[6:], first, stride)
+    def run(*args):  # parallel: two channel blocks a window, a strided share of the jobs for each of two threads
+        if parallel:
+            k._segment_argmax_parallel(*args[:6], 2, *args[6:], 2)
+        else:
+            k._segment_argmax(*args[:6], 1, *args[6:], 0, 1)
 
     out, arg = torch.zeros(3, 32), torch.full((3, 32), -1, dtype=torch.int64)
     run(table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), freq.numpy(), False, out.numpy(), arg.numpy())
@@ -271,10 +272,11 @@ def test_segment_max_kernel_equals_brute_force_for_every_window_length(parallel,
     freq = torch.linspace(0.5, 90.0, 24)
     table = k.split_pairs(natural).contiguous()
     out = torch.full((10, 48), -0.5)
-    blocks, stride = (3, 2) if parallel else (1, 1)  # parallel: channel blocks, jobs split between two callers
-    for first in range(stride):
-        k._segment_max(table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), freq.numpy(), use_time, blocks,
-                       out.numpy(), first, stride)
+    args = (table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), freq.numpy(), use_time)
+    if parallel:  # three channel blocks a window, a strided share of the jobs for each of two threads
+        k._segment_max_parallel(*args, 3, out.numpy(), 2)
+    else:
+        k._segment_max(*args, 1, out.numpy(), 0, 1)
     s, c = k._sincos_array((t[:, None] * freq).reshape(-1).numpy())
     code = torch.stack([torch.from_numpy(s), torch.from_numpy(c)], -1).reshape(-1, 48) if use_time else 0.0
     value = natural[rows] + code
@@ -285,11 +287,8 @@ def test_segment_max_kernel_equals_brute_force_for_every_window_length(parallel,
 
 
 def test_segment_max_on_two_threads_equals_one_thread():
-    """Above PARALLEL_WORK at two torch threads the jobs run on the calling thread and a helper thread (GIL
-    released): the same maxima and winners, bit for bit, as on one thread, for one window (split by channel blocks)
-    and for many; torch's thread count is left as it was."""
-    import threading
-
+    """Above PARALLEL_WORK at two torch threads the jobs run on numba's pool, a strided share per thread: the same
+    maxima and winners, bit for bit, as on one thread, for one window (split by channel blocks) and for many."""
     from evrl.modules import context_kernels as k
 
     g = torch.Generator().manual_seed(11)
@@ -309,7 +308,6 @@ def test_segment_max_on_two_threads_equals_one_thread():
                 k.segment_argmax(table, rows, t, offsets, freq, True, out, arg)
                 results.append((k.segment_max(table, rows, t, offsets, freq, True, torch.zeros_like(out)), out, arg))
             assert all(torch.equal(a, b) for a, b in zip(*results))
-            assert any(th.name.startswith("evrl-context") for th in threading.enumerate())
     finally:
         torch.set_num_threads(before)
 

@@ -142,6 +142,24 @@ def test_pretrained_evae_is_cached_once_per_config_and_never_rewritten(tmp_path)
     assert EventVAE.load(other).config.extra["threshold"] == 0.3
 
 
+def test_the_pretraining_collects_fresh_layouts_when_asked_and_recollects_on_a_switch(tmp_path):
+    """evae.collect_fresh_layouts: the flights' obstacles placed afresh every episode (the dataset records it);
+    data collected the other way is not reused, data collected as asked is."""
+    from evrl.data import EventDataset
+    from evrl.rl.config import EVAEConfig
+    from evrl.rl.evae_training import load_or_collect_data
+
+    def collect(fresh: bool) -> EventDataset:
+        cfg = EVAEConfig(collect_steps=1200, courses=["poles"], collect_fresh_layouts=fresh)
+        return load_or_collect_data(cfg, tmp_path, progress=False)
+
+    fixed = collect(False)
+    assert fixed.meta["metadata"]["randomize_layout"] is False
+    fresh = collect(True)
+    assert fresh.meta["metadata"]["randomize_layout"] is True
+    assert collect(True).meta == fresh.meta  # as asked: reused
+
+
 def test_a_pretraining_is_cached_under_the_env_version_its_flights_came_from(tmp_path, monkeypatch):
     from evrl.envs.drone import DroneObstacleEnv
     from evrl.rl.config import EIVAEConfig, EVAEConfig, config_hash

@@ -17,12 +17,13 @@ phases of the code (``|t f| <= 100``), the order of torch's own float32 ``sin``.
 from __future__ import annotations
 
 import math
-import os
-from concurrent.futures import ThreadPoolExecutor
 
+import numba
 import numpy as np
 import torch
-from numba import njit
+from numba import njit, prange
+
+from evrl._numba_pool import size_numba_pool
 
 _F = np.float32
 # 'reassoc' is left out on purpose: it would let LLVM fold the three-part reduction back into one product.
@@ -102,7 +103,7 @@ def _four(table, rows, t, e, a, b, half):
 @njit(fastmath=_FASTMATH, cache=True, nogil=True)
 def _segment_max(table, rows, t, offsets, frequency, use_time, blocks, out, first, stride):
     """Jobs ``first, first + stride, ...`` of the segment max, job ``j`` being window ``j // blocks``'s channel
-    block ``j % blocks``; without the GIL, so that ``stride`` threads run it side by side (:func:`_launch`)."""
+    block ``j % blocks``: all of them serially (``0, 1``), or one thread's share in :func:`_segment_max_parallel`."""
     half = table.shape[1] // 2
     size = (half + blocks - 1) // blocks
     for job in range(first, (offsets.size - 1) * blocks, stride):
@@ -139,6 +140,16 @@ def _segment_max(table, rows, t, offsets, frequency, use_time, blocks, out, firs
             e += 1
         out[w, 2 * a:2 * b:2] = acc_s
         out[w, 2 * a + 1:2 * b:2] = acc_c
+
+
+# The parallel kernels are a loop over the pool's threads, each running its strided share of the jobs through the
+# serial kernel: the body is one function, compiled (and cached) once. On a fresh clone the first calls compiled for
+# 11 s (serial) + 19 s (the body inside a parallel region) before; now 7 + 9 s. A share per thread, not numba's
+# chunks of jobs, so the same jobs run whatever the scheduler; each job writes only its window's channel block.
+@njit(parallel=True, fastmath=_FASTMATH, cache=True)
+def _segment_max_parallel(table, rows, t, offsets, frequency, use_time, blocks, out, threads):
+    for i in prange(threads):
+        _segment_max(table, rows, t, offsets, frequency, use_time, blocks, out, i, threads)
 
 
 @njit(inline="always", fastmath=_FASTMATH)
@@ -211,6 +222,12 @@ def _segment_argmax(table, rows, t, offsets, frequency, use_time, blocks, out, a
             arg[w, 2 * (a + i)], arg[w, 2 * (a + i) + 1] = arg_s[i], arg_c[i]
 
 
+@njit(parallel=True, fastmath=_FASTMATH, cache=True)
+def _segment_argmax_parallel(table, rows, t, offsets, frequency, use_time, blocks, out, arg, threads):
+    for i in prange(threads):
+        _segment_argmax(table, rows, t, offsets, frequency, use_time, blocks, out, arg, i, threads)
+
+
 @njit(cache=True)
 def _prepare(values, offsets, window, width, height, polarity, codes, t_norm):
     """Codes ``x + W (y + H [p > 0])`` and normalised times of the events (float64 arithmetic, as
@@ -244,9 +261,9 @@ def prepare(values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor, s
     return codes, t_norm, int(bad)
 
 
-# Below this much work (events x channels) a call runs on the calling thread alone: handing jobs to another thread
-# costs a wake-up, and on a loaded machine a wait for a free core (measured on 2 busy cores with numba's OpenMP pool:
-# 1.2-2 ms per call against 0.1 ms of work).
+# Below this much work (events x channels) a call runs serially: a parallel region costs a wake-up of the pool's
+# threads, and on a loaded machine it waits for a free core (measured on 2 busy cores: 1.2-2 ms per call, against
+# 0.1 ms of work), and OpenMP's idle threads spin after it, slowing what runs next.
 PARALLEL_WORK = 2 * 2 ** 20
 
 
@@ -262,39 +279,16 @@ def _blocks(num_windows: int, half: int, threads: int) -> int:
     return max(1, min(half // 16, -(-2 * threads // max(num_windows, 1))))
 
 
-class _Helpers:
-    """The threads that run a kernel's jobs beside the calling thread: a pool made on first use, made anew in a
-    forked child (a pool's threads do not survive a fork) or for another size."""
-
-    def __init__(self):
-        self.pool, self.size, self.pid = None, 0, 0
-
-    def get(self, size: int) -> ThreadPoolExecutor:
-        if self.pool is None or self.size != size or self.pid != os.getpid():
-            if self.pool is not None and self.pid == os.getpid():
-                self.pool.shutdown(wait=True)
-            self.pool = ThreadPoolExecutor(max_workers=size, thread_name_prefix="evrl-context")
-            self.size, self.pid = size, os.getpid()
-        return self.pool
-
-
-_HELPERS = _Helpers()
-
-
-def _launch(kernel, args: tuple, outs: tuple, work: int, num_windows: int, half: int) -> None:
-    """``kernel(*args, blocks, *outs, first, stride)`` over all its jobs: on this thread alone below
-    ``PARALLEL_WORK`` or at one torch thread, else on as many threads as torch's intra-op pool, thread ``i`` taking
-    jobs ``i, i + T, ...`` (the kernels release the GIL). A job writes only its own window's channel block, so the
-    result is the same at any thread count."""
-    threads = torch.get_num_threads()
-    if work < PARALLEL_WORK or threads == 1:
-        kernel(*args, 1, *outs, 0, 1)
+def _launch(kernels: tuple, args: tuple, outs: tuple, work: int, num_windows: int, half: int) -> None:
+    """``kernels`` ``(serial, parallel)`` over all the jobs: serially below ``PARALLEL_WORK`` or at one torch
+    thread, else on numba's pool sized as torch's (:func:`size_numba_pool`), a strided share per thread. A job
+    writes only its own window's channel block, so the result is the same at any thread count."""
+    if work < PARALLEL_WORK or torch.get_num_threads() == 1:
+        kernels[0](*args, 1, *outs, 0, 1)
         return
-    blocks = _blocks(num_windows, half, threads)
-    helpers = [_HELPERS.get(threads - 1).submit(kernel, *args, blocks, *outs, i, threads) for i in range(1, threads)]
-    kernel(*args, blocks, *outs, 0, threads)
-    for h in helpers:
-        h.result()
+    size_numba_pool()
+    threads = numba.get_num_threads()
+    kernels[1](*args, _blocks(num_windows, half, threads), *outs, threads)
 
 
 def segment_max(table: torch.Tensor, rows: torch.Tensor, t: torch.Tensor, offsets: torch.Tensor,
@@ -303,10 +297,11 @@ def segment_max(table: torch.Tensor, rows: torch.Tensor, t: torch.Tensor, offset
 
     ``table`` ``[R, C]`` in the split-pairs layout and ``out`` ``[N, C]`` (natural layout), float32, contiguous, CPU;
     ``rows`` ``[E]`` int64 in ``[0, R)``; ``t`` ``[E]`` float32; ``offsets`` ``[N + 1]``; ``frequency`` ``[C / 2]``.
-    Parallel over windows and channel blocks (:func:`_launch`) from ``PARALLEL_WORK`` events x channels on.
+    Parallel over windows and channel blocks from ``PARALLEL_WORK`` events x channels on, serial below.
     """
     args = (table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), frequency.numpy(), use_time)
-    _launch(_segment_max, args, (out.numpy(),), rows.shape[0] * table.shape[1], out.shape[0], table.shape[1] // 2)
+    _launch((_segment_max, _segment_max_parallel), args, (out.numpy(),), rows.shape[0] * table.shape[1],
+            out.shape[0], table.shape[1] // 2)
     return out
 
 
@@ -319,5 +314,5 @@ def segment_argmax(table: torch.Tensor, rows: torch.Tensor, t: torch.Tensor, off
         raise ValueError(f"segment_argmax takes fewer than 2**31 events per call, got {rows.shape[0]}; "
                          f"split the batch of {out.shape[0]} windows.")
     args = (table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), frequency.numpy(), use_time)
-    _launch(_segment_argmax, args, (out.numpy(), arg.numpy()), rows.shape[0] * table.shape[1], out.shape[0],
-            table.shape[1] // 2)
+    _launch((_segment_argmax, _segment_argmax_parallel), args, (out.numpy(), arg.numpy()),
+            rows.shape[0] * table.shape[1], out.shape[0], table.shape[1] // 2)

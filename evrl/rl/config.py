@@ -150,6 +150,9 @@ class EVAEConfig:
 
     data: str | None = None             # an EventDataset directory; None: collect one
     collect_steps: int = 30000          # env steps to collect (split over the courses)
+    # the collected flights' obstacles: the training lanes' one layout each (false), or placed afresh every episode
+    # (true; the layouts PPO trains on with env.randomize_layout). Ignored with evae.data (its own flights)
+    collect_fresh_layouts: bool = False
     courses: list[Course] = field(default_factory=lambda: [Course.poles, Course.cones, Course.gates])
     control_hz: float = 200.0
     threshold: float = 0.2
@@ -624,7 +627,7 @@ def _leaf_keys(data: dict, prefix: str = "") -> set[str]:
 
 # Keys added to a cached config after caches were written, left out of its hash at this value (what every config
 # before them had in effect), so a cache made before the key existed keeps its name.
-HASH_NEUTRAL = {"target_blur_px": 0.0, "init": None, "train_encoder": True}
+HASH_NEUTRAL = {"target_blur_px": 0.0, "init": None, "train_encoder": True, "collect_fresh_layouts": False}
 
 
 def config_hash(cfg) -> str:

@@ -25,15 +25,19 @@ log = logging.getLogger(__name__)
 
 
 def load_or_collect_data(cfg: EVAEConfig, out: pathlib.Path, progress: bool = True) -> EventDataset:
-    """``cfg.data``, or the dataset collected into ``{out}/data`` (collected first when it is not there)."""
+    """``cfg.data``, or the dataset collected into ``{out}/data`` (collected first when it is not there, or when
+    what is there was collected with other layouts than ``cfg.collect_fresh_layouts`` asks)."""
     path = pathlib.Path(cfg.data or out / "data")
     if (path / "meta.json").exists():
         ds = EventDataset(path)
-        if len(ds) >= (cfg.collect_steps if cfg.data is None else 1):
+        if cfg.data is not None and len(ds) >= 1:
+            return ds
+        fresh = bool(ds.meta.get("metadata", {}).get("randomize_layout", False))
+        if cfg.data is None and len(ds) >= cfg.collect_steps and fresh == cfg.collect_fresh_layouts:
             return ds
     collect_events(path, cfg.collect_steps, courses=[value(c) for c in cfg.courses],
                    control_hz=cfg.control_hz, threshold=cfg.threshold, seed=cfg.seed, progress=progress,
-                   overwrite=True)  # logs what it collected
+                   overwrite=True, randomize_layout=cfg.collect_fresh_layouts)  # logs what it collected
     return EventDataset(path)
 
 
