@@ -100,7 +100,7 @@ def _four(table, rows, t, e, a, b, half):
             table[r3, half + a:half + b], t[e], t[e + 1], t[e + 2], t[e + 3])
 
 
-@njit(fastmath=_FASTMATH, cache=True, nogil=True)
+@njit(fastmath=_FASTMATH, cache=True)
 def _segment_max(table, rows, t, offsets, frequency, use_time, blocks, out, first, stride):
     """Jobs ``first, first + stride, ...`` of the segment max, job ``j`` being window ``j // blocks``'s channel
     block ``j % blocks``: all of them serially (``0, 1``), or one thread's share in :func:`_segment_max_parallel`."""
@@ -144,7 +144,7 @@ def _segment_max(table, rows, t, offsets, frequency, use_time, blocks, out, firs
 
 # The parallel kernels are a loop over the pool's threads, each running its strided share of the jobs through the
 # serial kernel: the body is one function, compiled (and cached) once. On a fresh clone the first calls compiled for
-# 11 s (serial) + 19 s (the body inside a parallel region) before; now 7 + 9 s. A share per thread, not numba's
+# 11 s (serial) + 19 s (the body inside a parallel region) before; now ~6 + 10 s. A share per thread, not numba's
 # chunks of jobs, so the same jobs run whatever the scheduler; each job writes only its window's channel block.
 @njit(parallel=True, fastmath=_FASTMATH, cache=True)
 def _segment_max_parallel(table, rows, t, offsets, frequency, use_time, blocks, out, threads):
@@ -178,7 +178,7 @@ def _keep(acc, arg, i, value, event):
 # windows x 2000 events x 1024 channels with the time code, the same maxima and winners). Four events per pass, as
 # in the max kernel: the four's winner is the earliest of its ties and replaces the kept one only if strictly
 # larger, so the winner is the first in table order, as one event at a time finds it.
-@njit(fastmath=_FASTMATH, cache=True, nogil=True)
+@njit(fastmath=_FASTMATH, cache=True)
 def _segment_argmax(table, rows, t, offsets, frequency, use_time, blocks, out, arg, first, stride):
     """:func:`_segment_max`'s jobs that also record the winners in ``arg``."""
     half = table.shape[1] // 2

@@ -56,8 +56,9 @@ def make_loss(cfg: PPOConfig, actor, critic) -> ClipPPOLoss:
     pass per minibatch, as Stable-Baselines3 does, instead of two).
     """
     loss = RatioKeepingClipPPOLoss(actor, loss_critic(actor, critic), clip_epsilon=cfg.clip_epsilon,
-                       entropy_coeff=cfg.entropy_coeff, critic_coeff=cfg.critic_coeff,
-                       loss_critic_type=value(cfg.critic_loss), normalize_advantage=True, functional=False)
+                                   entropy_coeff=cfg.entropy_coeff, critic_coeff=cfg.critic_coeff,
+                                   loss_critic_type=value(cfg.critic_loss), normalize_advantage=True,
+                                   functional=False)
     loss.register_load_state_dict_pre_hook(_legacy_loss_keys)
     return loss
 
