@@ -227,25 +227,33 @@ def test_image_representations_stack_frames_for_a_cnn(name, channels, simulates)
     env.close()
 
 
+def _rollout_with_advantages(name: str, steps: int, p):
+    """A representation's models (seed 0) and a rollout of its policy on the held-out lane with GAE's advantages."""
+    from torchrl.objectives.value import GAE
+
+    cfg = RepresentationConfig(name=name)
+    env = EnvFactory(EnvConfig(), cfg).make("heldout", seed=0)
+    torch.manual_seed(0)
+    actor, critic = REPRESENTATIONS[name].make_models(cfg, env.observation_spec, env.action_spec)
+    with torch.no_grad():
+        batch = env.rollout(steps, actor)
+        GAE(gamma=p.gamma, lmbda=p.gae_lambda, value_network=critic, average_gae=False)(batch)
+    env.close()
+    return actor, critic, batch
+
+
 def test_a_shared_cnn_trains_as_torchrls_loss_with_the_whole_critic_does():
     """With one CNN for the policy and the value, the loss runs the value head on the actor's features (one trunk
     pass): its losses and every gradient equal TorchRL's ClipPPOLoss given the whole critic (trunk + head), which
     runs the trunk again; stale features in the batch (a rollout stores them) are not what the head reads."""
     from torchrl.objectives import ClipPPOLoss
-    from torchrl.objectives.value import GAE
 
     from evrl.rl.config import PPOConfig
     from evrl.rl.ppo import loss_critic, make_loss
     from evrl.rl.representations import SHARED_FEATURES_KEY
 
-    cfg, p = RepresentationConfig(name="eip"), PPOConfig()
-    env = EnvFactory(EnvConfig(), cfg).make("heldout", seed=0)
-    torch.manual_seed(0)
-    actor, critic = REPRESENTATIONS["eip"].make_models(cfg, env.observation_spec, env.action_spec)
-    with torch.no_grad():
-        batch = env.rollout(16, actor)
-        GAE(gamma=p.gamma, lmbda=p.gae_lambda, value_network=critic, average_gae=False)(batch)
-    env.close()
+    p = PPOConfig()
+    actor, critic, batch = _rollout_with_advantages("eip", 16, p)
     assert loss_critic(actor, critic) is critic.module[1]
     batch[SHARED_FEATURES_KEY] = torch.zeros_like(batch[SHARED_FEATURES_KEY])
     ours = make_loss(p, actor, critic)
@@ -319,19 +327,12 @@ def test_the_loss_keeps_the_ratio_the_kl_check_reads():
     policy moved) the kept log-ratio's KL is policy_kl's (a second forward of the actor) to the last bit, the losses
     are TorchRL's ClipPPOLoss's, and a loss with a delayed actor is refused."""
     from torchrl.objectives import ClipPPOLoss
-    from torchrl.objectives.value import GAE
 
     from evrl.rl.config import PPOConfig
     from evrl.rl.ppo import RatioKeepingClipPPOLoss, kl_from_log_ratio, make_loss, policy_kl
 
-    cfg, p = RepresentationConfig(name="none"), PPOConfig()
-    env = EnvFactory(EnvConfig(), cfg).make("heldout", seed=0)
-    torch.manual_seed(0)
-    actor, critic = REPRESENTATIONS["none"].make_models(cfg, env.observation_spec, env.action_spec)
-    with torch.no_grad():
-        batch = env.rollout(32, actor)
-        GAE(gamma=p.gamma, lmbda=p.gae_lambda, value_network=critic, average_gae=False)(batch)
-    env.close()
+    p = PPOConfig()
+    actor, critic, batch = _rollout_with_advantages("none", 32, p)
     loss = make_loss(p, actor, critic)
     assert isinstance(loss, RatioKeepingClipPPOLoss)
     opt = torch.optim.SGD(loss.parameters(), lr=0.5)
