@@ -323,9 +323,10 @@ def test_policy_kl_is_zero_for_log_probs_one_rounding_apart():
 
 @pytest.mark.filterwarnings("ignore:No target network updater")
 def test_the_loss_keeps_the_ratio_the_kl_check_reads():
-    """The trainer's KL check reads the loss's own pass: on a rollout of the BRP policy (after a step, so that the
-    policy moved) the kept log-ratio's KL is policy_kl's (a second forward of the actor) to the last bit, the losses
-    are TorchRL's ClipPPOLoss's, and a loss with a delayed actor is refused."""
+    """The trainer's KL check reads the loss's own pass: on a rollout of the blind control's policy (an MLP on the
+    offset, built as BRP's; before and after a step, so that the policy moved) the kept log-ratio's KL is
+    policy_kl's (a second forward of the actor) to the last bit, the losses are TorchRL's ClipPPOLoss's, and a loss
+    with a delayed actor is refused."""
     from torchrl.objectives import ClipPPOLoss
 
     from evrl.rl.config import PPOConfig
