@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 import torch
 from numba import njit, prange
@@ -286,8 +285,7 @@ def _launch(kernels: tuple, args: tuple, outs: tuple, work: int, num_windows: in
     if work < PARALLEL_WORK or torch.get_num_threads() == 1:
         kernels[0](*args, 1, *outs, 0, 1)
         return
-    size_numba_pool()
-    threads = numba.get_num_threads()
+    threads = size_numba_pool()
     kernels[1](*args, _blocks(num_windows, half, threads), *outs, threads)
 
 
