@@ -15,6 +15,7 @@ from evrl.modules.context import EventContextNetwork
 from evrl.transforms.frames import gaussian_blur
 
 RECON_LOSSES = ("huber", "mse", "bce")
+POOLS = ("max", "max_sum")
 
 
 def reconstruction_loss(recon: torch.Tensor, target: torch.Tensor, kind: str, event_weight: float = 1.0,
@@ -98,6 +99,15 @@ class EventVAEConfig:
             many pixels (:func:`~evrl.transforms.frames.gaussian_blur`; 0: none): the event density around each
             pixel instead of which pixels fired in this one window, a draw that no code of the scene predicts
             (docs/results/evae.md). ``event_weight`` still weighs the pixels that had an event.
+        pool: how the window's per-event features become the head's input. ``"max"`` (the paper's): their
+            max per channel, the context of :class:`~evrl.modules.EventContextNetwork`. ``"max_sum"``: that max
+            beside the **sum** over the window's events of the same features (``2 x widths[-1]`` numbers into the
+            head). A max cannot count (a pixel that fired once and one that fired ten times give the same
+            maximum) while the targets are sums over the events; a sum of per-event features is a learnt linear
+            map of the window's event histogram, which is what the best linear code of the targets reads
+            (docs/results/evae.md). Needs ``use_time=False`` (the sum is taken over the code table, per distinct
+            input, not per event) and ``context_norm=True`` (the sum grows with the window's events: the batch
+            norm gives it its scale). Still symmetric in the events, exact in any order.
         kl_warmup_steps, kl_anneal_steps, kl_max_weight: the KL weight is 0 for ``kl_warmup_steps`` steps,
             then rises linearly to ``kl_max_weight`` over ``kl_anneal_steps`` steps (the paper's code: 1000
             steps at 0, then up to 1e-5).
@@ -118,6 +128,7 @@ class EventVAEConfig:
     kl_max_weight: float = 1e-5
     event_weight: float = 1.0
     target_blur_px: float = 0.0
+    pool: str = "max"
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -139,6 +150,12 @@ class EventVAEConfig:
         self.target_blur_px = float(self.target_blur_px)
         if not 0 <= self.target_blur_px <= 16:
             raise ValueError(f"target_blur_px must lie in [0, 16] pixels (0: no blur), got {self.target_blur_px}.")
+        if self.pool not in POOLS:
+            raise ValueError(f"pool must be one of {POOLS}, got {self.pool!r}.")
+        if self.pool == "max_sum" and (self.use_time or not self.context_norm):
+            raise ValueError(f"pool='max_sum' needs use_time=False and context_norm=True (the sum is taken per "
+                             f"distinct event input, and the batch norm scales it), got use_time={self.use_time}, "
+                             f"context_norm={self.context_norm}.")
         from evrl.transforms.frames import MODES
 
         if self.target_mode not in MODES or self.target_mode in ("count", "time_surface", "voxel_grid"):
@@ -186,8 +203,9 @@ class EventVAE(nn.Module):
         self.config = config
         c = config
         self.context = EventContextNetwork(c.sensor_size, c.use_polarity, c.widths, c.use_time)
-        norm = [nn.BatchNorm1d(c.widths[-1])] if c.context_norm else []
-        self.encoder_head = nn.Sequential(*norm, nn.Linear(c.widths[-1], c.encoder_hidden), nn.ReLU(),
+        pooled = c.widths[-1] * (2 if c.pool == "max_sum" else 1)
+        norm = [nn.BatchNorm1d(pooled)] if c.context_norm else []
+        self.encoder_head = nn.Sequential(*norm, nn.Linear(pooled, c.encoder_hidden), nn.ReLU(),
                                           nn.Linear(c.encoder_hidden, 2 * c.latent_dim))
         w, h = c.sensor_size
         self.decoder = nn.Sequential(nn.Linear(c.latent_dim, c.decoder_hidden[0]), nn.ReLU(),
@@ -217,9 +235,33 @@ class EventVAE(nn.Module):
 
     def encode(self, values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor):
         """``(mu, logvar)`` ``[N, latent]`` of the ``N`` windows of a CSR table."""
-        stats = self.encoder_head(self.context.forward_ragged(values, offsets, window))
+        pooled = self.context.forward_ragged(values, offsets, window)
+        if self.config.pool == "max_sum":
+            pooled = torch.cat([pooled, self.summed_features(values, offsets)], -1)
+        stats = self.encoder_head(pooled)
         mu, logvar = stats.chunk(2, -1)
         return mu, logvar.clamp(-20.0, 10.0)
+
+    def summed_features(self, values: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+        """The sum ``[N, C]`` over each window's events of their features (the context network's, after its
+        ReLU, no time code): the ``max_sum`` pool's second half.
+
+        Computed per distinct input, not per event: the features of the batch's distinct codes ``[U, C]``
+        (differentiable) times the ``[N, U]`` sparse matrix of how often each window holds each code, so neither
+        the events' features nor their gradient is ever ``[E, C]``."""
+        ctx = self.context
+        n = offsets.numel() - 1
+        codes = ctx.codes(values)  # raises, counting them, for events no code holds
+        unique, inverse = torch.unique(codes, return_inverse=True)
+        pair = ev.segment_ids(offsets) * unique.numel() + inverse
+        pair, count = torch.unique(pair, return_counts=True)
+        if n == 0 or unique.numel() == 0:  # no events: the sum's identity
+            return values.new_zeros(n, ctx.out_features)
+        rows = torch.relu(ctx.rows(unique))
+        histogram = torch.sparse_coo_tensor(torch.stack([pair // unique.numel(), pair % unique.numel()]),
+                                            count.to(rows.dtype), (n, unique.numel()), is_coalesced=True,
+                                            check_invariants=False)
+        return torch.sparse.mm(histogram, rows)
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         w, h = self.config.sensor_size

@@ -163,6 +163,7 @@ class EVAEConfig:
     target_mode: str | None = None      # the decoder's target (EventsToFrame mode); None: time_weighted / recency
     event_weight: float = 1.0           # loss weight of pixels that had an event (the others: 1); sparse targets
     target_blur_px: float = 0.0         # the target event image blurred by a Gaussian of this sigma (px); 0: none
+    pool: str = "max"                   # max (the paper's) | max_sum: the max beside the sum of the same features
     init: str | None = None             # an eVAE checkpoint (or shipped:NAME) whose weights training starts from
     train_encoder: bool = True          # false: the encoder stays as built (or as init), only the decoder learns
     widths: list[int] = field(default_factory=lambda: [64, 128, 1024])  # event context network (the paper's code)
@@ -191,6 +192,11 @@ class EVAEConfig:
             raise ValueError(f"evae.recon_loss must be huber, mse, bce or null, got {self.recon_loss!r}.")
         if self.recon_loss == "bce" and self.use_polarity:
             raise ValueError("evae.recon_loss=bce needs targets in [0, 1]: use it with evae.use_polarity=false.")
+        if self.pool not in ("max", "max_sum"):
+            raise ValueError(f"evae.pool must be max or max_sum, got {self.pool!r}.")
+        if self.pool == "max_sum" and (self.use_time or not self.context_norm):
+            raise ValueError(f"evae.pool=max_sum needs evae.use_time=false and evae.context_norm=true, got "
+                             f"use_time={self.use_time}, context_norm={self.context_norm}.")
         if not 0 <= self.target_blur_px <= 16:
             raise ValueError(f"evae.target_blur_px must lie in [0, 16] pixels (0: no blur), got {self.target_blur_px}.")
 
@@ -585,7 +591,7 @@ def as_dict(cfg) -> dict:
 # default): a checkpoint that lacks them is read with these, exactly what it was trained with.
 IMPLIED_BEFORE_KEY = {"evae.use_time": True, "evae.context_norm": True, "evae.recon_loss": None,
                       "evae.target_mode": None, "evae.event_weight": 1.0, "evae.mixed_hz": [45.0, 400.0],
-                      "evae.target_blur_px": 0.0,
+                      "evae.target_blur_px": 0.0, "evae.pool": "max",
                       "evae_source": "pretrain", "representation.shared_cnn": False,
                       "env.dead_pixel_redraw": "episode", "env.background_per_active": 0.0,
                       "eval.fresh_test_episodes": 0,
@@ -627,7 +633,8 @@ def _leaf_keys(data: dict, prefix: str = "") -> set[str]:
 
 # Keys added to a cached config after caches were written, left out of its hash at this value (what every config
 # before them had in effect), so a cache made before the key existed keeps its name.
-HASH_NEUTRAL = {"target_blur_px": 0.0, "init": None, "train_encoder": True, "collect_fresh_layouts": False}
+HASH_NEUTRAL = {"target_blur_px": 0.0, "init": None, "train_encoder": True, "collect_fresh_layouts": False,
+                "pool": "max"}
 
 
 def config_hash(cfg) -> str:

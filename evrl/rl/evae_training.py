@@ -61,14 +61,14 @@ def build_model(cfg: EVAEConfig, sensor_size) -> EventVAE:
     return EventVAE(EventVAEConfig(
         sensor_size=sensor_size, use_polarity=cfg.use_polarity, widths=tuple(cfg.widths), latent_dim=cfg.latent_dim,
         use_time=cfg.use_time, context_norm=cfg.context_norm, recon_loss=cfg.recon_loss, target_mode=cfg.target_mode,
-        event_weight=cfg.event_weight, target_blur_px=cfg.target_blur_px,
+        event_weight=cfg.event_weight, target_blur_px=cfg.target_blur_px, pool=cfg.pool,
         kl_warmup_steps=cfg.kl_warmup_steps, kl_anneal_steps=cfg.kl_anneal_steps, kl_max_weight=cfg.kl_max_weight,
         extra=extra))
 
 
 # the EventVAEConfig fields that fix the shapes of an eVAE's weights: an evae.init checkpoint must have this run's
 ARCHITECTURE_KEYS = ("sensor_size", "use_polarity", "widths", "encoder_hidden", "latent_dim", "decoder_hidden",
-                     "use_time", "context_norm")
+                     "use_time", "context_norm", "pool")
 
 
 def load_initial_weights(model: EventVAE, init: str | pathlib.Path) -> None:

@@ -27,7 +27,7 @@ log = logging.getLogger(__name__)
 ASSETS = pathlib.Path(__file__).resolve().parents[1] / "assets"
 # what must agree between a run's would-be pretraining (its EVAEConfig) and a shipped eVAE's for one to replace
 # the other: the inputs, the architecture and the camera
-MATCH_KEYS = ("use_polarity", "use_time", "widths", "latent_dim", "threshold", "control_hz")
+MATCH_KEYS = ("use_polarity", "use_time", "widths", "latent_dim", "threshold", "control_hz", "pool")
 
 
 @dataclass(frozen=True)
@@ -129,7 +129,9 @@ def export_evae(src: str | pathlib.Path, dst: str | pathlib.Path, **extra) -> st
 
 def _mismatch(shipped: dict, cfg: EVAEConfig, camera_size: int, sensor_size) -> list[str]:
     wanted = {"use_polarity": cfg.use_polarity, "use_time": cfg.use_time, "widths": list(cfg.widths),
-              "latent_dim": cfg.latent_dim, "threshold": float(cfg.threshold), "control_hz": float(cfg.control_hz)}
+              "latent_dim": cfg.latent_dim, "threshold": float(cfg.threshold), "control_hz": float(cfg.control_hz),
+              "pool": cfg.pool}
+    shipped = {"pool": "max", **shipped}  # pretrained before evae.pool existed: the paper's max
     got = {k: (list(shipped[k]) if k == "widths" else float(shipped[k]) if k in ("threshold", "control_hz")
                else shipped[k]) for k in MATCH_KEYS}
     mixed = shipped.get("window") == "mixed"
