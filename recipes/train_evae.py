@@ -21,11 +21,12 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")  # before torchrl / mujoco are imported
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from evrl.rl.config import register_configs, to_config
+from evrl.rl.config import register_configs
 from evrl.rl.evae_training import train_evae
-from evrl.rl.sweeps import job_out
+from evrl.rl.runs import resolve_train_evae_config
 from evrl.rl.threads import set_threads
 
 register_configs()
@@ -33,9 +34,8 @@ register_configs()
 
 @hydra.main(version_base="1.3", config_path="config/train_evae", config_name="config")
 def main(composed: DictConfig) -> None:
-    cfg = to_config(composed)
-    if not cfg.resume:  # a multirun job's own directory (a resumed run keeps its saved out)
-        cfg.out = job_out(cfg.out)
+    # a new run, or resume=: the checkpoint's saved eVAE config and run directory
+    cfg, _ = resolve_train_evae_config(composed, HydraConfig.get().overrides.task)
     set_threads(cfg.threads)
     result = train_evae(cfg.evae, cfg.out, cfg.logger, resume=cfg.resume)
     recon = result["history"]["recon"]

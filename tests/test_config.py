@@ -98,6 +98,12 @@ def test_config_hash_names_the_config():
     assert config_hash(EVAEConfig()) == "4d614043279f"  # EVAEConfig()'s hash before target_blur_px existed
     assert config_hash(EVAEConfig(target_blur_px=1.5)) != config_hash(EVAEConfig())
     assert config_hash(EVAEConfig(collect_fresh_layouts=True)) != config_hash(EVAEConfig())
+    notime = EVAEConfig(use_time=False)
+    assert config_hash(EVAEConfig(use_time=False, pool="max_sum")) != config_hash(notime)
+    with pytest.raises(ValueError, match="evae.pool must be max or max_sum, got 'sum'"):
+        EVAEConfig(pool="sum")
+    with pytest.raises(ValueError, match="evae.pool=max_sum needs evae.use_time=false"):
+        EVAEConfig(pool="max_sum")
 
 
 def test_resume_refuses_an_evae_checkpoint(tmp_path):

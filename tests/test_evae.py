@@ -1,4 +1,4 @@
-"""EventVAE: a real overfitting test, KL schedule, checkpoints, TensorDict interface, config checks."""
+"""EventVAE: a real overfitting test, KL schedule, checkpoints, TensorDict interface, config checks, the max_sum pool."""
 from __future__ import annotations
 
 import dataclasses
@@ -169,3 +169,77 @@ def test_files_written_before_checkpoints_had_a_kind_still_load(tmp_path):
     torch.save({"config": dataclasses.asdict(vae.config), "state_dict": vae.state_dict(), "step": 3}, tmp_path / "o.pt")
     assert EventVAE.load(tmp_path / "o.pt").config == vae.config
     assert evae_payload(tmp_path / "o.pt")["config"] == dataclasses.asdict(vae.config)
+
+
+def _random_windows(n_windows=6, size=16, seed=0):
+    """Windows of 0-40 random events (one empty), pixels drawn from a small patch so that codes repeat."""
+    g = torch.Generator().manual_seed(seed)
+    counts = torch.randint(0, 40, (n_windows,), generator=g)
+    counts[1] = 0
+    e = int(counts.sum())
+    values = torch.stack([torch.randint(0, size // 2, (e,), generator=g).float(),
+                          torch.randint(0, size // 2, (e,), generator=g).float(), torch.rand(e, generator=g),
+                          torch.randint(0, 2, (e,), generator=g).float() * 2 - 1], -1)
+    offsets = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
+    return values, offsets, torch.tensor([[0.0, 1.0]] * n_windows, dtype=torch.float64)
+
+
+def test_the_summed_features_are_the_sum_of_every_event_s_features_with_their_gradient():
+    torch.manual_seed(0)
+    values, offsets, _ = _random_windows()
+    vae = EventVAE(sensor_size=(16, 16), widths=(8, 16, 32), use_time=False, pool="max_sum")
+    mlp = vae.context.mlp
+    summed = vae.summed_features(values, offsets)
+    grads = torch.autograd.grad((summed * torch.arange(32.0)).sum(), list(mlp.parameters()))
+    # brute force: each event's features through the MLP, one event at a time, added to its window's row
+    ref = torch.zeros(offsets.numel() - 1, 32)
+    seg = ev.segment_ids(offsets)
+    for i in range(values.shape[0]):
+        x = torch.stack([(2 * values[i, 0] + 1) / 16 - 1, (2 * values[i, 1] + 1) / 16 - 1, values[i, 3]])
+        ref[seg[i]] += torch.relu(mlp(x))
+    ref_grads = torch.autograd.grad((ref * torch.arange(32.0)).sum(), list(mlp.parameters()))
+    assert torch.allclose(summed, ref, rtol=1e-5, atol=1e-5) and summed[1].eq(0).all()
+    for g, r in zip(grads, ref_grads):
+        assert torch.allclose(g, r, rtol=1e-4, atol=1e-4)
+
+
+def test_max_sum_pool_feeds_the_head_both_halves_and_stays_symmetric_and_batch_independent():
+    torch.manual_seed(0)
+    values, offsets, window = _random_windows()
+    vae = EventVAE(sensor_size=(16, 16), widths=(8, 16, 32), use_time=False, pool="max_sum")
+    assert vae.encoder_head[0].num_features == 64 and vae.encoder_head[1].in_features == 64
+    vae(values, offsets, window)  # running statistics for the batch norm
+    vae.eval()
+    mu = vae.encode(values, offsets, window)[0]
+    s, e = int(offsets[2]), int(offsets[3])  # window 2 alone, its events reversed
+    alone = vae.encode(values[s:e].flip(0), torch.tensor([0, e - s]), window[:1])[0]
+    assert torch.allclose(mu[2:3], alone, atol=1e-5)
+    # the sum counts: one event repeated changes the latent, where the max alone cannot see it
+    once, twice = values[s:s + 1], values[s:s + 1].repeat(2, 1)
+    mu1 = vae.encode(once, torch.tensor([0, 1]), window[:1])[0]
+    mu2 = vae.encode(twice, torch.tensor([0, 2]), window[:1])[0]
+    assert not torch.allclose(mu1, mu2)
+    paper = EventVAE(sensor_size=(16, 16), widths=(8, 16, 32), use_time=False).eval()
+    assert torch.equal(paper.encode(once, torch.tensor([0, 1]), window[:1])[0],
+                       paper.encode(twice, torch.tensor([0, 2]), window[:1])[0])
+
+
+def test_max_sum_pool_is_refused_where_it_is_not_defined():
+    with pytest.raises(ValueError, match="pool must be one of"):
+        EventVAEConfig(pool="mean")
+    with pytest.raises(ValueError, match="pool='max_sum' needs use_time=False"):
+        EventVAEConfig(pool="max_sum")  # the time code is on by default
+    with pytest.raises(ValueError, match="context_norm=False"):
+        EventVAEConfig(pool="max_sum", use_time=False, context_norm=False)
+    vae = EventVAE(sensor_size=(16, 16), widths=(8, 16, 32), use_time=False, pool="max_sum")
+    with pytest.raises(ValueError, match="outside the sensor_size"):
+        vae.summed_features(torch.tensor([[20.0, 1.0, 0.5, 1.0]]), torch.tensor([0, 1]))
+
+
+def test_checkpoints_from_before_the_pool_existed_load_as_the_paper_s_max(tmp_path):
+    vae = EventVAE(sensor_size=(16, 16), widths=(8, 16, 32))
+    vae.save(tmp_path / "old.pt")
+    ckpt = torch.load(tmp_path / "old.pt", weights_only=False)
+    del ckpt["config"]["pool"]
+    torch.save(ckpt, tmp_path / "old.pt")
+    assert EventVAE.load(tmp_path / "old.pt").config.pool == "max"

@@ -64,9 +64,14 @@ def test_train_evae_logs_checkpoints_and_plots(evae_run):
 def test_train_evae_resume_continues_the_run(evae_run, tmp_path):
     out = tmp_path / "evae"
     run_recipe("train_evae", *TINY_EVAE, f"out={out}", "evae.steps=15", f"evae.data={evae_run / 'data'}")
-    assert torch.load(out / "checkpoints" / "last.pt", weights_only=False)["step"] == 15
-    run_recipe("train_evae", *TINY_EVAE, f"out={out}", f"evae.data={evae_run / 'data'}",
-               f"resume={out / 'checkpoints' / 'last.pt'}", "logger.wandb_mode=disabled")
+    last = out / "checkpoints" / "last.pt"
+    assert torch.load(last, weights_only=False)["step"] == 15
+    # resume= takes the saved eVAE config and run directory: only evae.steps (and the unsaved logger keys) may
+    # change; a key repeated with its saved value is accepted, another value is refused naming both
+    refused = run_recipe("train_evae", f"resume={last}", "evae.lr=0.5", "logger.wandb_mode=disabled", check=False)
+    assert refused.returncode != 0 and "evae.lr=0.5 (the run's: 0.001)" in refused.stderr
+    run_recipe("train_evae", f"resume={last}", "evae.steps=30", "evae.batch_size=4", "logger.log_every=10",
+               "logger.checkpoint_every=15", "logger.progress=false", "logger.wandb_mode=disabled")
     resumed = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
     unbroken = torch.load(evae_run / "checkpoints" / "last.pt", weights_only=False)
     assert resumed["step"] == 30

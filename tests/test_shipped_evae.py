@@ -26,7 +26,8 @@ def test_the_shipped_file_verifies_loads_and_fits_the_default_run():
 
 
 @pytest.mark.parametrize("change", [{"threshold": 0.3}, {"control_hz": 100.0}, {"use_polarity": False},
-                                    {"use_time": False, "use_polarity": False}, {"widths": [16, 32, 64]}])
+                                    {"use_time": False, "use_polarity": False}, {"widths": [16, 32, 64]},
+                                    {"pool": "max_sum", "use_time": False}])
 def test_a_run_with_another_camera_or_shape_does_not_get_it(change):
     cfg = EVAEConfig(**change)
     assert find_shipped_evae(cfg) is None

@@ -591,7 +591,8 @@ def as_dict(cfg) -> dict:
 # default): a checkpoint that lacks them is read with these, exactly what it was trained with.
 IMPLIED_BEFORE_KEY = {"evae.use_time": True, "evae.context_norm": True, "evae.recon_loss": None,
                       "evae.target_mode": None, "evae.event_weight": 1.0, "evae.mixed_hz": [45.0, 400.0],
-                      "evae.target_blur_px": 0.0, "evae.pool": "max",
+                      "evae.target_blur_px": 0.0, "evae.pool": "max", "evae.init": None, "evae.train_encoder": True,
+                      "evae.collect_fresh_layouts": False,
                       "evae_source": "pretrain", "representation.shared_cnn": False,
                       "env.dead_pixel_redraw": "episode", "env.background_per_active": 0.0,
                       "eval.fresh_test_episodes": 0,

@@ -13,7 +13,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from evrl.checkpoints import load_checkpoint
 from evrl.envs import ENV_ID
-from evrl.rl.config import PPOBRPConfig, from_dict, to_config
+from evrl.rl.config import PPOBRPConfig, TrainEVAEConfig, as_dict, from_dict, to_config
 from evrl.rl.sweeps import job_out
 from evrl.rl.threads import set_threads
 from evrl.rl.ppo import CHECKPOINT_FORMAT
@@ -53,6 +53,49 @@ def resolve_ppo_config(composed: DictConfig, task_overrides: list[str]) -> tuple
     overrides = {k: OmegaConf.select(composed, k) for k in keys}
     overrides["resume"] = str(path)
     return from_dict(PPOBRPConfig, ckpt["config"], overrides), ckpt
+
+
+# the eVAE keys a resumed pretraining may change: how long it runs. The others fix its model, optimiser, data and
+# sampler, which the checkpoint holds as they were (a new value would be another run, or fail to load)
+EVAE_RESUMABLE = ("evae.steps",)
+
+
+def resolve_train_evae_config(composed: DictConfig, task_overrides: list[str]) -> tuple[TrainEVAEConfig, dict | None]:
+    """``train_evae.py``'s typed config and, with ``resume``, the checkpoint it continues.
+
+    A resume takes the checkpoint's saved eVAE config (``train_config``) and its run directory (unless ``out=``
+    is given); the command line may set ``evae.steps`` and the keys not saved (``logger.*``, ``threads``). Any other
+    ``evae.*`` key given with a value other than the saved one is a ``ValueError`` naming both values (a key given
+    with the saved value is accepted)."""
+    resume = composed.get("resume")
+    if not resume:
+        cfg = to_config(composed)
+        cfg.out = job_out(cfg.out)  # a multirun job's own directory (evrl.rl.sweeps)
+        return cfg, None
+    path = pathlib.Path(resume)
+    if not path.is_file():
+        raise ValueError(f"resume must be a checkpoint file (checkpoints/last.pt of a run), got {str(path)!r}.")
+    keys = [k for k in override_keys(task_overrides) if k != "resume"]
+    if "preset" in keys:
+        raise ValueError("resume continues a run with its saved config; preset= cannot change it (override single "
+                         "keys, e.g. evae.steps=...).")
+    ckpt = load_checkpoint(path, "evae")
+    if "train_config" not in ckpt:
+        raise ValueError(f"resume={str(path)!r} holds no training config (an exported or foreign eVAE file, not a "
+                         f"train_evae.py run's checkpoints/last.pt): it cannot be resumed.")
+    data = OmegaConf.to_container(composed, resolve=True)
+    data.update(evae=ckpt["train_config"], out=str(path.parent.parent))
+    overrides = {k: OmegaConf.select(composed, k) for k in keys if not k.startswith("evae.") or k in EVAE_RESUMABLE}
+    cfg = from_dict(TrainEVAEConfig, data, {**overrides, "resume": str(path)})
+    asked, saved = OmegaConf.create(as_dict(to_config(composed))), OmegaConf.create(as_dict(cfg))
+    changed = [f"{k}={OmegaConf.select(asked, k)!r} (the run's: {OmegaConf.select(saved, k)!r})" for k in keys
+               if k.startswith("evae.") and k not in EVAE_RESUMABLE
+               and OmegaConf.select(asked, k) != OmegaConf.select(saved, k)]
+    if changed:
+        raise ValueError(f"resume continues the run with its saved eVAE config; the command line changes "
+                         f"{', '.join(changed)}. Only {', '.join(EVAE_RESUMABLE)} may change; for new training from "
+                         f"these weights start a run with evae.init={path}.")
+    return cfg, ckpt
 
 
 def load_ppo_checkpoint(path: str | pathlib.Path, any_env: bool = False) -> dict:
