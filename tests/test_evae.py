@@ -199,6 +199,8 @@ def test_the_summed_features_are_the_sum_of_every_event_s_features_with_their_gr
         ref[seg[i]] += torch.relu(mlp(x))
     ref_grads = torch.autograd.grad((ref * torch.arange(32.0)).sum(), list(mlp.parameters()))
     assert torch.allclose(summed, ref, rtol=1e-5, atol=1e-5) and summed[1].eq(0).all()
+    with torch.no_grad():  # inference reads the kept table: the same sums
+        assert torch.allclose(vae.summed_features(values, offsets), ref, rtol=1e-5, atol=1e-5)
     for g, r in zip(grads, ref_grads):
         assert torch.allclose(g, r, rtol=1e-4, atol=1e-4)
 

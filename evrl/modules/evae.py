@@ -247,8 +247,9 @@ class EventVAE(nn.Module):
         ReLU, no time code): the ``max_sum`` pool's second half.
 
         Computed per distinct input, not per event: the features of the batch's distinct codes ``[U, C]``
-        (differentiable) times the ``[N, U]`` sparse matrix of how often each window holds each code, so neither
-        the events' features nor their gradient is ever ``[E, C]``."""
+        (differentiable; in inference gathered from the network's kept table) times the ``[N, U]`` sparse matrix of
+        how often each window holds each code, so neither the events' features nor their gradient is ever
+        ``[E, C]``."""
         ctx = self.context
         n = offsets.numel() - 1
         codes = ctx.codes(values)  # raises, counting them, for events no code holds
@@ -257,7 +258,11 @@ class EventVAE(nn.Module):
         pair, count = torch.unique(pair, return_counts=True)
         if n == 0 or unique.numel() == 0:  # no events: the sum's identity
             return values.new_zeros(n, ctx.out_features)
-        rows = torch.relu(ctx.rows(unique))
+        if torch.is_grad_enabled() and any(p.requires_grad for p in ctx.mlp.parameters()):
+            rows = torch.relu(ctx.rows(unique))
+        else:  # inference: the rows of the context network's table, kept while its weights are unchanged
+            table, index = ctx._lookup(unique, "natural")
+            rows = torch.relu(table[index])
         histogram = torch.sparse_coo_tensor(torch.stack([pair // unique.numel(), pair % unique.numel()]),
                                             count.to(rows.dtype), (n, unique.numel()), is_coalesced=True,
                                             check_invariants=False)
