@@ -212,6 +212,7 @@ class EventVAE(nn.Module):
                                      nn.Linear(c.decoder_hidden[0], c.decoder_hidden[1]), nn.ReLU(),
                                      nn.Linear(c.decoder_hidden[1], w * h))
         self.encoder_frozen = False
+        self._relu_table: tuple[tuple, torch.Tensor] | None = None  # (weights key, ReLU of the table): max_sum
 
     def freeze_encoder(self) -> EventVAE:
         """Keep the encoder (the context network and its head) as it is from now on: its weights get no gradient
@@ -247,24 +248,28 @@ class EventVAE(nn.Module):
         ReLU, no time code): the ``max_sum`` pool's second half.
 
         Computed per distinct input, not per event: the features of the batch's distinct codes ``[U, C]``
-        (differentiable; in inference gathered from the network's kept table) times the ``[N, U]`` sparse matrix of
-        how often each window holds each code, so neither the events' features nor their gradient is ever
-        ``[E, C]``."""
+        (differentiable) times the ``[N, U]`` sparse matrix of how often each window holds each code, so neither the
+        events' features nor their gradient is ever ``[E, C]``; in inference the histogram over all codes times the
+        ReLU of the network's whole table, kept while its weights are unchanged."""
         ctx = self.context
         n = offsets.numel() - 1
         codes = ctx.codes(values)  # raises, counting them, for events no code holds
-        unique, inverse = torch.unique(codes, return_inverse=True)
-        pair = ev.segment_ids(offsets) * unique.numel() + inverse
-        pair, count = torch.unique(pair, return_counts=True)
-        if n == 0 or unique.numel() == 0:  # no events: the sum's identity
+        if n == 0 or codes.numel() == 0:  # no events: the sum's identity
             return values.new_zeros(n, ctx.out_features)
-        if torch.is_grad_enabled() and any(p.requires_grad for p in ctx.mlp.parameters()):
-            rows = torch.relu(ctx.rows(unique))
-        else:  # inference: the rows of the context network's table, kept while its weights are unchanged
-            table, index = ctx._lookup(unique, "natural")
-            rows = torch.relu(table[index])
-        histogram = torch.sparse_coo_tensor(torch.stack([pair // unique.numel(), pair % unique.numel()]),
-                                            count.to(rows.dtype), (n, unique.numel()), is_coalesced=True,
+        training = torch.is_grad_enabled() and any(p.requires_grad for p in ctx.mlp.parameters())
+        fits = ctx.num_codes * ctx.out_features * 4 <= ctx.table_bytes
+        if training or not fits:
+            unique, column = torch.unique(codes, return_inverse=True)
+            with torch.set_grad_enabled(training):
+                rows = torch.relu(ctx.rows(unique))
+        else:  # inference: the ReLU of the context network's whole table, kept while its weights are unchanged
+            key = ctx._weights_key()
+            if self._relu_table is None or self._relu_table[0] != key:
+                self._relu_table = (key, torch.relu(ctx.table("natural")))
+            rows, column = self._relu_table[1], codes
+        pair, count = torch.unique(ev.segment_ids(offsets) * rows.shape[0] + column, return_counts=True)
+        histogram = torch.sparse_coo_tensor(torch.stack([pair // rows.shape[0], pair % rows.shape[0]]),
+                                            count.to(rows.dtype), (n, rows.shape[0]), is_coalesced=True,
                                             check_invariants=False)
         return torch.sparse.mm(histogram, rows)
 

@@ -1,0 +1,88 @@
+"""The ``max_sum`` pool's sum (``EventVAE.summed_features``) against a per-event reference, at the paper's widths.
+
+Run: python benchmarks/bench_sum_pool.py [--threads 2] [--repeats 5]
+
+For batches of 64 windows of 100, 500 and 2000 events on a 64x64 sensor with polarity (random events, so nearly
+every one of the 8,192 codes is in use at 2000 a window: the worst case for the distinct-code path; flight data
+uses fewer), in inference and in training (forward + backward of a loss on the sums): ours (the features of the
+batch's distinct codes times the sparse window-by-code histogram; inference gathers the kept table) against the
+reference (every event's features through the MLP, added into its window's row with ``index_add_``), in the same
+run: ms per call, events/s, their ratio, and the largest difference of the two results (relative to the largest
+value) and of the gradients.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from evrl import events as ev
+from evrl.modules import EventVAE
+
+
+def windows(n_windows: int, per_window: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    e = n_windows * per_window
+    values = torch.stack([torch.randint(64, (e,), generator=g).float(), torch.randint(64, (e,), generator=g).float(),
+                          torch.rand(e, generator=g), torch.randint(2, (e,), generator=g).float() * 2 - 1], -1)
+    return values, torch.arange(n_windows + 1) * per_window
+
+
+def reference(vae: EventVAE, values: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+    """Every event's features (after the ReLU, no time code), summed into its window's row."""
+    feats = vae.context.event_features(values, torch.zeros(values.shape[0]))
+    return feats.new_zeros(offsets.numel() - 1, feats.shape[1]).index_add_(0, ev.segment_ids(offsets), feats)
+
+
+def timeit(fn, repeats: int) -> float:
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    return (time.perf_counter() - t0) / repeats
+
+
+def rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a - b).abs().max() / b.abs().max().clamp(min=1e-30))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    vae = EventVAE(sensor_size=(64, 64), use_time=False, pool="max_sum")
+    params = list(vae.context.mlp.parameters())
+
+    def train(fn, values, offsets):
+        vae.zero_grad(set_to_none=True)
+        out = fn(vae, values, offsets)
+        out.square().mean().backward()
+        return out.detach(), [p.grad.clone() for p in params]
+
+    ours_fn = EventVAE.summed_features
+    print(f"threads={args.threads}, 64 windows a batch, widths (64, 128, 1024), 64x64 sensor with polarity")
+    print(f"{'mode':<10} {'events/win':>10} {'ours ms':>9} {'ref ms':>9} {'ratio':>7} {'ours M ev/s':>12} "
+          f"{'max rel diff':>13} {'grad diff':>10}")
+    for per_window in (100, 500, 2000):
+        values, offsets = windows(64, per_window)
+        e = values.shape[0]
+        with torch.no_grad():
+            a, b = ours_fn(vae, values, offsets), reference(vae, values, offsets)
+            t_ours = timeit(lambda: ours_fn(vae, values, offsets), args.repeats)
+            t_ref = timeit(lambda: reference(vae, values, offsets), args.repeats)
+        print(f"{'inference':<10} {per_window:>10} {1e3 * t_ours:>9.2f} {1e3 * t_ref:>9.2f} {t_ref / t_ours:>6.1f}x "
+              f"{e / t_ours / 1e6:>12.2f} {rel(a, b):>13.1e} {'-':>10}")
+        (a, ga), (b, gb) = train(ours_fn, values, offsets), train(reference, values, offsets)
+        t_ours = timeit(lambda: train(ours_fn, values, offsets), args.repeats)
+        t_ref = timeit(lambda: train(reference, values, offsets), args.repeats)
+        grad = max(rel(x, y) for x, y in zip(ga, gb))
+        print(f"{'training':<10} {per_window:>10} {1e3 * t_ours:>9.2f} {1e3 * t_ref:>9.2f} {t_ref / t_ours:>6.1f}x "
+              f"{e / t_ours / 1e6:>12.2f} {rel(a, b):>13.1e} {grad:>10.1e}")
+
+
+if __name__ == "__main__":
+    main()
