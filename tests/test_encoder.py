@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import functools
 
+import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.envs import CatFrames, Compose, ExcludeTransform, SerialEnv, TransformedEnv, check_env_specs
@@ -13,9 +14,10 @@ from evrl.modules import EventVAE
 from evrl.transforms import EventEncoder, EventSimulator
 
 
-def _vae():
+def _vae(pool: str = "max"):
     torch.manual_seed(0)
-    return EventVAE(sensor_size=(12, 12), widths=(8, 16, 32), latent_dim=4).eval()
+    time_code = {} if pool == "max" else {"use_time": False}  # the sum pool has no time code
+    return EventVAE(sensor_size=(12, 12), widths=(8, 16, 32), latent_dim=4, pool=pool, **time_code).eval()
 
 
 def _transforms(vae):
@@ -24,8 +26,9 @@ def _transforms(vae):
                    ExcludeTransform("events", "pixels"))
 
 
-def test_latent_equals_the_vae_mean_on_steps_and_reset():
-    vae = _vae()
+@pytest.mark.parametrize("pool", ["max", "max_sum"])
+def test_latent_equals_the_vae_mean_on_steps_and_reset(pool):
+    vae = _vae(pool)
     env = TransformedEnv(MovingBarEnv(12, 12, seed=0), Compose(EventSimulator(0.2), EventEncoder(vae.encoder_module())))
     td = env.reset()
     assert torch.equal(td["latent"], vae.encode(*ev.empty(1), torch.zeros(1, 2))[0][0])  # no events at reset

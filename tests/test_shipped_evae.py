@@ -100,6 +100,20 @@ def test_the_mixed_window_evae_serves_every_rate_its_windows_cover():
         check_encoder_fits(evae_payload("shipped:evae_full_notime_200hz"), EnvConfig(control_hz=45.0), rep)
 
 
+def test_the_sum_pool_evae_serves_the_runs_that_ask_for_its_pool():
+    from evrl.rl.shipped_evae import shipped_evae
+
+    path = shipped_evae("evae_full_notime_mixed_sum").verified_path()
+    vae = EventVAE.load(path)
+    assert (vae.config.pool, vae.config.use_time, vae.config.target_blur_px) == ("max_sum", False, 2.0)
+    assert vae.config.extra["control_hz_range"] == [45.0, 400.0]
+    for hz in (45.0, 200.0):
+        assert find_shipped_evae(EVAEConfig(use_time=False, window="mixed", pool="max_sum", control_hz=hz)) == path
+    assert find_shipped_evae(EVAEConfig(use_time=False, window="mixed")).name == "evae_full_notime_mixed.pt"
+    with pytest.raises(ValueError, match=r"evae_full_notime_200hz \(pool: shipped 'max', run 'max_sum'\)"):
+        find_shipped_evae(EVAEConfig(use_time=False, pool="max_sum"), require=True)
+
+
 def test_export_records_the_rates_of_an_evae_trained_before_its_config_did(tmp_path):
     vae = EventVAE(sensor_size=(16, 16), widths=(4, 8, 8), extra={"threshold": 0.2, "control_hz": 200.0})
     vae.save(tmp_path / "last.pt", step=1, train_config={"window": "mixed", "mixed_hz": [400.0, 45.0]})
