@@ -1,4 +1,4 @@
-"""EventVAE: a real overfitting test, KL schedule, checkpoints, TensorDict interface, config checks, the max_sum pool."""
+"""EventVAE: a real overfitting test, KL schedule, checkpoints, TensorDict interface, config checks, max_sum pool."""
 from __future__ import annotations
 
 import dataclasses
