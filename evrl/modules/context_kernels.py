@@ -314,3 +314,23 @@ def segment_argmax(table: torch.Tensor, rows: torch.Tensor, t: torch.Tensor, off
     args = (table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), frequency.numpy(), use_time)
     _launch((_segment_argmax, _segment_argmax_parallel), args, (out.numpy(), arg.numpy()),
             rows.shape[0] * table.shape[1], out.shape[0], table.shape[1] // 2)
+
+
+@njit(fastmath=_FASTMATH, cache=True)
+def _segment_sum(table, rows, offsets, out):
+    for w in range(offsets.size - 1):
+        acc = out[w]
+        for e in range(offsets[w], offsets[w + 1]):
+            row = table[rows[e]]
+            for c in range(acc.size):  # contiguous rows: vectorised over the channels
+                acc[c] += row[c]
+
+
+def segment_sum(table: torch.Tensor, rows: torch.Tensor, offsets: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """``out[w] += sum_e table[rows[e]]`` over each window's events, in place (serial, one pass, no ``[E, C]``
+    intermediate): the inference half of the ``max_sum`` pool, on the ReLU of the code table.
+
+    ``table`` ``[R, C]`` and ``out`` ``[N, C]`` float32, contiguous, CPU; ``rows`` ``[E]`` int64 in ``[0, R)``;
+    ``offsets`` ``[N + 1]`` int64."""
+    _segment_sum(table.numpy(), rows.numpy(), offsets.numpy(), out.numpy())
+    return out

@@ -11,6 +11,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from evrl import events as ev
+from evrl.modules import context_kernels
 from evrl.modules.context import EventContextNetwork
 from evrl.transforms.frames import gaussian_blur
 
@@ -249,8 +250,9 @@ class EventVAE(nn.Module):
 
         Computed per distinct input, not per event: the features of the batch's distinct codes ``[U, C]``
         (differentiable) times the ``[N, U]`` sparse matrix of how often each window holds each code, so neither the
-        events' features nor their gradient is ever ``[E, C]``; in inference the histogram over all codes times the
-        ReLU of the network's whole table, kept while its weights are unchanged."""
+        events' features nor their gradient is ever ``[E, C]``. In inference the rows are those of the ReLU of the
+        network's whole table, kept while its weights are unchanged, summed per window by a numba kernel on the CPU
+        (:func:`~evrl.modules.context_kernels.segment_sum`; elsewhere the histogram over all codes times it)."""
         ctx = self.context
         n = offsets.numel() - 1
         codes = ctx.codes(values)  # raises, counting them, for events no code holds
@@ -265,8 +267,11 @@ class EventVAE(nn.Module):
         else:  # inference: the ReLU of the context network's whole table, kept while its weights are unchanged
             key = ctx._weights_key()
             if self._relu_table is None or self._relu_table[0] != key:
-                self._relu_table = (key, torch.relu(ctx.table("natural")))
+                self._relu_table = (key, torch.relu(ctx.table("natural")).contiguous())
             rows, column = self._relu_table[1], codes
+            if rows.device.type == "cpu" and rows.dtype == torch.float32:  # one fused pass over the events
+                return context_kernels.segment_sum(rows, codes, offsets.to(torch.int64).contiguous(),
+                                                   rows.new_zeros(n, ctx.out_features))
         pair, count = torch.unique(ev.segment_ids(offsets) * rows.shape[0] + column, return_counts=True)
         histogram = torch.sparse_coo_tensor(torch.stack([pair // rows.shape[0], pair % rows.shape[0]]),
                                             count.to(rows.dtype), (n, rows.shape[0]), is_coalesced=True,
