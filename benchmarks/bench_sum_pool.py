@@ -14,9 +14,9 @@ value) and of the gradients.
 from __future__ import annotations
 
 import argparse
-import time
 
 import torch
+from bench_encoder import rel, timeit  # benchmarks/ is the script's directory
 
 from evrl import events as ev
 from evrl.modules import EventVAE
@@ -34,18 +34,6 @@ def reference(vae: EventVAE, values: torch.Tensor, offsets: torch.Tensor) -> tor
     """Every event's features (after the ReLU, no time code), summed into its window's row."""
     feats = vae.context.event_features(values, torch.zeros(values.shape[0]))
     return feats.new_zeros(offsets.numel() - 1, feats.shape[1]).index_add_(0, ev.segment_ids(offsets), feats)
-
-
-def timeit(fn, repeats: int) -> float:
-    fn()
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        fn()
-    return (time.perf_counter() - t0) / repeats
-
-
-def rel(a: torch.Tensor, b: torch.Tensor) -> float:
-    return float((a - b).abs().max() / b.abs().max().clamp(min=1e-30))
 
 
 def main() -> None:

@@ -29,12 +29,9 @@ def override_keys(task_overrides: list[str]) -> list[str]:
     return [o.split("=", 1)[0].lstrip("+~") for o in task_overrides]
 
 
-def resolve_ppo_config(composed: DictConfig, task_overrides: list[str]) -> tuple[PPOBRPConfig, dict | None]:
-    """The run's typed config and, with ``resume``, the checkpoint it continues.
-
-    ``composed``: Hydra's config (defaults, groups and overrides); ``task_overrides``: the command line's
-    ``key=value`` strings. A resume takes the checkpoint's config, then the command line's keys from ``composed``.
-    """
+def _new_run_or_resume_path(composed: DictConfig):
+    """``(typed config, None)`` for a new run (its ``out`` a multirun job's own directory), or ``(None, path)`` of
+    the checkpoint file ``resume`` names (a ``ValueError`` if it is not a file)."""
     resume = composed.get("resume")
     if not resume:
         cfg = to_config(composed)
@@ -43,6 +40,18 @@ def resolve_ppo_config(composed: DictConfig, task_overrides: list[str]) -> tuple
     path = pathlib.Path(resume)
     if not path.is_file():
         raise ValueError(f"resume must be a checkpoint file (checkpoints/last.pt of a run), got {str(path)!r}.")
+    return None, path
+
+
+def resolve_ppo_config(composed: DictConfig, task_overrides: list[str]) -> tuple[PPOBRPConfig, dict | None]:
+    """The run's typed config and, with ``resume``, the checkpoint it continues.
+
+    ``composed``: Hydra's config (defaults, groups and overrides); ``task_overrides``: the command line's
+    ``key=value`` strings. A resume takes the checkpoint's config, then the command line's keys from ``composed``.
+    """
+    cfg, path = _new_run_or_resume_path(composed)
+    if path is None:
+        return cfg, None
     keys = [k for k in override_keys(task_overrides) if k != "resume"]
     keys = [g for k in keys for g in _KEYED_GROUPS.get(k, (k,))]
     groups = [k for k in keys if k in _GROUPS]
@@ -67,14 +76,9 @@ def resolve_train_evae_config(composed: DictConfig, task_overrides: list[str]) -
     is given); the command line may set ``evae.steps`` and the keys not saved (``logger.*``, ``threads``). Any other
     ``evae.*`` key given with a value other than the saved one is a ``ValueError`` naming both values (a key given
     with the saved value is accepted)."""
-    resume = composed.get("resume")
-    if not resume:
-        cfg = to_config(composed)
-        cfg.out = job_out(cfg.out)  # a multirun job's own directory (evrl.rl.sweeps)
+    cfg, path = _new_run_or_resume_path(composed)
+    if path is None:
         return cfg, None
-    path = pathlib.Path(resume)
-    if not path.is_file():
-        raise ValueError(f"resume must be a checkpoint file (checkpoints/last.pt of a run), got {str(path)!r}.")
     keys = [k for k in override_keys(task_overrides) if k != "resume"]
     if "preset" in keys:
         raise ValueError("resume continues a run with its saved config; preset= cannot change it (override single "
