@@ -1,4 +1,4 @@
-"""The ``max_sum`` pool's sum (``EventVAE.summed_features``) against a per-event reference, at the paper's widths.
+"""The ``max_sum`` pool's sum (``EventContextNetwork.sum_ragged``) against a per-event reference, at the paper's widths.
 
 Run: python benchmarks/bench_sum_pool.py [--threads 2] [--repeats 5]
 
@@ -52,7 +52,8 @@ def main() -> None:
         out.square().mean().backward()
         return out.detach(), [p.grad.clone() for p in params]
 
-    ours_fn = EventVAE.summed_features
+    def ours_fn(vae, values, offsets):
+        return vae.context.sum_ragged(values, offsets)
     print(f"threads={args.threads}, 64 windows a batch, widths (64, 128, 1024), 64x64 sensor with polarity")
     print(f"{'mode':<10} {'events/win':>10} {'ours ms':>9} {'ref ms':>9} {'ratio':>7} {'ours M ev/s':>12} "
           f"{'max rel diff':>13} {'grad diff':>10}")

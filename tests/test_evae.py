@@ -184,12 +184,12 @@ def _random_windows(n_windows=6, size=16, seed=0):
     return values, offsets, torch.tensor([[0.0, 1.0]] * n_windows, dtype=torch.float64)
 
 
-def test_the_summed_features_are_the_sum_of_every_event_s_features_with_their_gradient():
+def test_the_sum_pool_s_sums_are_the_sum_of_every_event_s_features_with_their_gradient():
     torch.manual_seed(0)
     values, offsets, _ = _random_windows()
     vae = EventVAE(sensor_size=(16, 16), widths=(8, 16, 32), use_time=False, pool="max_sum")
     mlp = vae.context.mlp
-    summed = vae.summed_features(values, offsets)
+    summed = vae.context.sum_ragged(values, offsets)
     grads = torch.autograd.grad((summed * torch.arange(32.0)).sum(), list(mlp.parameters()))
     # brute force: each event's features through the MLP, one event at a time, added to its window's row
     ref = torch.zeros(offsets.numel() - 1, 32)
@@ -200,7 +200,7 @@ def test_the_summed_features_are_the_sum_of_every_event_s_features_with_their_gr
     ref_grads = torch.autograd.grad((ref * torch.arange(32.0)).sum(), list(mlp.parameters()))
     assert torch.allclose(summed, ref, rtol=1e-5, atol=1e-5) and summed[1].eq(0).all()
     with torch.no_grad():  # inference reads the kept table: the same sums
-        assert torch.allclose(vae.summed_features(values, offsets), ref, rtol=1e-5, atol=1e-5)
+        assert torch.allclose(vae.context.sum_ragged(values, offsets), ref, rtol=1e-5, atol=1e-5)
     for g, r in zip(grads, ref_grads):
         assert torch.allclose(g, r, rtol=1e-4, atol=1e-4)
 
@@ -235,7 +235,9 @@ def test_max_sum_pool_is_refused_where_it_is_not_defined():
         EventVAEConfig(pool="max_sum", use_time=False, context_norm=False)
     vae = EventVAE(sensor_size=(16, 16), widths=(8, 16, 32), use_time=False, pool="max_sum")
     with pytest.raises(ValueError, match="outside the sensor_size"):
-        vae.summed_features(torch.tensor([[20.0, 1.0, 0.5, 1.0]]), torch.tensor([0, 1]))
+        vae.context.sum_ragged(torch.tensor([[20.0, 1.0, 0.5, 1.0]]), torch.tensor([0, 1]))
+    with pytest.raises(ValueError, match="without the time code"):
+        EventVAE(sensor_size=(16, 16), widths=(8, 16, 32)).context.sum_ragged(*_random_windows()[:2])
 
 
 def test_checkpoints_from_before_the_pool_existed_load_as_the_paper_s_max(tmp_path):

@@ -157,14 +157,19 @@ class EventContextNetwork(nn.Module):
         h = h[:e]
         return torch.relu(h) if relu else h
 
-    def forward_ragged(self, values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
-        """Contexts ``[N, C]`` of the ``N`` segments of a CSR table; ``window`` ``[N, 2]`` normalises time."""
+    def forward_ragged(self, values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor,
+                       with_sum: bool = False) -> torch.Tensor:
+        """Contexts ``[N, C]`` of the ``N`` segments of a CSR table; ``window`` ``[N, 2]`` normalises time.
+
+        ``with_sum``: ``[N, 2C]``, the max followed by :meth:`sum_ragged`'s sums (the events' codes found once)."""
         n = offsets.numel() - 1
         if window.shape != (n, 2):
             raise ValueError(f"window must be [{n}, 2] (t_start, t_end per segment), got {tuple(window.shape)}.")
         training = torch.is_grad_enabled() and any(p.requires_grad for p in self.mlp.parameters())
         if self.backend != "dense":
-            return self._table_contexts(values, offsets, window, training)
+            return self._table_contexts(values, offsets, window, training, with_sum)
+        if with_sum:
+            return torch.cat([self.forward_ragged(values, offsets, window), self.sum_ragged(values, offsets)], -1)
         t_norm = normalised_time(values, offsets, window.to(torch.float64))
         seg = ev.segment_ids(offsets)
         if not training:
@@ -239,12 +244,15 @@ class EventContextNetwork(nn.Module):
     def table(self, layout: str = "natural") -> torch.Tensor:
         """The whole table ``[num_codes, C]``, kept until a weight changes (call it to build it ahead of time).
 
-        ``layout="split"`` gives its columns as the CPU kernel reads them (sin channels, then cos channels)."""
+        ``layout="split"`` gives its columns as the CPU kernel reads them (sin channels, then cos channels);
+        ``layout="relu"`` the natural table after the final ReLU (the per-event features without time code)."""
         key = self._weights_key()
         if self._table is None or self._table[0] != key:
             self._table = (key, {})
         cache = self._table[1]
-        if layout not in cache:
+        if layout == "relu" and layout not in cache:
+            cache[layout] = torch.relu(self.table("natural")).contiguous()
+        elif layout not in cache:
             with torch.no_grad():
                 cache[layout] = torch.cat([self.rows(c, layout) for c in
                                            torch.arange(self.num_codes, device=self.scale.device).split(8192)])
@@ -265,27 +273,64 @@ class EventContextNetwork(nn.Module):
         with torch.no_grad():
             return self.rows(unique, layout), inverse
 
-    def _table_contexts(self, values, offsets, window, training: bool) -> torch.Tensor:
+    def _table_contexts(self, values, offsets, window, training: bool, with_sum: bool = False) -> torch.Tensor:
         n, c = offsets.numel() - 1, self.out_features
         if values.device.type != "cpu":
             codes = self.codes(values)
             t_norm = normalised_time(values, offsets, window.to(torch.float64))
             table, rows = self._lookup(codes, "natural", training)
-            return self._table_contexts_torch(table, rows, codes, offsets, t_norm, training)
-        k = kernels
-        offsets = offsets.to(torch.int64)
-        codes, t_norm, bad = k.prepare(values, offsets, window, self.sensor_size, self.use_polarity)
-        if bad:
-            self.codes(values)  # raises, naming what is wrong
-        table, rows = self._lookup(codes, "split", training)
-        out = values.new_zeros(n, c)
-        freq = self.time_code.frequency
-        if not training:
-            return k.segment_max(table, rows, t_norm, offsets, freq, self.use_time, out)
-        # training: the winners of the max, found by the kernel, and only their rows again with autograd
-        arg = torch.full((n, c), -1, dtype=torch.int64)
-        k.segment_argmax(table, rows, t_norm, offsets, freq, self.use_time, out, arg)
-        return self._winners_contexts(out, arg, codes)
+            out = self._table_contexts_torch(table, rows, codes, offsets, t_norm, training)
+        else:
+            k = kernels
+            offsets = offsets.to(torch.int64)
+            codes, t_norm, bad = k.prepare(values, offsets, window, self.sensor_size, self.use_polarity)
+            if bad:
+                self.codes(values)  # raises, naming what is wrong
+            table, rows = self._lookup(codes, "split", training)
+            out = values.new_zeros(n, c)
+            freq = self.time_code.frequency
+            if not training:
+                k.segment_max(table, rows, t_norm, offsets, freq, self.use_time, out)
+            else:  # the winners of the max, found by the kernel, and only their rows again with autograd
+                arg = torch.full((n, c), -1, dtype=torch.int64)
+                k.segment_argmax(table, rows, t_norm, offsets, freq, self.use_time, out, arg)
+                out = self._winners_contexts(out, arg, codes)
+        return torch.cat([out, self._sums(codes, offsets, training)], -1) if with_sum else out
+
+    # ------------------------------------------------------------------ the sum (EventVAE's max_sum pool)
+    def sum_ragged(self, values: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+        """The sum ``[N, C]`` over each window's events of their features after the final ReLU, without the time
+        code (a ``ValueError`` for a network with it: its features are per event, not per code).
+
+        Computed per distinct input, not per event: in training the features of the batch's distinct codes
+        ``[U, C]`` (differentiable) times the ``[N, U]`` sparse matrix of how often each window holds each code, so
+        neither the events' features nor their gradient is ever ``[E, C]``; in inference the rows of the kept
+        ``"relu"`` :meth:`table`, summed per window by a numba pass on the CPU
+        (:func:`~evrl.modules.context_kernels.segment_sum`; elsewhere the histogram over all codes times it)."""
+        training = torch.is_grad_enabled() and any(p.requires_grad for p in self.mlp.parameters())
+        return self._sums(self.codes(values), offsets, training)
+
+    def _sums(self, codes: torch.Tensor, offsets: torch.Tensor, training: bool) -> torch.Tensor:
+        if self.use_time:
+            raise ValueError("the sum of the per-event features is defined without the time code: build the "
+                             "network with use_time=False.")
+        n = offsets.numel() - 1
+        if n == 0 or codes.numel() == 0:  # no events: the sum's identity
+            return torch.zeros(n, self.out_features, device=codes.device)
+        if training or self.num_codes * self.out_features * 4 > self.table_bytes:
+            unique, column = torch.unique(codes, return_inverse=True)
+            with torch.set_grad_enabled(training):
+                rows = torch.relu(self.rows(unique))
+        else:
+            rows, column = self.table("relu"), codes
+            if rows.device.type == "cpu":  # one fused pass over the events
+                return kernels.segment_sum(rows, codes, offsets.to(torch.int64).contiguous(),
+                                           rows.new_zeros(n, self.out_features))
+        pair, count = torch.unique(ev.segment_ids(offsets) * rows.shape[0] + column, return_counts=True)
+        histogram = torch.sparse_coo_tensor(torch.stack([pair // rows.shape[0], pair % rows.shape[0]]),
+                                            count.to(rows.dtype), (n, rows.shape[0]), is_coalesced=True,
+                                            check_invariants=False)
+        return torch.sparse.mm(histogram, rows)
 
     def _table_contexts_torch(self, table, rows, codes, offsets, t_norm, training: bool) -> torch.Tensor:
         """The table path in torch ops (for CUDA and other devices): gather, time code, segment max."""

@@ -11,7 +11,6 @@ from torch import nn
 from torch.nn import functional as F
 
 from evrl import events as ev
-from evrl.modules import context_kernels
 from evrl.modules.context import EventContextNetwork
 from evrl.transforms.frames import gaussian_blur
 
@@ -213,7 +212,6 @@ class EventVAE(nn.Module):
                                      nn.Linear(c.decoder_hidden[0], c.decoder_hidden[1]), nn.ReLU(),
                                      nn.Linear(c.decoder_hidden[1], w * h))
         self.encoder_frozen = False
-        self._relu_table: tuple[tuple, torch.Tensor] | None = None  # (weights key, ReLU of the table): max_sum
 
     def freeze_encoder(self) -> EventVAE:
         """Keep the encoder (the context network and its head) as it is from now on: its weights get no gradient
@@ -237,46 +235,10 @@ class EventVAE(nn.Module):
 
     def encode(self, values: torch.Tensor, offsets: torch.Tensor, window: torch.Tensor):
         """``(mu, logvar)`` ``[N, latent]`` of the ``N`` windows of a CSR table."""
-        pooled = self.context.forward_ragged(values, offsets, window)
-        if self.config.pool == "max_sum":
-            pooled = torch.cat([pooled, self.summed_features(values, offsets)], -1)
+        pooled = self.context.forward_ragged(values, offsets, window, with_sum=self.config.pool == "max_sum")
         stats = self.encoder_head(pooled)
         mu, logvar = stats.chunk(2, -1)
         return mu, logvar.clamp(-20.0, 10.0)
-
-    def summed_features(self, values: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
-        """The sum ``[N, C]`` over each window's events of their features (the context network's, after its
-        ReLU, no time code): the ``max_sum`` pool's second half.
-
-        Computed per distinct input, not per event: the features of the batch's distinct codes ``[U, C]``
-        (differentiable) times the ``[N, U]`` sparse matrix of how often each window holds each code, so neither the
-        events' features nor their gradient is ever ``[E, C]``. In inference the rows are those of the ReLU of the
-        network's whole table, kept while its weights are unchanged, summed per window by a numba kernel on the CPU
-        (:func:`~evrl.modules.context_kernels.segment_sum`; elsewhere the histogram over all codes times it)."""
-        ctx = self.context
-        n = offsets.numel() - 1
-        codes = ctx.codes(values)  # raises, counting them, for events no code holds
-        if n == 0 or codes.numel() == 0:  # no events: the sum's identity
-            return values.new_zeros(n, ctx.out_features)
-        training = torch.is_grad_enabled() and any(p.requires_grad for p in ctx.mlp.parameters())
-        fits = ctx.num_codes * ctx.out_features * 4 <= ctx.table_bytes
-        if training or not fits:
-            unique, column = torch.unique(codes, return_inverse=True)
-            with torch.set_grad_enabled(training):
-                rows = torch.relu(ctx.rows(unique))
-        else:  # inference: the ReLU of the context network's whole table, kept while its weights are unchanged
-            key = ctx._weights_key()
-            if self._relu_table is None or self._relu_table[0] != key:
-                self._relu_table = (key, torch.relu(ctx.table("natural")).contiguous())
-            rows, column = self._relu_table[1], codes
-            if rows.device.type == "cpu" and rows.dtype == torch.float32:  # one fused pass over the events
-                return context_kernels.segment_sum(rows, codes, offsets.to(torch.int64).contiguous(),
-                                                   rows.new_zeros(n, ctx.out_features))
-        pair, count = torch.unique(ev.segment_ids(offsets) * rows.shape[0] + column, return_counts=True)
-        histogram = torch.sparse_coo_tensor(torch.stack([pair // rows.shape[0], pair % rows.shape[0]]),
-                                            count.to(rows.dtype), (n, rows.shape[0]), is_coalesced=True,
-                                            check_invariants=False)
-        return torch.sparse.mm(histogram, rows)
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         w, h = self.config.sensor_size
