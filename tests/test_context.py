@@ -286,6 +286,55 @@ def test_segment_max_kernel_equals_brute_force_for_every_window_length(parallel,
         assert torch.equal(out[w], want), w
 
 
+@pytest.mark.parametrize("parallel", [False, True])
+def test_segment_max_sum_kernel_equals_brute_force_for_every_window_length(parallel):
+    """The fused max and ReLU-sum (the max_sum pool's inference): windows of 0 to 9 events give exactly the
+    brute-force max (from the initial value) and the sum of the rows' ReLUs added in event order (the separate
+    sum kernel's result, bit for bit)."""
+    from evrl.modules import context_kernels as k
+
+    g = torch.Generator().manual_seed(6)
+    natural = torch.randn(11, 48, generator=g)
+    offsets = torch.cat([torch.zeros(1, dtype=torch.int64), torch.arange(10).cumsum(0)])
+    rows = torch.randint(0, 11, (int(offsets[-1]),), generator=g)
+    table = k.split_pairs(natural).contiguous()
+    out, sums = torch.full((10, 48), -0.5), torch.full((10, 48), 0.25)
+    args = (table.numpy(), rows.numpy(), offsets.numpy())
+    if parallel:  # three channel blocks a window, two threads' strided shares
+        k._segment_max_sum_parallel(*args, 3, out.numpy(), sums.numpy(), 2)
+    else:
+        k._segment_max_sum(*args, 1, out.numpy(), sums.numpy(), 0, 1)
+    relu = natural.relu()
+    for w in range(10):
+        lo, hi = int(offsets[w]), int(offsets[w + 1])
+        want = torch.full((48,), -0.5) if hi == lo else natural[rows[lo:hi]].max(0).values.clamp(min=-0.5)
+        total = torch.full((48,), 0.25)
+        for e in range(lo, hi):  # one event at a time, in order
+            total = total + relu[rows[e]]
+        assert torch.equal(out[w], want) and torch.equal(sums[w], total), w
+    assert torch.equal(sums, k.segment_sum(relu.contiguous(), rows, offsets, torch.full((10, 48), 0.25)))
+
+
+def test_fused_max_sum_inference_equals_the_max_and_the_sum_apart():
+    """forward_ragged(with_sum=True) in inference (one fused pass) against the max pool and sum_ragged called
+    apart, on one and two threads (above PARALLEL_WORK)."""
+    net = _net(use_time=False)
+    values, offsets, window = _table([0, 1, 5, 300, 35_000, 77])
+    from evrl.modules import context_kernels as k
+    assert values.shape[0] * 64 >= k.PARALLEL_WORK  # two threads take the parallel kernel
+    before = torch.get_num_threads()
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            with torch.no_grad():
+                fused = net.forward_ragged(values, offsets, window, with_sum=True)
+                apart = torch.cat([net.forward_ragged(values, offsets, window), net.sum_ragged(values, offsets)], -1)
+            assert fused.shape == (6, 128) and torch.allclose(fused, apart, rtol=1e-6, atol=1e-5)
+            assert fused[0].eq(0).all() and fused[4, 64:].gt(0).any()
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_segment_max_on_two_threads_equals_one_thread():
     """Above PARALLEL_WORK at two torch threads the jobs run on numba's pool, a strided share per thread: the same
     maxima and winners, bit for bit, as on one thread, for one window (split by channel blocks) and for many."""

@@ -161,7 +161,9 @@ class EventContextNetwork(nn.Module):
                        with_sum: bool = False) -> torch.Tensor:
         """Contexts ``[N, C]`` of the ``N`` segments of a CSR table; ``window`` ``[N, 2]`` normalises time.
 
-        ``with_sum``: ``[N, 2C]``, the max followed by :meth:`sum_ragged`'s sums (the events' codes found once)."""
+        ``with_sum``: ``[N, 2C]``, the max followed by :meth:`sum_ragged`'s sums (the events' codes found once; in
+        inference on the CPU both in one pass over the events' table rows,
+        :func:`~evrl.modules.context_kernels.segment_max_sum`)."""
         n = offsets.numel() - 1
         if window.shape != (n, 2):
             raise ValueError(f"window must be [{n}, 2] (t_start, t_end per segment), got {tuple(window.shape)}.")
@@ -289,6 +291,10 @@ class EventContextNetwork(nn.Module):
             table, rows = self._lookup(codes, "split", training)
             out = values.new_zeros(n, c)
             freq = self.time_code.frequency
+            if not training and with_sum and not self.use_time:  # the max and the sum in one pass over the rows
+                sums = values.new_zeros(n, c)
+                k.segment_max_sum(table, rows, offsets, out, sums)
+                return torch.cat([out, sums], -1)
             if not training:
                 k.segment_max(table, rows, t_norm, offsets, freq, self.use_time, out)
             else:  # the winners of the max, found by the kernel, and only their rows again with autograd

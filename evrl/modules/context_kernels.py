@@ -1,4 +1,5 @@
-"""Numba CPU kernels of the fast context path: a segment max of ``table[row] + time code`` over events.
+"""Numba CPU kernels of the fast context path: a segment max of ``table[row] + time code`` over events (and, for
+the ``max_sum`` pool without time code, that max and the sum of the rows' ReLUs in one pass).
 
 The context network's per-event feature before its final ReLU is ``A[code] + te(t)``: ``A`` depends on the
 event's discrete ``(x, y[, p])`` alone (a table, computed once per weight update), ``te`` is the sinusoidal
@@ -314,6 +315,68 @@ def segment_argmax(table: torch.Tensor, rows: torch.Tensor, t: torch.Tensor, off
     args = (table.numpy(), rows.numpy(), t.numpy(), offsets.numpy(), frequency.numpy(), use_time)
     _launch((_segment_argmax, _segment_argmax_parallel), args, (out.numpy(), arg.numpy()),
             rows.shape[0] * table.shape[1], out.shape[0], table.shape[1] // 2)
+
+
+# The max_sum pool at inference (no time code): the max of each window's rows and the sum of their ReLUs in the same
+# pass, so each event's row is read from memory once (the rows are 4 KB at the paper's width, gathered at random:
+# the sum on its own, a second pass over a second table, cost about twice the max). The same jobs, layout and four
+# events a pass as _segment_max; the sums add each window's events in their order, one at a time (no reassociation),
+# as _segment_sum does.
+@njit(fastmath=_FASTMATH, cache=True)
+def _segment_max_sum(table, rows, offsets, blocks, out, sums, first, stride):
+    """Jobs ``first, first + stride, ...`` of :func:`segment_max_sum` (``blocks`` channel blocks a window)."""
+    half = table.shape[1] // 2
+    size = (half + blocks - 1) // blocks
+    zero = _F(0.0)
+    for job in range(first, (offsets.size - 1) * blocks, stride):
+        w = job // blocks
+        a = (job % blocks) * size
+        b = min(a + size, half)
+        n = b - a
+        acc_s, acc_c = out[w, 2 * a:2 * b:2].copy(), out[w, 2 * a + 1:2 * b:2].copy()
+        sum_s, sum_c = sums[w, 2 * a:2 * b:2].copy(), sums[w, 2 * a + 1:2 * b:2].copy()
+        e, end = offsets[w], offsets[w + 1]
+        while e + 4 <= end:
+            r0, r1, r2, r3 = rows[e], rows[e + 1], rows[e + 2], rows[e + 3]
+            s0, s1, s2, s3 = table[r0, a:b], table[r1, a:b], table[r2, a:b], table[r3, a:b]
+            c0, c1 = table[r0, half + a:half + b], table[r1, half + a:half + b]
+            c2, c3 = table[r2, half + a:half + b], table[r3, half + a:half + b]
+            for i in range(n):
+                acc_s[i] = max(max(acc_s[i], max(s0[i], s1[i])), max(s2[i], s3[i]))
+                acc_c[i] = max(max(acc_c[i], max(c0[i], c1[i])), max(c2[i], c3[i]))
+                sum_s[i] = (((sum_s[i] + max(s0[i], zero)) + max(s1[i], zero)) + max(s2[i], zero)) + max(s3[i], zero)
+                sum_c[i] = (((sum_c[i] + max(c0[i], zero)) + max(c1[i], zero)) + max(c2[i], zero)) + max(c3[i], zero)
+            e += 4
+        while e < end:
+            row_s, row_c = table[rows[e], a:b], table[rows[e], half + a:half + b]
+            for i in range(n):
+                acc_s[i] = max(acc_s[i], row_s[i])
+                acc_c[i] = max(acc_c[i], row_c[i])
+                sum_s[i] += max(row_s[i], zero)
+                sum_c[i] += max(row_c[i], zero)
+            e += 1
+        out[w, 2 * a:2 * b:2] = acc_s
+        out[w, 2 * a + 1:2 * b:2] = acc_c
+        sums[w, 2 * a:2 * b:2] = sum_s
+        sums[w, 2 * a + 1:2 * b:2] = sum_c
+
+
+@njit(parallel=True, fastmath=_FASTMATH, cache=True)
+def _segment_max_sum_parallel(table, rows, offsets, blocks, out, sums, threads):
+    for i in prange(threads):
+        _segment_max_sum(table, rows, offsets, blocks, out, sums, i, threads)
+
+
+def segment_max_sum(table: torch.Tensor, rows: torch.Tensor, offsets: torch.Tensor, out: torch.Tensor,
+                    sums: torch.Tensor) -> None:
+    """``out[w] = max(out[w], max_e table[rows[e]])`` and ``sums[w] += sum_e relu(table[rows[e]])`` over each
+    window's events, in place and in one pass: the ``max_sum`` pool's inference without a time code.
+
+    ``table`` ``[R, C]`` in the split-pairs layout; ``out`` and ``sums`` ``[N, C]`` (natural layout), float32,
+    contiguous, CPU; ``rows`` ``[E]`` int64 in ``[0, R)``; ``offsets`` ``[N + 1]`` int64. Parallel as
+    :func:`segment_max`; the sums are the same at any thread count (each window's events are added in order)."""
+    _launch((_segment_max_sum, _segment_max_sum_parallel), (table.numpy(), rows.numpy(), offsets.numpy()),
+            (out.numpy(), sums.numpy()), rows.shape[0] * table.shape[1], out.shape[0], table.shape[1] // 2)
 
 
 @njit(fastmath=_FASTMATH, cache=True)
