@@ -9,8 +9,9 @@ window-by-code histogram times the features of the batch's distinct codes; in in
 of the rows of the kept ReLU of the whole code table) against the
 reference (every event's features through the MLP, added into its window's row with ``index_add_``), in the same
 run: ms per call, events/s, their ratio, and the largest difference of the two results (relative to the largest
-value) and of the gradients. Then the whole pool in inference (the max and the sum, as an encode runs it): the two
-in one pass over the events' rows against the two passes apart, beside the max alone.
+value) and of the gradients. Then the whole pool (the max and the sum, as an encode and a training step run it):
+the two together (in inference one pass over the events' rows; in training the distinct codes' features once)
+against the two apart, beside the max alone.
 """
 from __future__ import annotations
 
@@ -74,26 +75,38 @@ def main() -> None:
         print(f"{'training':<10} {per_window:>10} {1e3 * t_ours:>9.2f} {1e3 * t_ref:>9.2f} {t_ref / t_ours:>6.1f}x "
               f"{e / t_ours / 1e6:>12.2f} {rel(a, b):>13.1e} {grad:>10.1e}")
 
-    # The whole pool in inference, as an encode runs it: the max and the sum in one pass over the events' table
-    # rows (forward_ragged(with_sum=True)) against the two passes apart (the max kernel, then the sum kernel over
-    # the ReLU table), beside the max alone (the paper's pool). One window of 1,000 events is a 45 Hz encode.
+    # The whole pool, as an encode and a training step run it: the max and the sum together
+    # (forward_ragged(with_sum=True): in inference one pass over the events' table rows; in training the distinct
+    # codes' features once for both halves) against the two apart (the max pool's path, then sum_ragged), beside
+    # the max alone (the paper's pool). One window of 1,000 events is a 45 Hz encode.
     net = vae.context
-    print("\nthe pool in inference: max and sum fused (ours) against the two passes apart; the max alone beside")
-    print(f"{'windows':>7} {'events/win':>10} {'fused ms':>9} {'apart ms':>9} {'ratio':>7} {'max-only ms':>12} "
-          f"{'ours M ev/s':>12} {'max rel diff':>13}")
-    for n_windows, per_window in ((1, 1000), (64, 100), (64, 500), (64, 2000)):
+    print("\nthe whole pool: max and sum together (ours) against the two apart; the max alone beside")
+    print(f"{'mode':<10} {'windows':>7} {'events/win':>10} {'together ms':>12} {'apart ms':>9} {'ratio':>7} "
+          f"{'max-only ms':>12} {'ours M ev/s':>12} {'max rel diff':>13}")
+    for mode, n_windows, per_window in (("inference", 1, 1000), ("inference", 64, 100), ("inference", 64, 500),
+                                        ("inference", 64, 2000), ("training", 64, 500), ("training", 64, 2000)):
         values, offsets = windows(n_windows, per_window)
         window = torch.tensor([[0.0, 1.0]] * n_windows, dtype=torch.float64)
 
-        def apart():
+        def together(vae, values, offsets):
+            return net.forward_ragged(values, offsets, window, with_sum=True)
+
+        def apart(vae, values, offsets):
             return torch.cat([net.forward_ragged(values, offsets, window), net.sum_ragged(values, offsets)], -1)
-        with torch.no_grad():
-            a, b = net.forward_ragged(values, offsets, window, with_sum=True), apart()
-            t_fused = timeit(lambda: net.forward_ragged(values, offsets, window, with_sum=True), 5 * args.repeats)
-            t_apart = timeit(apart, 5 * args.repeats)
-            t_max = timeit(lambda: net.forward_ragged(values, offsets, window), 5 * args.repeats)
-        print(f"{n_windows:>7} {per_window:>10} {1e3 * t_fused:>9.2f} {1e3 * t_apart:>9.2f} {t_apart / t_fused:>6.1f}x "
-              f"{1e3 * t_max:>12.2f} {values.shape[0] / t_fused / 1e6:>12.2f} {rel(a, b):>13.1e}")
+
+        def max_only(vae, values, offsets):
+            return net.forward_ragged(values, offsets, window)
+        if mode == "inference":
+            run, repeats = (lambda fn: fn(vae, values, offsets)), 5 * args.repeats
+        else:
+            run, repeats = (lambda fn: train(fn, values, offsets)[0]), args.repeats
+        with torch.set_grad_enabled(mode == "training"):
+            a, b = run(together), run(apart)
+            t_ours, t_apart = timeit(lambda: run(together), repeats), timeit(lambda: run(apart), repeats)
+            t_max = timeit(lambda: run(max_only), repeats)
+        print(f"{mode:<10} {n_windows:>7} {per_window:>10} {1e3 * t_ours:>12.2f} {1e3 * t_apart:>9.2f} "
+              f"{t_apart / t_ours:>6.1f}x {1e3 * t_max:>12.2f} {values.shape[0] / t_ours / 1e6:>12.2f} "
+              f"{rel(a, b):>13.1e}")
 
 
 if __name__ == "__main__":

@@ -335,6 +335,35 @@ def test_fused_max_sum_inference_equals_the_max_and_the_sum_apart():
         torch.set_num_threads(before)
 
 
+def test_max_sum_training_pass_equals_the_dense_reference_with_its_gradients():
+    """The max_sum pool's training pass (the distinct codes' features once, for the max's winners and the sum)
+    against the dense path's max beside every event's features summed, at the paper's width: values and gradients;
+    its values are the inference pass's."""
+    net = _paper_net(use_time=False)
+    values, offsets, window = _paper_events([40, 25, 0, 60, 1], seed=3)
+    values = torch.cat([values, values[:7]])  # repeated inputs: the sum counts them, the max does not
+    offsets = torch.cat([offsets[:-1], offsets[-1:] + 7])
+    seg = ev.segment_ids(offsets)
+    grads, ctx = {}, {}
+    for backend in ("dense", "table"):
+        net.backend = backend
+        net.zero_grad(set_to_none=True)
+        if backend == "dense":  # the reference: the dense max, and every event's features added to its window's row
+            feats = net.event_features(values, torch.zeros(values.shape[0]))
+            summed = feats.new_zeros(5, 1024).index_add(0, seg, feats)
+            ctx[backend] = torch.cat([net.forward_ragged(values, offsets, window), summed], -1)
+        else:
+            ctx[backend] = net.forward_ragged(values, offsets, window, with_sum=True)
+        (ctx[backend] * torch.linspace(-1, 1, 2048)).sum().backward()
+        grads[backend] = [p.grad.clone() for p in net.mlp.parameters()]
+    assert ctx["table"].shape == (5, 2048) and ctx["table"].requires_grad and ctx["table"][2].eq(0).all()
+    assert _close(ctx["table"].detach(), ctx["dense"].detach())
+    for g_table, g_dense in zip(grads["table"], grads["dense"]):
+        assert float((g_table - g_dense).norm() / g_dense.norm()) < 1e-5
+    with torch.no_grad():
+        assert _close(net.forward_ragged(values, offsets, window, with_sum=True), ctx["table"].detach())
+
+
 def test_segment_max_on_two_threads_equals_one_thread():
     """Above PARALLEL_WORK at two torch threads the jobs run on numba's pool, a strided share per thread: the same
     maxima and winners, bit for bit, as on one thread, for one window (split by channel blocks) and for many."""

@@ -184,7 +184,11 @@ def _random_windows(n_windows=6, size=16, seed=0):
     return values, offsets, torch.tensor([[0.0, 1.0]] * n_windows, dtype=torch.float64)
 
 
-def test_the_sum_pool_s_sums_are_the_sum_of_every_event_s_features_with_their_gradient():
+@pytest.mark.parametrize("histogram", ["dense", "sparse"])
+def test_the_sum_pool_s_sums_are_the_sum_of_every_event_s_features_with_their_gradient(histogram, monkeypatch):
+    from evrl.modules import context
+    if histogram == "sparse":  # the window-by-code histogram as a sparse matrix, as for large batches
+        monkeypatch.setattr(context, "_DENSE_HISTOGRAM_NUMEL", 0)
     torch.manual_seed(0)
     values, offsets, _ = _random_windows()
     vae = EventVAE(sensor_size=(16, 16), widths=(8, 16, 32), use_time=False, pool="max_sum")

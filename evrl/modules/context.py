@@ -13,6 +13,8 @@ from evrl.transforms._common import check_positive_int
 from evrl.transforms.frames import normalised_time
 
 _MIN_ROWS = 16
+# The max_sum pool's window-by-code histogram is a dense matrix up to this many entries (64 MB in float32).
+_DENSE_HISTOGRAM_NUMEL = 2 ** 24
 
 
 BACKENDS = ("auto", "table", "dense")
@@ -288,6 +290,8 @@ class EventContextNetwork(nn.Module):
             codes, t_norm, bad = k.prepare(values, offsets, window, self.sensor_size, self.use_polarity)
             if bad:
                 self.codes(values)  # raises, naming what is wrong
+            if training and with_sum and not self.use_time:
+                return self._max_sum_training(codes, offsets, t_norm)
             table, rows = self._lookup(codes, "split", training)
             out = values.new_zeros(n, c)
             freq = self.time_code.frequency
@@ -302,6 +306,25 @@ class EventContextNetwork(nn.Module):
                 k.segment_argmax(table, rows, t_norm, offsets, freq, self.use_time, out, arg)
                 out = self._winners_contexts(out, arg, codes)
         return torch.cat([out, self._sums(codes, offsets, training)], -1) if with_sum else out
+
+    def _max_sum_training(self, codes: torch.Tensor, offsets: torch.Tensor, t_norm: torch.Tensor) -> torch.Tensor:
+        """Training of the ``max_sum`` pool without time code (CPU): the batch's distinct codes' pre-activations
+        ``[U, C]``, computed once with autograd, serve both halves. The kernel finds each (window, channel)'s
+        winning event in their detached copy; the max is the gather of the winners' entries (zero, with no
+        gradient, where none beat the final ReLU's 0), the sum the window-by-code histogram times their ReLU.
+        The same values and gradients as the max's winners pass beside :meth:`sum_ragged`, for one MLP forward
+        and backward instead of three passes over the codes (test_context)."""
+        n, c = offsets.numel() - 1, self.out_features
+        if n == 0 or codes.numel() == 0:
+            return torch.zeros(n, 2 * c, device=codes.device)
+        unique, inverse = torch.unique(codes, return_inverse=True)
+        pre = self.rows(unique)
+        out, arg = pre.new_zeros(n, c), torch.full((n, c), -1, dtype=torch.int64)
+        kernels.segment_argmax(kernels.split_pairs(pre.detach()).contiguous(), inverse, t_norm, offsets,
+                               self.time_code.frequency, False, out, arg)
+        won = arg >= 0
+        maxed = torch.where(won, pre.gather(0, inverse[arg.clamp(min=0)]), pre.new_zeros(()))
+        return torch.cat([maxed, self._histogram_sum(torch.relu(pre), inverse, offsets)], -1)
 
     # ------------------------------------------------------------------ the sum (EventVAE's max_sum pool)
     def sum_ragged(self, values: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
@@ -332,7 +355,18 @@ class EventContextNetwork(nn.Module):
             if rows.device.type == "cpu":  # one fused pass over the events
                 return kernels.segment_sum(rows, codes, offsets.to(torch.int64).contiguous(),
                                            rows.new_zeros(n, self.out_features))
-        pair, count = torch.unique(ev.segment_ids(offsets) * rows.shape[0] + column, return_counts=True)
+        return self._histogram_sum(rows, column, offsets)
+
+    @staticmethod
+    def _histogram_sum(rows: torch.Tensor, column: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+        """``[N, C]``: the ``[N, R]`` matrix of how often each window's events hold each row (``column`` ``[E]``)
+        times ``rows`` ``[R, C]`` (differentiable in ``rows``). Dense when it is small and at least 1/16 full (a
+        training batch of 64 windows: ~0.2 full; a dense matmul there ran ~10x the sparse one's rate), else
+        sparse."""
+        n, r = offsets.numel() - 1, rows.shape[0]
+        pair, count = torch.unique(ev.segment_ids(offsets) * r + column, return_counts=True)
+        if n * r <= min(_DENSE_HISTOGRAM_NUMEL, 16 * pair.numel()):
+            return rows.new_zeros(n * r).index_put_((pair,), count.to(rows.dtype)).view(n, r) @ rows
         histogram = torch.sparse_coo_tensor(torch.stack([pair // rows.shape[0], pair % rows.shape[0]]),
                                             count.to(rows.dtype), (n, rows.shape[0]), is_coalesced=True,
                                             check_invariants=False)
