@@ -4,7 +4,7 @@ Run: python benchmarks/bench_sum_pool.py [--threads 2] [--repeats 5]
 
 For batches of 64 windows of 100, 500 and 2000 events on a 64x64 sensor with polarity (random events, so nearly
 every one of the 8,192 codes is in use at 2000 a window: the worst case for the distinct-code path; flight data
-uses fewer), in inference and in training (forward + backward of a loss on the sums): ours (the sparse
+uses fewer), in inference and in training (forward + backward of a loss on the sums): ours (the
 window-by-code histogram times the features of the batch's distinct codes; in inference, the numba sum per window
 of the rows of the kept ReLU of the whole code table) against the
 reference (every event's features through the MLP, added into its window's row with ``index_add_``), in the same

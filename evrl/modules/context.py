@@ -332,7 +332,7 @@ class EventContextNetwork(nn.Module):
         code (a ``ValueError`` for a network with it: its features are per event, not per code).
 
         Computed per distinct input, not per event: in training the features of the batch's distinct codes
-        ``[U, C]`` (differentiable) times the ``[N, U]`` sparse matrix of how often each window holds each code, so
+        ``[U, C]`` (differentiable) times the ``[N, U]`` matrix (dense or sparse) of how often each window holds each code, so
         neither the events' features nor their gradient is ever ``[E, C]``; in inference the rows of the kept
         ``"relu"`` :meth:`table`, summed per window by a numba pass on the CPU
         (:func:`~evrl.modules.context_kernels.segment_sum`; elsewhere the histogram over all codes times it)."""
@@ -361,8 +361,8 @@ class EventContextNetwork(nn.Module):
     def _histogram_sum(rows: torch.Tensor, column: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
         """``[N, C]``: the ``[N, R]`` matrix of how often each window's events hold each row (``column`` ``[E]``)
         times ``rows`` ``[R, C]`` (differentiable in ``rows``). Dense when it is small and at least 1/16 full (a
-        training batch of 64 windows: ~0.2 full; a dense matmul there ran ~10x the sparse one's rate), else
-        sparse."""
+        training batch of 64 windows of flight-like events: ~0.2 full, its forward and backward ~3x faster dense
+        than sparse), else sparse."""
         n, r = offsets.numel() - 1, rows.shape[0]
         pair, count = torch.unique(ev.segment_ids(offsets) * r + column, return_counts=True)
         if n * r <= min(_DENSE_HISTOGRAM_NUMEL, 16 * pair.numel()):
