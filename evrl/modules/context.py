@@ -332,8 +332,9 @@ class EventContextNetwork(nn.Module):
         code (a ``ValueError`` for a network with it: its features are per event, not per code).
 
         Computed per distinct input, not per event: in training the features of the batch's distinct codes
-        ``[U, C]`` (differentiable) times the ``[N, U]`` matrix (dense or sparse) of how often each window holds each code, so
-        neither the events' features nor their gradient is ever ``[E, C]``; in inference the rows of the kept
+        ``[U, C]`` (differentiable) times the ``[N, U]`` matrix (dense or sparse) of how often each window holds
+        each code, so neither the events' features nor their gradient is ever ``[E, C]``; in inference the rows of
+        the kept
         ``"relu"`` :meth:`table`, summed per window by a numba pass on the CPU
         (:func:`~evrl.modules.context_kernels.segment_sum`; elsewhere the histogram over all codes times it)."""
         training = torch.is_grad_enabled() and any(p.requires_grad for p in self.mlp.parameters())
