@@ -334,9 +334,9 @@ class EventContextNetwork(nn.Module):
         Computed per distinct input, not per event: in training the features of the batch's distinct codes
         ``[U, C]`` (differentiable) times the ``[N, U]`` matrix (dense or sparse) of how often each window holds
         each code, so neither the events' features nor their gradient is ever ``[E, C]``; in inference the rows of
-        the kept
-        ``"relu"`` :meth:`table`, summed per window by a numba pass on the CPU
-        (:func:`~evrl.modules.context_kernels.segment_sum`; elsewhere the histogram over all codes times it)."""
+        the kept ``"relu"`` :meth:`table`, summed per window by a numba pass on the CPU
+        (:func:`~evrl.modules.context_kernels.segment_sum`; elsewhere the histogram over all codes times it).
+        :meth:`forward_ragged` with ``with_sum=True`` gives the same sums beside the max, from one pass."""
         training = torch.is_grad_enabled() and any(p.requires_grad for p in self.mlp.parameters())
         return self._sums(self.codes(values), offsets, training)
 
