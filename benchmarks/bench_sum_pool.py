@@ -49,6 +49,9 @@ def main() -> None:
     params = list(vae.context.mlp.parameters())
 
     def train(fn, values, offsets):
+        with torch.no_grad():  # a new version of every weight, as after an optimiser step: no kept table is reused
+            for p in params:
+                p.mul_(1.0)
         vae.zero_grad(set_to_none=True)
         out = fn(vae, values, offsets)
         out.square().mean().backward()

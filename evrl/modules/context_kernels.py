@@ -100,18 +100,30 @@ def _four(table, rows, t, e, a, b, half):
             table[r3, half + a:half + b], t[e], t[e + 1], t[e + 2], t[e + 3])
 
 
+@njit(inline="always")
+def _block(job, blocks, half):
+    """Job ``job``'s window ``w`` and channel block ``[a, b)`` (of each half of the split layout), ``blocks``
+    blocks of ``half`` channels a window."""
+    size = (half + blocks - 1) // blocks
+    a = (job % blocks) * size
+    return job // blocks, a, min(a + size, half)
+
+
+@njit(inline="always")
+def _load(x, w, a, b):
+    """Copies of row ``w``'s channels of block ``[a, b)`` in the natural layout: the sin ones, then the cos ones."""
+    return x[w, 2 * a:2 * b:2].copy(), x[w, 2 * a + 1:2 * b:2].copy()
+
+
 @njit(fastmath=_FASTMATH, cache=True)
 def _segment_max(table, rows, t, offsets, frequency, use_time, blocks, out, first, stride):
     """Jobs ``first, first + stride, ...`` of the segment max, job ``j`` being window ``j // blocks``'s channel
     block ``j % blocks``: all of them serially (``0, 1``), or one thread's share in :func:`_segment_max_parallel`."""
     half = table.shape[1] // 2
-    size = (half + blocks - 1) // blocks
     for job in range(first, (offsets.size - 1) * blocks, stride):
-        w = job // blocks
-        a = (job % blocks) * size
-        b = min(a + size, half)
+        w, a, b = _block(job, blocks, half)
         n = b - a
-        acc_s, acc_c = out[w, 2 * a:2 * b:2].copy(), out[w, 2 * a + 1:2 * b:2].copy()
+        acc_s, acc_c = _load(out, w, a, b)
         freq = frequency[a:b]
         e, end = offsets[w], offsets[w + 1]
         while e + 4 <= end:
@@ -182,14 +194,11 @@ def _keep(acc, arg, i, value, event):
 def _segment_argmax(table, rows, t, offsets, frequency, use_time, blocks, out, arg, first, stride):
     """:func:`_segment_max`'s jobs that also record the winners in ``arg``."""
     half = table.shape[1] // 2
-    size = (half + blocks - 1) // blocks
     zero = _F(0.0)
     for job in range(first, (offsets.size - 1) * blocks, stride):
-        w = job // blocks
-        a = (job % blocks) * size
-        b = min(a + size, half)
+        w, a, b = _block(job, blocks, half)
         n = b - a
-        acc_s, acc_c = out[w, 2 * a:2 * b:2].copy(), out[w, 2 * a + 1:2 * b:2].copy()
+        acc_s, acc_c = _load(out, w, a, b)
         arg_s, arg_c = np.empty(n, np.int32), np.empty(n, np.int32)
         for i in range(n):
             arg_s[i], arg_c[i] = arg[w, 2 * (a + i)], arg[w, 2 * (a + i) + 1]
@@ -326,15 +335,11 @@ def segment_argmax(table: torch.Tensor, rows: torch.Tensor, t: torch.Tensor, off
 def _segment_max_sum(table, rows, offsets, blocks, out, sums, first, stride):
     """Jobs ``first, first + stride, ...`` of :func:`segment_max_sum` (``blocks`` channel blocks a window)."""
     half = table.shape[1] // 2
-    size = (half + blocks - 1) // blocks
-    zero = _F(0.0)
     for job in range(first, (offsets.size - 1) * blocks, stride):
-        w = job // blocks
-        a = (job % blocks) * size
-        b = min(a + size, half)
-        n = b - a
-        acc_s, acc_c = out[w, 2 * a:2 * b:2].copy(), out[w, 2 * a + 1:2 * b:2].copy()
-        sum_s, sum_c = sums[w, 2 * a:2 * b:2].copy(), sums[w, 2 * a + 1:2 * b:2].copy()
+        w, a, b = _block(job, blocks, half)
+        acc_s, acc_c = _load(out, w, a, b)
+        sum_s, sum_c = _load(sums, w, a, b)
+        n, zero = b - a, _F(0.0)
         e, end = offsets[w], offsets[w + 1]
         while e + 4 <= end:
             r0, r1, r2, r3 = rows[e], rows[e + 1], rows[e + 2], rows[e + 3]
