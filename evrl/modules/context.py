@@ -163,9 +163,10 @@ class EventContextNetwork(nn.Module):
                        with_sum: bool = False) -> torch.Tensor:
         """Contexts ``[N, C]`` of the ``N`` segments of a CSR table; ``window`` ``[N, 2]`` normalises time.
 
-        ``with_sum``: ``[N, 2C]``, the max followed by :meth:`sum_ragged`'s sums (the events' codes found once; in
-        inference on the CPU both in one pass over the events' table rows,
-        :func:`~evrl.modules.context_kernels.segment_max_sum`)."""
+        ``with_sum``: ``[N, 2C]``, the max followed by :meth:`sum_ragged`'s sums (the events' codes found once; on
+        the CPU, in inference both in one pass over the events' table rows,
+        :func:`~evrl.modules.context_kernels.segment_max_sum`, in training both from one MLP pass over the batch's
+        distinct codes)."""
         n = offsets.numel() - 1
         if window.shape != (n, 2):
             raise ValueError(f"window must be [{n}, 2] (t_start, t_end per segment), got {tuple(window.shape)}.")
