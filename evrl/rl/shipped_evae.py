@@ -95,8 +95,8 @@ SHIPPED_EVAES: tuple[ShippedEVAE, ...] = (
         sha256="48a294d90efbe53e9fcb171bbf84411663d6a3d2631d0e082c0c4fd383f1cb74",
         # the max_sum pool (the max beside the sum of the per-event features) on the 2 px event density, mixed
         # windows, 10,000 steps, seed 0: it meets both of issue 21's targets at 45 Hz (over four pretraining seeds
-        # poles read 0.49-0.56, two under 0.5; docs/results/evae.md, points 9-10); a run gets it with evae.window=mixed evae.pool=max_sum, or
-        # representation.evae=shipped:evae_full_notime_mixed_sum. Trained on the flights of the default collection
+        # poles read 0.49-0.56, two under 0.5; docs/results/evae.md, points 9-10); a run gets it with
+        # evae.window=mixed evae.pool=max_sum, or representation.evae=shipped:evae_full_notime_mixed_sum. Trained on the flights of the default collection
         # (30,000 steps of seed 0), here read back from an earlier run's data/ (train_config's data). Trained by the
         # code of stop 48 (shipped in commit 3a9d1a2); the training pass has since added the same sums in another
         # order (a dense histogram matmul, one MLP pass for both halves), so a rerun agrees to float rounding at
