@@ -96,11 +96,11 @@ SHIPPED_EVAES: tuple[ShippedEVAE, ...] = (
         # the max_sum pool (the max beside the sum of the per-event features) on the 2 px event density, mixed
         # windows, 10,000 steps, seed 0: it meets both of issue 21's targets at 45 Hz (over four pretraining seeds
         # poles read 0.49-0.56, two under 0.5; docs/results/evae.md, points 9-10); a run gets it with
-        # evae.window=mixed evae.pool=max_sum, or representation.evae=shipped:evae_full_notime_mixed_sum. Trained on the flights of the default collection
-        # (30,000 steps of seed 0), here read back from an earlier run's data/ (train_config's data). Trained by the
-        # code of stop 48 (shipped in commit 3a9d1a2); the training pass has since added the same sums in another
-        # order (a dense histogram matmul, one MLP pass for both halves), so a rerun agrees to float rounding at
-        # each step, not bitwise
+        # evae.window=mixed evae.pool=max_sum, or representation.evae=shipped:evae_full_notime_mixed_sum. Trained on
+        # the flights of the default collection (30,000 steps of seed 0), here read back from an earlier run's data/
+        # (train_config's data), by the code of stop 48 (shipped in commit 3a9d1a2); the training pass has since
+        # added the same sums in another order (a dense histogram matmul, one MLP pass for both halves), so a rerun
+        # agrees to float rounding at each step, not bitwise
         command="python recipes/train_evae.py evae.collect_steps=30000 evae.steps=10000 evae.batch_size=64 "
                 "evae.window=mixed evae.mixed_hz=[45,400] evae.use_time=false evae.target_mode=recency "
                 "evae.target_blur_px=2 evae.event_weight=5 evae.pool=max_sum evae.seed=0 threads=1 "
