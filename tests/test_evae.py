@@ -242,6 +242,8 @@ def test_max_sum_pool_is_refused_where_it_is_not_defined():
         vae.context.sum_ragged(torch.tensor([[20.0, 1.0, 0.5, 1.0]]), torch.tensor([0, 1]))
     with pytest.raises(ValueError, match="without the time code"):
         EventVAE(sensor_size=(16, 16), widths=(8, 16, 32)).context.sum_ragged(*_random_windows()[:2])
+    with pytest.raises(ValueError, match="without the time code"):  # refused before the max is computed
+        EventVAE(sensor_size=(16, 16), widths=(8, 16, 32)).context.forward_ragged(*_random_windows(), with_sum=True)
 
 
 def test_checkpoints_from_before_the_pool_existed_load_as_the_paper_s_max(tmp_path):

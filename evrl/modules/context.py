@@ -170,7 +170,9 @@ class EventContextNetwork(nn.Module):
         n = offsets.numel() - 1
         if window.shape != (n, 2):
             raise ValueError(f"window must be [{n}, 2] (t_start, t_end per segment), got {tuple(window.shape)}.")
-        training = torch.is_grad_enabled() and any(p.requires_grad for p in self.mlp.parameters())
+        if with_sum:
+            self._check_sum_defined()  # before any work
+        training = self._training()
         if self.backend != "dense":
             return self._table_contexts(values, offsets, window, training, with_sum)
         if with_sum:
@@ -291,12 +293,12 @@ class EventContextNetwork(nn.Module):
             codes, t_norm, bad = k.prepare(values, offsets, window, self.sensor_size, self.use_polarity)
             if bad:
                 self.codes(values)  # raises, naming what is wrong
-            if training and with_sum and not self.use_time:
+            if with_sum and training:
                 return self._max_sum_training(codes, offsets, t_norm)
             table, rows = self._lookup(codes, "split", training)
             out = values.new_zeros(n, c)
             freq = self.time_code.frequency
-            if not training and with_sum and not self.use_time:  # the max and the sum in one pass over the rows
+            if with_sum:  # inference: the max and the sum in one pass over the rows
                 sums = values.new_zeros(n, c)
                 k.segment_max_sum(table, rows, offsets, out, sums)
                 return torch.cat([out, sums], -1)
@@ -306,7 +308,7 @@ class EventContextNetwork(nn.Module):
                 arg = torch.full((n, c), -1, dtype=torch.int64)
                 k.segment_argmax(table, rows, t_norm, offsets, freq, self.use_time, out, arg)
                 out = self._winners_contexts(out, arg, codes)
-        return torch.cat([out, self._sums(codes, offsets, training)], -1) if with_sum else out
+        return torch.cat([out, self._sums(codes, offsets, training)], -1) if with_sum else out  # off the CPU
 
     def _max_sum_training(self, codes: torch.Tensor, offsets: torch.Tensor, t_norm: torch.Tensor) -> torch.Tensor:
         """Training of the ``max_sum`` pool without time code (CPU): the batch's distinct codes' pre-activations
@@ -338,13 +340,19 @@ class EventContextNetwork(nn.Module):
         the kept ``"relu"`` :meth:`table`, summed per window by a numba pass on the CPU
         (:func:`~evrl.modules.context_kernels.segment_sum`; elsewhere the histogram over all codes times it).
         :meth:`forward_ragged` with ``with_sum=True`` gives the same sums beside the max, from one pass."""
-        training = torch.is_grad_enabled() and any(p.requires_grad for p in self.mlp.parameters())
-        return self._sums(self.codes(values), offsets, training)
+        self._check_sum_defined()
+        return self._sums(self.codes(values), offsets, self._training())
 
-    def _sums(self, codes: torch.Tensor, offsets: torch.Tensor, training: bool) -> torch.Tensor:
+    def _training(self) -> bool:
+        """Whether this pass trains: autograd on and a weight of the MLP that asks for a gradient."""
+        return torch.is_grad_enabled() and any(p.requires_grad for p in self.mlp.parameters())
+
+    def _check_sum_defined(self) -> None:
         if self.use_time:
             raise ValueError("the sum of the per-event features is defined without the time code: build the "
                              "network with use_time=False.")
+
+    def _sums(self, codes: torch.Tensor, offsets: torch.Tensor, training: bool) -> torch.Tensor:
         n = offsets.numel() - 1
         if n == 0 or codes.numel() == 0:  # no events: the sum's identity
             return torch.zeros(n, self.out_features, device=codes.device)
