@@ -10,7 +10,7 @@ from torchrl._utils import seed_generator  # the seed chain SerialEnv gives its 
 from torchrl.envs import EnvBase
 
 from evrl.envs.drone import DroneObstacleEnv
-from evrl.envs.torchrl_env import drone_specs
+from evrl.envs.torchrl_env import drone_specs, info_tensors
 
 
 class DroneBatchEnv(EnvBase):
@@ -63,9 +63,7 @@ class DroneBatchEnv(EnvBase):
             **pixels,
             time=torch.from_numpy(np.stack([o["time"] for o in obs])),
             lateral=torch.from_numpy(np.stack([o["lateral"] for o in obs])),
-            distance=torch.from_numpy(np.array([[i["distance"]] for i in info], dtype=np.float64)),
-            success=torch.from_numpy(np.array([[i["success"]] for i in info], dtype=bool)),
-            collision=torch.from_numpy(np.array([[i["collision"]] for i in info], dtype=bool)),
+            **info_tensors(info, obs, tuple(self.batch_size)),
             batch_size=self.batch_size,
         ).to(dev)
 

@@ -33,18 +33,39 @@ OBSTACLE_RGBA = (0.85, 0.35, 0.2, 1.0)
 WALL_RGBA = (0.55, 0.55, 0.6, 1.0)
 FLOOR_RGBA = (0.35, 0.42, 0.35, 1.0)
 SKY_RGB = (0.6, 0.75, 0.9)
+#: what an obstacle part is: the code of ``CourseLayout.obstacle_kind``, of the env's ``"hit_kind"`` and of the
+#: privileged entry's kind column (``"none"`` and ``"wall"`` are only hits: nothing, or a lane's side wall)
+OBSTACLE_KINDS = ("none", "wall", "pole", "cone", "gate post", "gate bar", "extra pole")
+#: the drone's collision radius (m): the swept capsule's
+DRONE_RADIUS = 0.2
 
 
 @dataclass
 class CourseLayout:
     """What was placed: one row per obstacle part (``x, y`` centre, ``lane``, obstacle index within its lane,
-    -1 for ``extra_obstacles``) and the lanes' centres."""
+    -1 for ``extra_obstacles``), each part's kind (an index into :data:`OBSTACLE_KINDS`) and footprint radius, and
+    the lanes' centres. ``obstacle_xy`` is the centre of the obstacle a part belongs to; ``obstacle_offset`` is where
+    the part stands from it (:attr:`part_xy`).
+
+    ``obstacle_radius`` bounds the part's horizontal cross-section over the drone's altitude band
+    (``altitude +- DRONE_RADIUS``): a drone centre farther than ``radius + DRONE_RADIUS`` from the part's centre
+    cannot touch it (a cone's radius where the band is widest, a prism's farthest vertex, a post's corner). It is
+    NaN for a part that does not reach the band (a gate's top bar, which the drone flies under).
+    """
 
     lane_y: np.ndarray
     obstacle_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     obstacle_lane: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     obstacle_geoms: list[str] = field(default_factory=list)
     obstacle_index: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    obstacle_kind: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    obstacle_radius: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    obstacle_offset: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+
+    @property
+    def part_xy(self) -> np.ndarray:
+        """Each part's own centre: its obstacle's centre plus the part's offset (a gate's posts stand beside it)."""
+        return self.obstacle_xy + self.obstacle_offset
 
 
 @dataclass
@@ -164,7 +185,7 @@ def _place(rng: np.random.Generator, n: int, length: float, half_width: float, m
 
 
 def build_course(cs: CourseSpec, camera_size: tuple[int, int] = (64, 64), fovy: float = 90.0,
-                 offscreen_size: int = 64, drone_radius: float = 0.2,
+                 offscreen_size: int = 64, drone_radius: float = DRONE_RADIUS,
                  step_length: float = 0.1) -> tuple[mujoco.MjSpec, CourseLayout]:
     """Build the course as an ``MjSpec`` (compile it with ``spec.compile()``), with its layout.
 
@@ -218,7 +239,7 @@ def build_course(cs: CourseSpec, camera_size: tuple[int, int] = (64, 64), fovy: 
                            rgba=list(WALL_RGBA), contype=0, conaffinity=1, group=3)
 
     layout = CourseLayout(lane_y=lane_y)
-    xy, lanes, names, index = [], [], [], []
+    xy, lanes, names, index, kinds, radii, offsets = [], [], [], [], [], [], []
     counts = list(cs.density) + [cs.heldout_density]
     mesh_id = 0
     for lane, n in enumerate(counts):
@@ -226,13 +247,16 @@ def build_course(cs: CourseSpec, camera_size: tuple[int, int] = (64, 64), fovy: 
         pts = place_obstacles(cs, lane_rng, n)
         for j, (x, y) in enumerate(pts):
             y = y + lane_y[lane]
-            parts = _obstacle(spec, world, cs, lane_rng, f"ob_{lane}_{j}", x, y, mesh_id)
+            parts = _obstacle(spec, world, cs, lane_rng, f"ob_{lane}_{j}", x, y, mesh_id, drone_radius)
             mesh_id += 1
-            for name in parts:
+            for name, kind, radius, offset in parts:
                 xy.append((x, y))
+                offsets.append(offset)
                 lanes.append(lane)
                 names.append(name)
                 index.append(j)
+                kinds.append(OBSTACLE_KINDS.index(kind))
+                radii.append(radius)
     for j, (x, y, r) in enumerate(cs.extra_obstacles):
         world.add_geom(name=f"extra_{j}", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[r, 6.0, 0], pos=[x, y, 6.0],
                        material="obstacle", contype=0, conaffinity=1)
@@ -240,10 +264,16 @@ def build_course(cs: CourseSpec, camera_size: tuple[int, int] = (64, 64), fovy: 
         lanes.append(0)
         names.append(f"extra_{j}")
         index.append(-1)
+        kinds.append(OBSTACLE_KINDS.index("extra pole"))
+        radii.append(float(r))
+        offsets.append((0.0, 0.0))
     layout.obstacle_xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     layout.obstacle_lane = np.asarray(lanes, dtype=int)
     layout.obstacle_geoms = names
     layout.obstacle_index = np.asarray(index, dtype=int)
+    layout.obstacle_kind = np.asarray(kinds, dtype=int)
+    layout.obstacle_radius = np.asarray(radii, dtype=np.float64)
+    layout.obstacle_offset = np.asarray(offsets, dtype=np.float64).reshape(-1, 2)
     del rng
 
     drone = world.add_body(name="drone", pos=[0, 0, cs.altitude])
@@ -263,19 +293,23 @@ def build_course(cs: CourseSpec, camera_size: tuple[int, int] = (64, 64), fovy: 
     return spec, layout
 
 
-def _obstacle(spec, world, cs: CourseSpec, rng, name, x, y, mesh_id) -> list[str]:
-    """Add one obstacle (one or more geoms); return the names of its geoms."""
+def _obstacle(spec, world, cs: CourseSpec, rng, name, x, y, mesh_id, drone_radius: float
+              ) -> list[tuple[str, str, float, tuple[float, float]]]:
+    """Add one obstacle (one or more geoms); return ``(geom name, kind, footprint radius, offset)`` of each part (the
+    radius bounds the part's cross-section over the drone's altitude band, :class:`CourseLayout`; the offset is
+    the part's centre from the obstacle's)."""
     kw = dict(material="obstacle", contype=0, conaffinity=1)
     if cs.course == "poles":
         r, h = rng.uniform(0.25, 0.45), 6.0
         if cs.shaped:
-            pts = _polygon(3, r * 1.3, r * 1.3, rng.uniform(0, 2 * math.pi)) if mesh_id % 2 == 0 else \
+            triangle = mesh_id % 2 == 0
+            pts = _polygon(3, r * 1.3, r * 1.3, rng.uniform(0, 2 * math.pi)) if triangle else \
                 _polygon(16, r * 1.4, r * 0.7, rng.uniform(0, math.pi))
             spec.add_mesh(name=f"m_{name}", uservert=_prism(pts, h))
             world.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"m_{name}", pos=[x, y, h], **kw)
-        else:
-            world.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[r, h, 0], pos=[x, y, h], **kw)
-        return [name]
+            return [(name, "pole", r * (1.3 if triangle else 1.4), (0.0, 0.0))]
+        world.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[r, h, 0], pos=[x, y, h], **kw)
+        return [(name, "pole", r, (0.0, 0.0))]
     if cs.course == "cones":
         r, h = rng.uniform(0.9, 1.3), 6.0
         n = 4 if cs.shaped else 16
@@ -283,10 +317,11 @@ def _obstacle(spec, world, cs: CourseSpec, rng, name, x, y, mesh_id) -> list[str
         verts = np.vstack([base, [[0.0, 0.0, h]]]).ravel().tolist()
         spec.add_mesh(name=f"m_{name}", uservert=verts)
         world.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"m_{name}", pos=[x, y, 0.0], **kw)
-        return [name]
+        low = max(cs.altitude - drone_radius, 0.0)  # the band's lowest point, where the cone is widest
+        return [(name, "cone", r * max(1.0 - low / h, 0.0), (0.0, 0.0))]
     if cs.course == "gates":
         half_open, post, top = 1.3, 0.15, 3.4
-        names = []
+        parts = []
         for side, tag in ((-1, "r"), (1, "l")):
             pname = f"{name}_{tag}"
             if cs.shaped:
@@ -294,12 +329,16 @@ def _obstacle(spec, world, cs: CourseSpec, rng, name, x, y, mesh_id) -> list[str
                 spec.add_mesh(name=f"m_{pname}", uservert=_prism(pts, top / 2))
                 world.add_geom(name=pname, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"m_{pname}",
                                pos=[x, y + side * half_open, top / 2], **kw)
+                radius = post * 1.6
             else:
                 world.add_geom(name=pname, type=mujoco.mjtGeom.mjGEOM_BOX, size=[post, post, top / 2],
                                pos=[x, y + side * half_open, top / 2], **kw)
-            names.append(pname)
+                radius = post * math.sqrt(2.0)
+            parts.append((pname, "gate post", radius, (0.0, side * half_open)))
         world.add_geom(name=f"{name}_top", type=mujoco.mjtGeom.mjGEOM_BOX, size=[post, half_open + post, post],
                        pos=[x, y, top + post], **kw)
-        names.append(f"{name}_top")
-        return names
+        reaches = top - drone_radius <= cs.altitude  # the bar's underside against the band's top
+        parts.append((f"{name}_top", "gate bar", (half_open + post) * math.sqrt(2.0) if reaches else math.nan,
+                      (0.0, 0.0)))
+        return parts
     return []

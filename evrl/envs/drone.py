@@ -7,11 +7,12 @@ import gymnasium as gym
 import numpy as np
 
 from evrl.envs._mujoco import gl_error, mujoco
-from evrl.envs.courses import CourseSpec, build_course, place_obstacles
+from evrl.envs.courses import OBSTACLE_KINDS, CourseSpec, build_course, place_obstacles
 
 
 _HIDDEN_GROUP = 5  # obstacles outside the view distance are moved here and not drawn
 _HEADINGS = (0.0, math.pi / 4, -math.pi / 4)  # forward, forward-left, forward-right
+_NO_HIT, _WALL = OBSTACLE_KINDS.index("none"), OBSTACLE_KINDS.index("wall")
 
 
 def make_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Renderer:
@@ -33,7 +34,19 @@ class DroneObstacleEnv(gym.Env):
     Reward: forward progress (m) per step, +100 on passing the goal line at ``x = length`` (success,
     terminated), -100 on any collision (terminated).
     Collisions are MuJoCo contacts of a capsule swept over the step's path with obstacles and lane walls,
-    so no step can tunnel through an obstacle.
+    so no step can tunnel through an obstacle. ``info`` says what a collision hit: ``"hit_obstacle"`` (the
+    obstacle's index within its lane, -1 for none or a wall) and ``"hit_kind"`` (an index into
+    :data:`~evrl.envs.courses.OBSTACLE_KINDS`: none, wall, pole, cone, gate post...).
+
+    With ``privileged=True`` the observation also holds ``"privileged"``, what only an expert, a critic or an
+    evaluation may read (never a student policy): ``"obstacles"`` (float32 ``[K, 4]``: each obstacle part of the
+    lane being flown that reaches the flight altitude, as ``(dx, dy, radius, kind)``, its centre relative to the
+    drone in metres, the radius bounding its footprint, :class:`~evrl.envs.courses.CourseLayout`), ``"mask"`` (bool
+    ``[K]``, the rows that hold a part; ``K`` is the most parts any lane of the course has), ``"seen"`` (bool ``[K]``:
+    the part has been inside the camera's horizontal field of view and ``view_distance`` at some step of this
+    episode, occlusion aside: what the camera could have seen), ``"lane"`` (float32 ``[3]``: the left and right
+    walls' ``dy`` and the goal line's ``dx``) and ``"position"`` (float64 ``[2]``: the drone's ``x`` and its
+    offset from the lane's centre line, m).
 
     Args:
         course: ``"poles"``, ``"cones"``, ``"gates"`` or ``"empty"``.
@@ -62,6 +75,7 @@ class DroneObstacleEnv(gym.Env):
             its own and the training lanes keep theirs.
         camera: ``False``: no forward camera, nothing rendered, no ``"pixels"`` in the observation (a policy that
             sees no image, e.g. the blind control, flies the same episodes without the rendering cost).
+        privileged: add the ``"privileged"`` entry (above) to the observation.
 
     Version History:
         * v0: the first versioned env (2026-12-16): swept-capsule collisions, ``"lateral"`` in the observation,
@@ -109,6 +123,7 @@ class DroneObstacleEnv(gym.Env):
         course_kwargs: dict | None = None,
         randomize_layout: bool = False,
         camera: bool = True,
+        privileged: bool = False,
     ):
         super().__init__()
         if not control_hz > 0 or not speed > 0:
@@ -158,6 +173,19 @@ class DroneObstacleEnv(gym.Env):
         self._ob_pos0 = m.geom_pos[self._ob_ids].copy() if self._ob_ids.size else np.zeros((0, 3))
         self._ob_quat0 = m.geom_quat[self._ob_ids].copy() if self._ob_ids.size else np.zeros((0, 4))
         self._ob_xy0 = self.layout.obstacle_xy.copy()
+        self._geom_row = {int(g): i for i, g in enumerate(self._ob_ids)}
+        self._wall_ids = {i for i in range(m.ngeom) if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i) or "")
+                          .startswith("wall_")}
+        self._sweep_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "drone_sweep")
+        self.privileged = bool(privileged)
+        lay = self.layout
+        blocking = ~np.isnan(lay.obstacle_radius)
+        # each lane's rows of parts at flight altitude, in layout order: the privileged entry's rows
+        self._lane_rows = [np.flatnonzero((lay.obstacle_lane == lane) & blocking)
+                           for lane in range(self.course_spec.num_lanes)]
+        self.max_parts = max((len(r) for r in self._lane_rows), default=0)
+        self._seen = np.zeros(0, dtype=bool)
+        self.half_fov = math.atan(math.tan(math.radians(fovy) / 2) * w / h)  # horizontal, rad
         self.camera = bool(camera)
         self._renderer = make_renderer(m, self.height, self.width) if self.camera else None
         self._scene_option = mujoco.MjvOption()
@@ -170,6 +198,13 @@ class DroneObstacleEnv(gym.Env):
 
         shape = (self.height, self.width) if grayscale else (self.height, self.width, 3)
         spaces = dict(pixels=gym.spaces.Box(0, 255, shape=shape, dtype=np.uint8)) if self.camera else {}
+        if self.privileged:
+            k = self.max_parts
+            spaces["privileged"] = gym.spaces.Dict(
+                obstacles=gym.spaces.Box(-np.inf, np.inf, shape=(k, 4), dtype=np.float32),
+                mask=gym.spaces.MultiBinary(k), seen=gym.spaces.MultiBinary(k),
+                lane=gym.spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float32),
+                position=gym.spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float64))
         self.observation_space = gym.spaces.Dict(
             **spaces,
             time=gym.spaces.Box(0.0, np.inf, shape=(1,), dtype=np.float64),
@@ -235,11 +270,45 @@ class DroneObstacleEnv(gym.Env):
         mujoco.mj_forward(self.model, self.data)
         return self.data.ncon > 0
 
+    def _hit(self) -> tuple[int, int]:
+        """``(obstacle index within its lane or -1, kind)`` of what the sweep touches (an obstacle before a wall)."""
+        hit = (-1, _NO_HIT)
+        for c in self.data.contact[:self.data.ncon]:
+            other = c.geom2 if c.geom1 == self._sweep_geom else c.geom1
+            row = self._geom_row.get(int(other))
+            if row is not None:
+                return int(self.layout.obstacle_index[row]), int(self.layout.obstacle_kind[row])
+            if int(other) in self._wall_ids:
+                hit = (-1, _WALL)
+        return hit
+
+    def _privileged(self) -> dict:
+        """The ``"privileged"`` entry (the class docstring); marks the parts in the camera's view as seen."""
+        rows, k = self._lane_rows[self._lane_idx], self.max_parts
+        lay, cs = self.layout, self.course_spec
+        rel = lay.part_xy[rows] - self._pos[:2]
+        radius = lay.obstacle_radius[rows]
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        off_axis = np.abs(np.arctan2(rel[:, 1], rel[:, 0])) - np.arcsin(np.clip(radius / np.maximum(dist, 1e-9), 0, 1))
+        self._seen |= (rel[:, 0] + radius > 0) & (off_axis <= self.half_fov) & (dist - radius <= self.view_distance)
+        obstacles = np.zeros((k, 4), dtype=np.float32)
+        obstacles[:len(rows), :2], obstacles[:len(rows), 2], obstacles[:len(rows), 3] = rel, radius, \
+            lay.obstacle_kind[rows]
+        mask, seen = np.zeros(k, dtype=bool), np.zeros(k, dtype=bool)
+        mask[:len(rows)], seen[:len(rows)] = True, self._seen
+        y_lane = self._pos[1] - lay.lane_y[self._lane_idx]
+        half = cs.lane_width / 2
+        return {"obstacles": obstacles, "mask": mask, "seen": seen,
+                "lane": np.array([half - y_lane, -half - y_lane, cs.length - self._pos[0]], dtype=np.float32),
+                "position": np.array([self._pos[0], y_lane], dtype=np.float64)}
+
     def _observe(self) -> dict:
         self._cull()
         lateral = (self._pos[1] - self.layout.lane_y[self._lane_idx]) / (self.course_spec.lane_width / 2)
         obs = {"time": np.array([self._steps / self.control_hz], dtype=np.float64),
                "lateral": np.array([lateral], dtype=np.float32)}
+        if self.privileged:
+            obs["privileged"] = self._privileged()
         if self._renderer is None:
             return obs
         self._renderer.update_scene(self.data, camera="fpv", scene_option=self._scene_option)
@@ -249,8 +318,10 @@ class DroneObstacleEnv(gym.Env):
         return {"pixels": rgb, **obs}
 
     def _info(self, success=False, collision=False) -> dict:
+        obstacle, kind = self._hit() if collision else (-1, _NO_HIT)
         return {"distance": np.float64(self._pos[0] - self._x0), "success": np.bool_(success),
-                "collision": np.bool_(collision), "lane": np.int64(self._lane_idx)}
+                "collision": np.bool_(collision), "lane": np.int64(self._lane_idx),
+                "hit_obstacle": np.int64(obstacle), "hit_kind": np.int64(kind)}
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -276,6 +347,7 @@ class DroneObstacleEnv(gym.Env):
         self._x0 = x0
         self._steps = 0
         self._done = False
+        self._seen = np.zeros(len(self._lane_rows[self._lane_idx]), dtype=bool)
         self._set_sweep(None)
         self._forward()
         return self._observe(), self._info()
@@ -284,13 +356,14 @@ class DroneObstacleEnv(gym.Env):
         """Everything a mid-episode env needs to continue exactly (a resumed run's envs): the drone, the episode
         counters, the layout and the RNG. :meth:`set_state` restores it."""
         return {"pos": self._pos.copy(), "x0": self._x0, "steps": self._steps, "lane_idx": self._lane_idx,
-                "done": self._done, "obstacle_xy": self.layout.obstacle_xy.copy(),
+                "done": self._done, "seen": self._seen.copy(), "obstacle_xy": self.layout.obstacle_xy.copy(),
                 "geom_pos": self.model.geom_pos[self._ob_ids].copy(), "np_random": self.np_random.bit_generator.state}
 
     def set_state(self, state: dict) -> None:
         """Restore a :meth:`get_state` (of an env built with the same arguments)."""
         self._pos, self._x0, self._steps = state["pos"].copy(), state["x0"], state["steps"]
         self._lane_idx, self._done = state["lane_idx"], state["done"]
+        self._seen = state.get("seen", np.zeros(len(self._lane_rows[self._lane_idx]), dtype=bool)).copy()
         self.layout.obstacle_xy[:] = state["obstacle_xy"]
         self.model.geom_pos[self._ob_ids] = state["geom_pos"]
         self.np_random.bit_generator.state = state["np_random"]
@@ -304,8 +377,7 @@ class DroneObstacleEnv(gym.Env):
         rel = self.layout.obstacle_xy - self._pos[:2]
         distance = np.hypot(rel[:, 0], rel[:, 1])
         bearing = np.arctan2(rel[:, 1], rel[:, 0])
-        half_fov = math.atan(math.tan(math.radians(self.fovy) / 2) * self.width / self.height)
-        seen = (rel[:, 0] > 0) & (np.abs(bearing) <= half_fov) & (distance <= self.view_distance)
+        seen = (rel[:, 0] > 0) & (np.abs(bearing) <= self.half_fov) & (distance <= self.view_distance)
         if not seen.any():
             return math.nan, math.nan
         i = int(np.flatnonzero(seen)[np.argmin(distance[seen])])

@@ -9,7 +9,40 @@ from torchrl.envs import EnvBase
 
 from evrl.envs.drone import DroneObstacleEnv
 
-INFO_KEYS = ("distance", "success", "collision")
+INFO_KEYS = ("distance", "success", "collision", "hit_obstacle", "hit_kind")
+PRIVILEGED_KEY = "privileged"  # what only experts, critics and evaluations read (DroneObstacleEnv's docstring)
+
+
+def privileged_spec(gym_env: DroneObstacleEnv, device: str | torch.device = "cpu") -> Composite:
+    """The ``"privileged"`` entry's spec (unbatched) of a course built with ``privileged=True``."""
+    k = gym_env.max_parts
+    return Composite(
+        obstacles=Unbounded(shape=(k, 4), dtype=torch.float32, device=device),
+        mask=Binary(n=k, shape=(k,), dtype=torch.bool, device=device),
+        seen=Binary(n=k, shape=(k,), dtype=torch.bool, device=device),
+        lane=Unbounded(shape=(3,), dtype=torch.float32, device=device),
+        position=Unbounded(shape=(2,), dtype=torch.float64, device=device),
+        device=device,
+    )
+
+
+def info_tensors(infos, obs, batch: tuple[int, ...] = ()) -> dict:
+    """The TensorDict entries of courses' ``info`` dicts (and their privileged observations, where present),
+    stacked along ``batch`` (``()`` for one course, ``(n,)`` for ``n`` of them)."""
+    one = not batch
+    infos, obs = ([infos], [obs]) if one else (infos, obs)
+
+    def col(key, dtype):
+        return torch.from_numpy(np.array([[i[key]] for i in infos], dtype=dtype).reshape(*batch, 1))
+
+    out = {"distance": col("distance", np.float64), "success": col("success", bool),
+           "collision": col("collision", bool), "hit_obstacle": col("hit_obstacle", np.int64),
+           "hit_kind": col("hit_kind", np.int64)}
+    if PRIVILEGED_KEY in obs[0]:
+        stacked = {k: np.stack([o[PRIVILEGED_KEY][k] for o in obs]) for k in obs[0][PRIVILEGED_KEY]}
+        out[PRIVILEGED_KEY] = TensorDict({k: torch.from_numpy(v[0] if one else v) for k, v in stacked.items()},
+                                         batch_size=batch)
+    return out
 
 
 def drone_specs(gym_env: DroneObstacleEnv, device: str | torch.device = "cpu"
@@ -25,8 +58,12 @@ def drone_specs(gym_env: DroneObstacleEnv, device: str | torch.device = "cpu"
         distance=Unbounded(shape=(1,), dtype=torch.float64, device=device),
         success=Binary(n=1, shape=(1,), dtype=torch.bool, device=device),
         collision=Binary(n=1, shape=(1,), dtype=torch.bool, device=device),
+        hit_obstacle=Unbounded(shape=(1,), dtype=torch.int64, device=device),
+        hit_kind=Unbounded(shape=(1,), dtype=torch.int64, device=device),
         device=device,
     )
+    if gym_env.privileged:
+        observation[PRIVILEGED_KEY] = privileged_spec(gym_env, device)
     if gym_env.action_type == "discrete":
         action = Categorical(3, shape=(), dtype=torch.int64, device=device)
     else:
@@ -44,7 +81,8 @@ class DroneTorchEnv(EnvBase):
 
     Observations: ``"pixels"`` (uint8), ``"time"`` (float64 ``[1]``, simulated seconds), ``"lateral"``
     (float32 ``[1]``, offset from the lane centre in half lane widths); per step also the
-    episode's ``"distance"`` (m), ``"success"`` and ``"collision"``. Writing TensorDicts directly costs about
+    episode's ``"distance"`` (m), ``"success"``, ``"collision"`` and what it hit (``"hit_obstacle"``,
+    ``"hit_kind"``), and with ``privileged=True`` the ``"privileged"`` entry. Writing TensorDicts directly costs about
     a tenth of a millisecond per step, against about one for ``GymWrapper`` (its info reader and spec
     conversions), which matters over half a million PPO steps. Compose it with
     :class:`evrl.transforms.EventSimulator`; batch it with :class:`~evrl.envs.DroneBatchEnv` (the same courses in one
@@ -76,11 +114,8 @@ class DroneTorchEnv(EnvBase):
             **pixels,
             time=torch.from_numpy(obs["time"]).to(dev),
             lateral=torch.from_numpy(obs["lateral"]).to(dev),
-            distance=torch.tensor([float(info["distance"])], dtype=torch.float64, device=dev),
-            success=torch.tensor([bool(info["success"])], device=dev),
-            collision=torch.tensor([bool(info["collision"])], device=dev),
-            device=dev,
-        )
+            **info_tensors(info, obs),
+        ).to(dev)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         seed, self._next_seed = self._next_seed, None
