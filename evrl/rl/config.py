@@ -90,6 +90,11 @@ class CollectorKind(str, enum.Enum):
     ray = "ray"                  # torchrl.collectors.distributed.RayCollector: Ray actors, on this machine or a cluster
 
 
+class ExpertVariant(str, enum.Enum):
+    full = "full"          # the privileged expert knows every obstacle of the lane (evrl.rl.expert)
+    sensor = "sensor"      # only what the camera could have seen so far
+
+
 class WandbMode(str, enum.Enum):
     offline = "offline"
     online = "online"
@@ -515,6 +520,30 @@ class CompareRunsConfig:
 
 
 @dataclass
+class CeilingConfig:
+    """``recipes/ceiling.py``: the privileged expert on fresh held-out layouts, per course x rate x variant."""
+
+    courses: list[Course] = field(default_factory=lambda: [Course.poles, Course.cones, Course.gates])
+    control_hz: list[float] = field(default_factory=lambda: [45.0, 100.0, 200.0, 400.0])
+    variants: list[ExpertVariant] = field(default_factory=lambda: [ExpertVariant.full, ExpertVariant.sensor])
+    episodes: int = 200                 # fresh held-out layouts per cell
+    seed: int = FRESH_TEST_SEED         # the first 40 layouts are the policies' fresh-layout test's
+    num_envs: int = 8                   # side by side (the layouts depend on it: 8, as the policies' test)
+    out: str = "docs/results/ceiling"   # {out}.md, {out}.json, {out}.png; cells cached in {out}_cells/
+    threads: str = "1"
+
+    def __post_init__(self):
+        if not self.variants or not self.courses or not self.control_hz:
+            raise ValueError(f"courses, control_hz and variants must not be empty, got {list(self.courses)!r}, "
+                             f"{list(self.control_hz)!r} and {list(self.variants)!r}.")
+        for hz in self.control_hz:
+            _positive("control_hz", hz)
+        _positive("episodes", self.episodes)
+        _positive("num_envs", self.num_envs)
+        _threads("threads", self.threads)
+
+
+@dataclass
 class ArchiveRunsConfig:
     """``recipes/archive_runs.py``: each run's record (config, history, summary, evaluations) into a directory."""
 
@@ -573,7 +602,7 @@ def register_configs() -> None:
                        ("evaluate_schema", EvaluateConfig), ("compare_runs_schema", CompareRunsConfig),
                        ("evaluate_evae_schema", EvaluateEVAEConfig), ("robustness_schema", RobustnessConfig),
                        ("compare_representations_schema", CompareRepresentationsConfig),
-                       ("archive_runs_schema", ArchiveRunsConfig)):
+                       ("archive_runs_schema", ArchiveRunsConfig), ("ceiling_schema", CeilingConfig)):
         cs.store(name=name, node=node)
 
 

@@ -32,9 +32,10 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from evrl.envs.courses import DRONE_RADIUS
+from evrl.rl.config import ExpertVariant
 from evrl.rl.planner import HEADINGS, Plan
 
-VARIANTS = ("full", "sensor")
+VARIANTS = tuple(v.value for v in ExpertVariant)
 PRIVILEGED_KEYS = tuple(("privileged", k) for k in ("obstacles", "mask", "seen", "lane", "position"))
 
 
