@@ -11,19 +11,26 @@ interval, the selected step, wall time, env steps/s) and ``evaluate_brp.py layou
 one grid of env steps and drawn as the mean across seeds with a standard-error band, on shared axes
 (``{out}.png``); (3) the table, per representation and seed and then mean +- standard error per representation,
 is printed and written to ``{out}.md`` under a header naming the figure and this command. A rerun rewrites the
-tables and keeps whatever text stands above their marker line, so the page's own discussion survives new seeds.
+tables and keeps whatever text stands above their marker line, so the page's own discussion survives new seeds;
+(4) the page opens its generated part with the claims table: each of the paper's Fig. 4a claims whose arms are
+present, judged by evrl.rl.statistics (a hierarchical bootstrap over seeds x shared layouts where the runs kept
+their episodes, over seeds' rates where they did not; Holm across the claims; an equivalence test with margin
+``margin``): established, refuted, equivalent, or undecided with the seeds it would need. Its JSON twin is
+``{out}.json``, the rliable-style figure (IQM with intervals, probability of improvement) ``{out}_claims.png``.
 """
 from __future__ import annotations
 
+import json
 import pathlib
 
 import hydra
 from omegaconf import DictConfig
 
 from evrl.checkpoints import atomic_write_bytes
-from evrl.rl.comparison import (expand_runs, group_by_representation, load_run, representations_figure,
-                                representations_table, results_page)
+from evrl.rl.comparison import (FIG4A_CLAIMS, arms_of, claims_figure, expand_runs, group_by_representation, load_run,
+                                representations_figure, representations_table, results_page)
 from evrl.rl.config import register_configs, to_config
+from evrl.rl.statistics import claims_json, claims_table, judge
 
 register_configs()
 
@@ -36,12 +43,24 @@ def main(composed: DictConfig) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     title = cfg.title or "representations: mean across seeds +- standard error"
     representations_figure(groups, out.with_suffix(".png"), cfg.smooth, title)
-    text = representations_table(groups)
+    arms = arms_of(groups)
+    rows = judge(FIG4A_CLAIMS, arms, margin=cfg.margin, reps=cfg.reps)
+    estimates = claims_figure(arms, rows, out.parent / f"{out.name}_claims.png", title)
+    twin = {**claims_json(rows, arms), "iqm": estimates, "margin": cfg.margin}
+    atomic_write_bytes((json.dumps(twin, indent=1) + "\n").encode(), out.with_suffix(".json"))
+    rates_only = [k for k, a in arms.items() if not a.paired]
+    text = "\n\n".join([
+        f"## Claims (computed by evrl.rl.statistics; JSON twin [{out.name}.json]({out.name}.json))",
+        f"![claims]({out.name}_claims.png)", claims_table(rows, cfg.margin),
+        *([f"Rates only (records without episodes; compared over seeds, unpaired): {', '.join(rates_only)}."]
+          if rates_only else []),
+        "## Runs", representations_table(groups)])
     md = out.with_suffix(".md")
     atomic_write_bytes(results_page(text, md, title, out.with_suffix(".png"), "compare_representations.py").encode(),
                        md)
     print(text)
-    return {"table": text, "figure": out.with_suffix(".png"), "groups": {k: len(v) for k, v in groups.items()}}
+    return {"table": text, "figure": out.with_suffix(".png"), "groups": {k: len(v) for k, v in groups.items()},
+            "claims": rows}
 
 
 if __name__ == "__main__":

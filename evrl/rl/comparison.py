@@ -20,6 +20,19 @@ from collections.abc import Sequence
 import numpy as np
 
 from evrl.rl.evaluation import result_name, variance_of_mean
+from evrl.rl.statistics import Arm, Claim, interval_estimates
+
+#: the paper's Fig. 4a claims (Vemprala et al. 2021, section 5): each "better beats worse" on fresh held-out layouts
+FIG4A_CLAIMS = (
+    Claim("BRP beats EIP (BRP-full)", "full", "eip"),
+    Claim("BRP beats EIP (BRP-xy)", "xy_notime", "eip"),
+    Claim("BRP beats RGB (BRP-full)", "full", "rgb"),
+    Claim("BRP beats RGB (BRP-xy)", "xy_notime", "rgb"),
+    Claim("EIVAE is worse than BRP (BRP-full)", "full", "eivae"),
+    Claim("EIVAE is worse than BRP (BRP-xy)", "xy_notime", "eivae"),
+    Claim("BRP-full beats a random eVAE (pretraining matters)", "full", "random_evae"),
+    Claim("a camera beats no camera (BRP-full vs blind; a control)", "full", "none"),
+)
 
 
 def expand_runs(paths: Sequence[str | pathlib.Path]) -> list[pathlib.Path]:
@@ -142,6 +155,55 @@ def representations_figure(groups: dict[str, list[dict]], path: str | pathlib.Pa
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def arms_of(groups: dict[str, list[dict]]) -> dict[str, Arm]:
+    """Each representation's runs as an :class:`~evrl.rl.statistics.Arm` of their fresh-layout tests: per-episode
+    outcomes where every run kept them (paired by layout seed), else each run's rate ("rates only"). Runs without a
+    fresh-layout test are left out; a representation with none has no arm."""
+    arms = {}
+    for name, runs in groups.items():
+        runs = [r for r in runs if r.get("eval_fresh")]
+        if not runs:
+            continue
+        records = [str(r["dir"]) for r in runs]
+        if all("outcomes" in r["eval_fresh"] for r in runs):
+            arms[name] = Arm.from_outcomes(name, [r["eval_fresh"]["outcomes"] for r in runs], records=records)
+        else:
+            arms[name] = Arm.from_rates(name, [r["eval_fresh"]["success_rate"] for r in runs], records=records)
+    return arms
+
+
+def claims_figure(arms: dict[str, Arm], rows: Sequence[dict], path: str | pathlib.Path, title: str = "") -> dict:
+    """rliable's two views side by side: each arm's IQM of its seeds' success with a 95% stratified-bootstrap
+    interval, and each claim's probability of improvement; returns the interval estimates it drew."""
+    from evrl.plots import _plt
+
+    plt = _plt()
+    est = interval_estimates({k: a.seed_means()[:, None] for k, a in arms.items()}) if arms else {}
+    fig, axes = plt.subplots(1, 2, figsize=(11, 0.5 + 0.45 * max(len(est), len(rows), 2)))
+    names = list(est)
+    for i, k in enumerate(names):
+        low, high = est[k]["iqm_ci95"]
+        axes[0].plot([low, high], [i, i], lw=6, alpha=0.5, solid_capstyle="butt")
+        axes[0].plot([est[k]["iqm"]], [i], "k|", ms=14)
+    axes[0].set_yticks(range(len(names)), [f"{k} ({arms[k].seeds} seeds)" for k in names])
+    axes[0].set_xlabel("IQM of the seeds' fresh-layout success (95% CI)")
+    axes[0].set_xlim(-0.02, 1.02)
+    for i, r in enumerate(rows):
+        axes[1].barh(i, r["probability_of_improvement"], color={"established": "tab:green", "refuted": "tab:red",
+                                                                "equivalent": "tab:blue"}.get(r["verdict"], "0.6"))
+    axes[1].set_yticks(range(len(rows)), [f"P({r['arms'][0]} > {r['arms'][1]}): {r['verdict']}" for r in rows])
+    axes[1].axvline(0.5, color="k", lw=0.8, ls="--")
+    axes[1].set_xlim(0, 1)
+    axes[1].set_xlabel("probability of improvement")
+    for ax in axes:
+        ax.grid(alpha=0.3, axis="x")
+    fig.suptitle(title or "claims: IQM and probability of improvement", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return est
 
 
 def _cell(value, fmt: str) -> str:

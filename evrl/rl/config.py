@@ -493,14 +493,18 @@ class CompareRepresentationsConfig:
     """``recipes/compare_representations.py``: the representations figure (Fig. 4a) and table of many runs."""
 
     runs: list[str] = field(default_factory=list)  # run or multirun directories, or run records (archive_runs.py)
-    out: str = "docs/results/fig4a"     # {out}.png and {out}.md
+    out: str = "docs/results/fig4a"     # {out}.png, {out}.md, {out}.json (the claims) and {out}_claims.png
     title: str | None = None
     smooth: int = 10                    # the training-return panel's running mean, in rollouts
+    margin: float = 0.05                # the equivalence margin on success rate (evrl.rl.statistics.tost)
+    reps: int = 10000                   # bootstrap resamples per claim
 
     def __post_init__(self):
         if not self.runs:
             raise ValueError("runs must list ppo_brp.py run directories, e.g. runs=[outputs/a,outputs/b]; got [].")
         _positive("smooth", self.smooth)
+        _positive("margin", self.margin)
+        _positive("reps", self.reps)
 
 
 @dataclass
