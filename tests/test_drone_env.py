@@ -16,7 +16,7 @@ from torchrl.envs import Compose, ExcludeTransform, SerialEnv, TransformedEnv, c
 
 import evrl.envs  # noqa: F401  (registers the gymnasium ids)
 from evrl.envs import DroneObstacleEnv, make_drone_env
-from evrl.envs.courses import HELDOUT_DENSITY, LANE_DENSITY, CourseSpec, build_course
+from evrl.envs.courses import HELDOUT_DENSITY, LANE_DENSITY, OBSTACLE_KINDS, CourseSpec, build_course
 from evrl.transforms import EventSimulator, EventsToFrame, PadEvents
 
 SMALL = dict(camera_size=16)
@@ -406,3 +406,41 @@ def test_without_a_camera_the_same_episodes_fly_with_no_image():
         assert "pixels" not in tenv.observation_spec.keys()
         check_env_specs(tenv, seed=0)
         tenv.close()
+
+
+def test_a_collision_says_what_it_hit():
+    """Flying straight into lane 0's first pole reports that pole's index and kind; turning left into the wall
+    reports the wall; an episode without a collision reports nothing."""
+    env = DroneObstacleEnv(course="poles", lane=0, camera=False, course_seed=2)
+    lay = env.layout
+    row = int(np.flatnonzero(lay.obstacle_lane == 0)[0])
+    x, y = lay.obstacle_xy[row]
+    env.reset(seed=0, options={"start": (x - 3.0, y)})
+    *_, info = _fly(env, 0)
+    assert info["collision"] and (int(info["hit_obstacle"]), int(info["hit_kind"])) == \
+        (int(lay.obstacle_index[row]), OBSTACLE_KINDS.index("pole"))
+    env.reset(seed=0, options={"start": (-1.0, lay.lane_y[0])})
+    *_, info = _fly(env, 1)
+    assert info["collision"] and OBSTACLE_KINDS[int(info["hit_kind"])] == "wall" and int(info["hit_obstacle"]) == -1
+    free = DroneObstacleEnv(course="empty", lane=0, camera=False)
+    free.reset(seed=0)
+    *_, info = _fly(free, 0)
+    assert info["success"] and OBSTACLE_KINDS[int(info["hit_kind"])] == "none"
+
+
+@pytest.mark.parametrize("course", ["poles", "gates"])
+def test_the_privileged_entry_is_the_lanes_parts_relative_to_the_drone(course):
+    """Its rows are the flown lane's parts at flight altitude (a gate's two posts, not its bar), each at its own
+    centre relative to the drone; TorchRL's spec checks pass with it, alone and batched."""
+    env = DroneObstacleEnv(course=course, lane="heldout", camera=False, privileged=True)
+    obs, _ = env.reset(seed=1)
+    lay, p = env.layout, obs["privileged"]
+    lane = lay.lane_y.size - 1
+    rows = np.flatnonzero((lay.obstacle_lane == lane) & ~np.isnan(lay.obstacle_radius))
+    assert int(p["mask"].sum()) == rows.size == HELDOUT_DENSITY[course] * (2 if course == "gates" else 1)
+    pos = np.array([p["position"][0], p["position"][1] + lay.lane_y[lane]])
+    np.testing.assert_allclose(p["obstacles"][:rows.size, :2], lay.part_xy[rows] - pos, atol=1e-4)
+    if course == "gates":  # posts 1.3 m either side of the gate's centre
+        assert np.allclose(np.abs(lay.obstacle_offset[rows, 1]), 1.3)
+    check_env_specs(make_drone_env(course=course, camera=False, privileged=True))
+    check_env_specs(make_drone_env(course=course, camera=False, privileged=True, num_envs=2))

@@ -27,11 +27,12 @@ from evrl.rl.expert import DroneExpert
 
 
 def fly_cell(course: str, control_hz: float, variant: str, episodes: int, seed: int, num_envs: int = 8,
-             speed: float = 20.0) -> dict:
+             speed: float = 20.0, lane: int | str = "heldout", course_kwargs: dict | None = None) -> dict:
     """One cell of the ceiling table (the module docstring): its summary and ``outcomes`` (evaluate's per-episode
-    columns plus ``flyable``)."""
-    env = make_drone_env(course=course, lane="heldout", control_hz=control_hz, speed=speed, camera=False,
-                         privileged=True, randomize_layout=True, num_envs=num_envs)
+    columns plus ``flyable``). ``lane`` and ``course_kwargs`` go to the env (the held-out lane, the course's own
+    layouts by default), which places the lane's obstacles afresh at every reset."""
+    env = make_drone_env(course=course, lane=lane, control_hz=control_hz, speed=speed, camera=False,
+                         privileged=True, randomize_layout=True, num_envs=num_envs, course_kwargs=course_kwargs)
     expert = DroneExpert.for_env(env, variant)
     judge = DroneExpert.for_env(env, "full")
 
