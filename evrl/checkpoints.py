@@ -30,6 +30,7 @@ import torch
 
 # what each kind of checkpoint is written by (for the error messages)
 WRITERS = {"ppo": "recipes/ppo_brp.py (checkpoints/last.pt or best.pt)",
+           "distill": "recipes/distill.py (checkpoints/last.pt or best.pt)",
            "evae": "recipes/train_evae.py or EventVAE.save",
            "eivae": "recipes/ppo_brp.py representation=eivae (its pretraining) or EventImageVAE.save"}
 # files of a kind written before checkpoints carried their "kind": recognised by their keys

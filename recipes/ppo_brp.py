@@ -43,18 +43,14 @@ from evrl.rl import (
     EnvFactory,
     PPOTrainer,
     as_dict,
-    choose_evae,
-    encoder_payload,
-    evae_payload,
     evaluate,
-    pretrained_eivae,
-    random_evae,
+    representation_encoder,
     resolve_ppo_config,
     start_run,
     untrained_baseline,
 )
 from evrl.rl.background_eval import InlineEvaluator, make_evaluator
-from evrl.rl.config import FRESH_TEST_SEED, register_configs, value
+from evrl.rl.config import FRESH_TEST_SEED, register_configs
 from evrl.rl.evaluation import result_name
 
 register_configs()
@@ -71,16 +67,7 @@ def main(composed: DictConfig) -> dict:
 
     # 1. representation: the frozen eVAE (the run's, when resumed; untrained for the random_evae control; none for
     # the blind one), embedded in every checkpoint
-    if resume or not rep.encoder_kind:
-        evae = resume["evae"] if resume else None
-    elif rep.encoder_kind == "eivae":  # the image-VAE baseline: pretrained on the same flights' event images
-        evae = encoder_payload(pretrained_eivae(cfg.eivae, cfg.evae_cache, cfg.evae_logger), "eivae")
-    elif rep.evae_weights == "random":
-        evae = random_evae(cfg.evae)
-    else:
-        path = cfg.representation.evae or choose_evae(cfg.evae, value(cfg.evae_source), cfg.evae_cache,
-                                                      cfg.evae_logger)
-        evae = evae_payload(path)
+    evae = resume["evae"] if resume else representation_encoder(cfg, rep)
     torch.manual_seed(cfg.seed)  # what follows draws the same numbers whether the eVAE was pretrained or cached
 
     # 2. environments: the training lanes, the held-out lane's validation layouts and its test

@@ -95,6 +95,16 @@ class ExpertVariant(str, enum.Enum):
     sensor = "sensor"      # only what the camera could have seen so far
 
 
+class DistillTarget(str, enum.Enum):
+    soft = "soft"          # the teacher's value of every action, as a distribution over its safe actions
+    argmax = "argmax"      # the teacher's choice (plain DAgger)
+
+
+class Storage(str, enum.Enum):
+    tensor = "tensor"      # torchrl LazyTensorStorage (in memory)
+    memmap = "memmap"      # torchrl LazyMemmapStorage (on disk, in the run directory: large image observations)
+
+
 class WandbMode(str, enum.Enum):
     offline = "offline"
     online = "online"
@@ -524,6 +534,72 @@ class CompareRunsConfig:
 
 
 @dataclass
+class DAggerConfig:
+    """The distillation's rounds (evrl.rl.distill): collect with the mixed policy, label, fit the student."""
+
+    rounds: int = 8
+    frames_per_round: int = 16384       # env steps a round collects (over env.num_envs courses side by side)
+    beta: float = 1.0                   # the teacher's share of round 0's steps (then linear to 0)
+    beta_rampdown_rounds: int = 4       # rounds over which beta falls to 0 (0: beta for ever)
+    teacher: ExpertVariant = ExpertVariant.sensor  # sensor: what the camera could have seen; full: the whole lane
+    target: DistillTarget = DistillTarget.soft
+    temperature: float = 0.1            # soft targets: softmax of -(cost to go - the best) / temperature (steps):
+    # a needless 45-degree step costs ~0.29 steps of progress, so 0.1 gives it ~5% of the mass
+    balance: bool = False               # weight classes inversely to their share of the labels
+    updates_per_round: int = 500        # optimiser steps after each round, on samples of every label so far
+    batch_size: int = 512
+    lr: float = 1e-3
+    buffer_size: int = 2_000_000        # labels kept (a bound that is reached is an error, not a silent drop)
+    storage: Storage = Storage.tensor
+
+    def __post_init__(self):
+        if not 0.0 <= self.beta <= 1.0:
+            raise ValueError(f"dagger.beta must be a probability in [0, 1], got {self.beta!r}.")
+        for name in ("rounds", "frames_per_round", "updates_per_round", "batch_size", "buffer_size"):
+            _positive(f"dagger.{name}", getattr(self, name))
+        _positive("dagger.temperature", self.temperature)
+        _positive("dagger.lr", self.lr)
+        if self.beta_rampdown_rounds < 0:
+            raise ValueError(f"dagger.beta_rampdown_rounds must be >= 0, got {self.beta_rampdown_rounds!r}.")
+
+
+@dataclass
+class DistillEvalConfig:
+    """The distilled student's validation (selection) and test, each on fresh held-out layouts, flown alone."""
+
+    val_episodes: int = 24              # after every round, from seed 40000 + 1000 * seed (never the test's layouts)
+    test_episodes: int = 40             # the delivered student on fresh held-out layouts from FRESH_TEST_SEED
+    select: Select = Select.validation  # validation: the round that flew its validation best; last: the last round
+
+    def __post_init__(self):
+        _positive("eval.val_episodes", self.val_episodes)
+        _positive("eval.test_episodes", self.test_episodes)
+
+
+@dataclass
+class DistillConfig:
+    """``recipes/distill.py``: DAgger from the privileged expert into a policy on a representation's observation."""
+
+    seed: int = 0
+    out: str = "outputs/distill"
+    threads: str = "auto"
+    resume: str | None = None           # a run's checkpoints/last.pt: continue it with its saved config
+    env: EnvConfig = field(default_factory=EnvConfig)
+    representation: RepresentationConfig = field(default_factory=RepresentationConfig)
+    evae: EVAEConfig = field(default_factory=EVAEConfig)
+    evae_source: EVAESource = EVAESource.auto
+    eivae: EIVAEConfig = field(default_factory=EIVAEConfig)
+    evae_cache: str = "outputs/evae_cache"
+    dagger: DAggerConfig = field(default_factory=DAggerConfig)
+    eval: DistillEvalConfig = field(default_factory=DistillEvalConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    evae_logger: LoggerConfig = field(default_factory=lambda: LoggerConfig(checkpoint_every=500))
+
+    def __post_init__(self):
+        _threads("threads", self.threads)
+
+
+@dataclass
 class CeilingConfig:
     """``recipes/ceiling.py``: the privileged expert on fresh held-out layouts, per course x rate x variant."""
 
@@ -606,7 +682,8 @@ def register_configs() -> None:
                        ("evaluate_schema", EvaluateConfig), ("compare_runs_schema", CompareRunsConfig),
                        ("evaluate_evae_schema", EvaluateEVAEConfig), ("robustness_schema", RobustnessConfig),
                        ("compare_representations_schema", CompareRepresentationsConfig),
-                       ("archive_runs_schema", ArchiveRunsConfig), ("ceiling_schema", CeilingConfig)):
+                       ("archive_runs_schema", ArchiveRunsConfig), ("ceiling_schema", CeilingConfig),
+                       ("distill_schema", DistillConfig)):
         cs.store(name=name, node=node)
 
 

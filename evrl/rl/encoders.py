@@ -160,3 +160,20 @@ def random_evae(cfg: EVAEConfig, sensor_size: tuple[int, int] = (64, 64)) -> dic
     torch.save(vae.payload(), buf)
     return {**vae.payload(), "sha256": hashlib.sha256(buf.getvalue()).hexdigest(),
             "source": f"untrained eVAE (seed {cfg.seed})"}
+
+
+def representation_encoder(cfg, rep: Representation) -> dict | None:
+    """The frozen encoder payload a training recipe's representation needs (None for one without): the EIVAE
+    pretrained on the run's flights (``eivae``), an untrained eVAE (``random_evae``), or the eVAE named by
+    ``representation.evae`` or else chosen by ``evae_source`` (:func:`choose_evae`). ``cfg`` is the recipe's config
+    (``representation``, ``evae``, ``evae_source``, ``eivae``, ``evae_cache``, ``evae_logger``)."""
+    from evrl.rl.config import value
+
+    if not rep.encoder_kind:
+        return None
+    if rep.encoder_kind == "eivae":  # the image-VAE baseline: pretrained on the same flights' event images
+        return encoder_payload(pretrained_eivae(cfg.eivae, cfg.evae_cache, cfg.evae_logger), "eivae")
+    if rep.evae_weights == "random":
+        return random_evae(cfg.evae)
+    path = cfg.representation.evae or choose_evae(cfg.evae, value(cfg.evae_source), cfg.evae_cache, cfg.evae_logger)
+    return evae_payload(path)

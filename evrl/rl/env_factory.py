@@ -63,25 +63,25 @@ class EnvFactory:
                 raise ValueError(f"representation {self.rep.name!r} needs {what}; got evae=None.")
             check_encoder_fits(self.evae, self.env, self.rep, self.allow_mismatch)
 
-    def base(self, lane: str, fresh_layouts: bool, num_envs: int | None = None) -> EnvBase:
+    def base(self, lane: str, fresh_layouts: bool, num_envs: int | None = None, privileged: bool = False) -> EnvBase:
         """The drone course(s) as a TorchRL env (``"pixels"`` where the representation uses the camera, ``"time"``,
-        ``"lateral"``...): one course (``num_envs=None``) or ``num_envs`` in one batched env
-        (:class:`~evrl.envs.DroneBatchEnv`)."""
+        ``"lateral"``..., and ``"privileged"`` when asked for: an expert's or a critic's, never the policy's): one
+        course (``num_envs=None``) or ``num_envs`` in one batched env (:class:`~evrl.envs.DroneBatchEnv`)."""
         e = self.env
         lane_arg = e.train_lane if lane == "train" and e.train_lane is not None else lane
         return make_drone_env(course=value(e.course), variant=value(e.variant), control_hz=e.control_hz,
                               speed=e.speed, lane=lane_arg, randomize_layout=fresh_layouts, device="cpu",
-                              num_envs=num_envs, camera=self.rep.uses_camera)
+                              num_envs=num_envs, camera=self.rep.uses_camera, privileged=privileged)
 
     def make(self, lane: str = "train", seed: int = 0, num_envs: int = 1,
-             fresh_layouts: bool | None = None) -> TransformedEnv:
+             fresh_layouts: bool | None = None, privileged: bool = False) -> TransformedEnv:
         """Course(s) -> events [-> dead pixels, noise] -> observation [-> normalised], episode stats, scaled reward.
 
         ``num_envs > 1`` steps that many courses together (one :class:`~evrl.envs.DroneBatchEnv`: what a
         ``SerialEnv`` of them computes, seed for seed, without its per-course bookkeeping): the event simulator,
         the encoder and the policy then run once per step on the whole batch. ``fresh_layouts`` (None: the training lanes
         follow ``env.randomize_layout``, the held-out lane ``env.heldout_layouts``) gives every episode a
-        layout of its own.
+        layout of its own. ``privileged`` adds the env's ``"privileged"`` entry (for an expert or a critic).
         """
         if lane not in ("train", "heldout"):
             raise ValueError(f"lane must be 'train' or 'heldout', got {lane!r}.")
@@ -100,7 +100,7 @@ class EnvFactory:
         if self.obs_norm is not None:
             transforms.append(ObservationNorm(loc=self.obs_norm[0], scale=self.obs_norm[1], in_keys=["observation"],
                                               standard_normal=True))
-        env = TransformedEnv(self.base(lane, fresh_layouts, None if num_envs == 1 else num_envs),
+        env = TransformedEnv(self.base(lane, fresh_layouts, None if num_envs == 1 else num_envs, privileged),
                              Compose(*transforms, StepCounter(), RewardSum(),  # episode_reward: the unscaled return
                                      RewardScaling(loc=0.0, scale=self.reward_scale)))
         check_events_contained(env)  # a representation must consume the ragged events within the step
