@@ -80,7 +80,7 @@ def main(composed: DictConfig) -> dict:
     student, _ = rep.make_models(cfg.representation, probe.observation_spec, probe.action_spec)
     student(probe.reset())  # materialise lazy parameters
     check_student_inputs(student)
-    teacher = DroneExpert.for_env(probe, value(d.teacher))
+    teacher = DroneExpert.for_env(probe, value(d.teacher), horizon=d.teacher_horizon)
     probe.close()
     keys = [*student.in_keys, LABEL_KEY]
     storage = (LazyMemmapStorage(d.buffer_size, scratch_dir=out / "buffer_scratch") if value(d.storage) == "memmap"
@@ -88,7 +88,7 @@ def main(composed: DictConfig) -> dict:
     buffer = ReplayBuffer(storage=storage, batch_size=d.batch_size)
     optimizer = torch.optim.Adam(student.parameters(), lr=d.lr)
     history = {"round": [], "labels": [], "success": [], "distance": [], "beta": [], "loss": [], "agreement": [],
-               "turn_share": [], "wall_s": []}
+               "turn_agreement": [], "turn_share": [], "wall_s": []}
     best, start, wall_before = None, 0, 0.0
     if resume:
         student.load_state_dict(resume["student"])
@@ -116,10 +116,12 @@ def main(composed: DictConfig) -> dict:
         turns = sum(counts["teacher_actions"][1:]) / max(1, sum(counts["teacher_actions"]))
         for k, v in (("round", r), ("labels", len(buffer)), ("success", val["success_rate"]),
                      ("distance", val["mean_distance"]), ("beta", beta), ("loss", fit["loss"]),
-                     ("agreement", fit["agreement"]), ("turn_share", turns), ("wall_s", wall)):
+                     ("agreement", fit["agreement"]), ("turn_agreement", fit["turn_agreement"]),
+                     ("turn_share", turns), ("wall_s", wall)):
             history[k].append(v)
         logs.log({"val_success": val["success_rate"], "val_distance": val["mean_distance"], "beta": beta,
-                  "loss": fit["loss"], "agreement": fit["agreement"], "teacher_turn_share": turns,
+                  "loss": fit["loss"], "agreement": fit["agreement"], "turn_agreement": fit["turn_agreement"],
+                  "teacher_turn_share": turns,
                   "teacher_stuck_steps": counts["stuck"]}, len(buffer))
         if best is None or val["success_rate"] > best["success"] or value(cfg.eval.select) == "last":
             best = {"round": r, "labels": len(buffer), "success": val["success_rate"]}
@@ -130,7 +132,7 @@ def main(composed: DictConfig) -> dict:
                      "history": history, "best": best, "wall_s": wall, "labels": len(buffer),
                      "wandb_id": logs.run_id}, ckpts / "last.pt")
         print(f"round {r}: beta {beta:.2f}, {len(buffer)} labels (teacher turns {turns:.1%}), loss {fit['loss']:.3f}, "
-              f"agreement {fit['agreement']:.3f}; validation success {val['success_rate']:.3f} ({wall / 60:.1f} min)")
+              f"agreement {fit['agreement']:.3f} (on turns {fit['turn_agreement']:.3f}); validation success {val['success_rate']:.3f} ({wall / 60:.1f} min)")
     val_env.close()
 
     # 6. the test: the delivered student alone on fresh held-out layouts, every episode kept
@@ -155,7 +157,9 @@ def main(composed: DictConfig) -> dict:
     record["config"] = config
     write_record(record, out / "distill.run.json")
     curves({"validation success (fresh held-out layouts)": (history["labels"], history["success"]),
-            "student agrees with the teacher": (history["labels"], history["agreement"])},
+            "student agrees with the teacher": {"all steps": (history["labels"], history["agreement"]),
+                                                "the teacher's turns": (history["labels"],
+                                                                        history["turn_agreement"])}},
            out / "learning_curve.png", "expert labels", f"{rep.label} distilled from the {value(d.teacher)} expert",
            ylim={"validation success (fresh held-out layouts)": (-0.03, 1.03)})
     logs.log({"test_fresh_success": fresh["success_rate"]}, len(buffer))

@@ -542,6 +542,7 @@ class DAggerConfig:
     beta: float = 1.0                   # the teacher's share of round 0's steps (then linear to 0)
     beta_rampdown_rounds: int = 4       # rounds over which beta falls to 0 (0: beta for ever)
     teacher: ExpertVariant = ExpertVariant.sensor  # sensor: what the camera could have seen; full: the whole lane
+    teacher_horizon: float | None = 10.0  # the teacher plans around the parts this far ahead only (None: all known)
     target: DistillTarget = DistillTarget.soft
     temperature: float = 0.1            # soft targets: softmax of -(cost to go - the best) / temperature (steps):
     # a needless 45-degree step costs ~0.29 steps of progress, so 0.1 gives it ~5% of the mass
@@ -559,6 +560,7 @@ class DAggerConfig:
             _positive(f"dagger.{name}", getattr(self, name))
         _positive("dagger.temperature", self.temperature)
         _positive("dagger.lr", self.lr)
+        _positive("dagger.teacher_horizon", self.teacher_horizon, allow_none=True)
         if self.beta_rampdown_rounds < 0:
             raise ValueError(f"dagger.beta_rampdown_rounds must be >= 0, got {self.beta_rampdown_rounds!r}.")
 

@@ -125,14 +125,18 @@ def student_logits(actor, batch: TensorDictBase) -> torch.Tensor:
     return out.get("logits")
 
 
-def agreement(logits: torch.Tensor, action_value: torch.Tensor) -> float:
-    """The share of usable rows where the student's most likely action is one the teacher rates best (to 1e-6)."""
+def agreement(logits: torch.Tensor, action_value: torch.Tensor) -> tuple[float, float]:
+    """The share of usable rows where the student's most likely action is one the teacher rates best (to 1e-6), and
+    the same over the rows where the teacher would not fly forward (its turns: a student that never turns agrees
+    on ~98% of a full-knowledge teacher's rows and on none of these); NaN where there are none."""
     usable = torch.isfinite(action_value).any(-1)
     if not bool(usable.any()):
-        return math.nan
+        return math.nan, math.nan
     q = torch.where(torch.isfinite(action_value), action_value, torch.inf)[usable]
-    choice = logits[usable].argmax(-1, keepdim=True)
-    return float((q.gather(-1, choice) <= q.amin(-1, keepdim=True) + 1e-6).float().mean())
+    best = q <= q.amin(-1, keepdim=True) + 1e-6
+    hit = best.gather(-1, logits[usable].argmax(-1, keepdim=True)).squeeze(-1).float()
+    turns = ~best[:, 0]
+    return float(hit.mean()), float(hit[turns].mean()) if bool(turns.any()) else math.nan
 
 
 def check_student_inputs(actor) -> None:
@@ -175,7 +179,8 @@ def collect_round(make_env, student, teacher, beta: float, seed: int, frames: in
 
 def fit_round(actor, buffer, optimizer, updates: int, target: str, temperature: float, balance: bool) -> dict:
     """``updates`` optimiser steps of :func:`distillation_loss` on samples of ``buffer`` (class weights from every
-    label in it when ``balance``); returns the last step's loss and the student's agreement with the teacher."""
+    label in it when ``balance``); returns the last step's loss and the student's agreement with the teacher on a
+    fresh sample (over all rows, and over the teacher's turns: :func:`agreement`)."""
     weights = None
     if balance:
         labels = buffer[:][LABEL_KEY]
@@ -192,5 +197,5 @@ def fit_round(actor, buffer, optimizer, updates: int, target: str, temperature: 
         optimizer.step()
     with torch.no_grad():
         batch = buffer.sample()
-        agree = agreement(student_logits(actor, batch), batch[LABEL_KEY])
-    return {"loss": float(loss.detach()), "agreement": agree}
+        agree, turns = agreement(student_logits(actor, batch), batch[LABEL_KEY])
+    return {"loss": float(loss.detach()), "agreement": agree, "turn_agreement": turns}

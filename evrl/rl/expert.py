@@ -40,10 +40,13 @@ PRIVILEGED_KEYS = tuple(("privileged", k) for k in ("obstacles", "mask", "seen",
 
 
 def known_obstacles(obstacles: np.ndarray, mask: np.ndarray, seen: np.ndarray, position: np.ndarray,
-                    variant: str) -> np.ndarray:
+                    variant: str, horizon: float | None = None) -> np.ndarray:
     """``[M, 3]`` (x, y, radius) in the lane's frame of the parts the ``variant`` knows, from one course's
-    privileged entry (``obstacles`` ``[K, 4]`` relative to the drone, ``position`` the drone's ``(x, y)``)."""
-    keep = mask & seen if variant == "sensor" else mask
+    privileged entry (``obstacles`` ``[K, 4]`` relative to the drone, ``position`` the drone's ``(x, y)``), those
+    at most ``horizon`` metres ahead where one is given."""
+    keep = mask & seen if variant == "sensor" else mask.copy()
+    if horizon is not None:
+        keep &= obstacles[:, 0] - obstacles[:, 2] <= horizon
     known = obstacles[keep, :3].astype(np.float64)
     known[:, :2] += position
     return known
@@ -58,10 +61,13 @@ class DroneExpert(TensorDictModuleBase):
         action_type: ``"discrete"`` (0 forward, 1 left, 2 right) or ``"continuous"`` (the heading in [-1, 1] times
             45 degrees: -1, 0 or 1).
         margin, clear, weight, sub: the planner's (:meth:`evrl.rl.planner.Plan.build`).
+        horizon: plan around the known parts at most this many metres ahead only (None: every known part): a
+            teacher that reacts to what is near, as a camera policy must (a part 40 m ahead is a few pixels), and
+            replans as parts come within reach. Its flights are shorter-sighted than the ceiling's.
     """
 
     def __init__(self, step: float, variant: str = "full", action_type: str = "discrete", margin: float = 0.05,
-                 clear: float = 1.0, weight: float = 0.5, sub: int = 2):
+                 clear: float = 1.0, weight: float = 0.5, sub: int = 2, horizon: float | None = None):
         super().__init__()
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}.")
@@ -69,6 +75,9 @@ class DroneExpert(TensorDictModuleBase):
             raise ValueError(f"action_type must be 'discrete' or 'continuous', got {action_type!r}.")
         if not step > 0:
             raise ValueError(f"step must be a positive length (m), got {step!r}.")
+        if horizon is not None and not horizon > 0:
+            raise ValueError(f"horizon must be a positive distance (m) or None, got {horizon!r}.")
+        self.horizon = None if horizon is None else float(horizon)
         self.step, self.variant, self.action_type = float(step), variant, action_type
         self.planner_kwargs = dict(margin=margin, clear=clear, weight=weight, sub=sub, drone_radius=DRONE_RADIUS)
         self.in_keys = list(PRIVILEGED_KEYS)
@@ -105,7 +114,7 @@ class DroneExpert(TensorDictModuleBase):
 
     def act(self, row: int, obstacles, mask, seen, lane, position) -> tuple[int, np.ndarray, bool]:
         """One course's action (index into the headings), its action values and whether it is stuck."""
-        known = known_obstacles(obstacles, mask, seen, position, self.variant)
+        known = known_obstacles(obstacles, mask, seen, position, self.variant, self.horizon)
         plan = self._plan(row, known, lane, position)
         q = plan.action_values(float(position[0]), float(position[1]))
         if np.isfinite(q).any():
