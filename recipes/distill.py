@@ -45,7 +45,8 @@ from evrl.loggers import RunLoggers
 from evrl.plots import curves
 from evrl.rl import REPRESENTATIONS, EnvFactory, as_dict, evaluate, representation_encoder, start_run
 from evrl.rl.config import FRESH_TEST_SEED, DistillConfig, from_dict, register_configs, to_config, value
-from evrl.rl.distill import LABEL_KEY, beta_schedule, check_student_inputs, collect_round, fit_round
+from evrl.rl.distill import (LABEL_KEY, TEACHER_ACTION_KEY, beta_schedule, check_student_inputs, collect_round,
+                             fit_round)
 from evrl.rl.evaluation import result_name
 from evrl.rl.expert import DroneExpert
 from evrl.rl.run_record import record_from_summary, write_record
@@ -82,7 +83,7 @@ def main(composed: DictConfig) -> dict:
     check_student_inputs(student)
     teacher = DroneExpert.for_env(probe, value(d.teacher), horizon=d.teacher_horizon)
     probe.close()
-    keys = [*student.in_keys, LABEL_KEY]
+    keys = [*student.in_keys, LABEL_KEY, TEACHER_ACTION_KEY]
     storage = (LazyMemmapStorage(d.buffer_size, scratch_dir=out / "buffer_scratch") if value(d.storage) == "memmap"
                else LazyTensorStorage(d.buffer_size))
     buffer = ReplayBuffer(storage=storage, batch_size=d.batch_size)

@@ -12,7 +12,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from evrl.rl.config import EnvConfig, RepresentationConfig
-from evrl.rl.distill import (LABEL_KEY, MixedPolicy, check_student_inputs, class_weights, collect_round,
+from evrl.rl.distill import (LABEL_KEY, TEACHER_ACTION_KEY, MixedPolicy, check_student_inputs, class_weights, collect_round,
                              distillation_loss, fit_round, soft_targets)
 from evrl.rl.env_factory import EnvFactory
 from evrl.rl.representations import REPRESENTATIONS
@@ -55,7 +55,7 @@ def test_dagger_learns_a_teachers_known_action_map():
     probe.close()
     buffer = ReplayBuffer(storage=LazyTensorStorage(20_000), batch_size=256)
     optimizer = torch.optim.Adam(student.parameters(), lr=3e-3)
-    keys = [*student.in_keys, LABEL_KEY]
+    keys = [*student.in_keys, LABEL_KEY, TEACHER_ACTION_KEY]
     torch.manual_seed(0)
     for r, beta in enumerate((1.0, 0.5, 0.0)):
         counts = collect_round(lambda seed: factory.make("train", seed, 4, privileged=True), student, LateralTeacher(),

@@ -131,5 +131,5 @@ def test_compare_representations_writes_the_claims_page_and_its_json_twin(tmp_pa
     assert verdicts["BRP beats EIP (BRP-full)"] == "equivalent"
     assert twin["arms"]["full"] == {"seeds": 6, "episodes_per_seed": 200, "records": twin["arms"]["full"]["records"]}
     page = out.with_suffix(".md").read_text()
-    assert "| BRP beats EIP (BRP-full) | full vs eip | +0.000" in page and "**equivalent**" in page
+    assert "| BRP beats EIP (BRP-full) | full > eip | +0.000" in page and "**equivalent** | no |" in page
     assert (out.parent / "fig4a_claims.png").is_file()

@@ -543,7 +543,7 @@ class DAggerConfig:
     beta_rampdown_rounds: int = 4       # rounds over which beta falls to 0 (0: beta for ever)
     teacher: ExpertVariant = ExpertVariant.sensor  # sensor: what the camera could have seen; full: the whole lane
     teacher_horizon: float | None = 10.0  # the teacher plans around the parts this far ahead only (None: all known)
-    target: DistillTarget = DistillTarget.soft
+    target: DistillTarget = DistillTarget.argmax  # the teacher's choice carries its tie-break; soft targets split ties
     temperature: float = 0.1            # soft targets: softmax of -(cost to go - the best) / temperature (steps):
     # a needless 45-degree step costs ~0.29 steps of progress, so 0.1 gives it ~5% of the mass
     balance: bool = False               # weight classes inversely to their share of the labels

@@ -99,17 +99,20 @@ def class_weights(labels: torch.Tensor, n_classes: int) -> torch.Tensor:
 
 
 def distillation_loss(logits: torch.Tensor, action_value: torch.Tensor, target: str = "soft",
-                      temperature: float = 1.0, weights: torch.Tensor | None = None) -> torch.Tensor:
+                      temperature: float = 1.0, weights: torch.Tensor | None = None,
+                      teacher_action: torch.Tensor | None = None) -> torch.Tensor:
     """Cross-entropy of the student's ``logits`` against the teacher's labels from its ``action_value`` (soft
-    targets, or its argmax), each row weighted by its label's class weight (``weights``); rows where the teacher was
-    stuck are left out."""
+    targets) or its choice (``"argmax"``: ``teacher_action`` where given, which carries the teacher's tie-break,
+    else the cheapest action), each row weighted by its label's class weight (``weights``); rows where the teacher
+    was stuck are left out."""
     if target not in TARGETS:
         raise ValueError(f"target must be one of {TARGETS}, got {target!r}.")
     usable = torch.isfinite(action_value).any(-1)
     if not bool(usable.any()):
         return logits.sum() * 0.0
     logits, action_value = logits[usable], action_value[usable]
-    labels = torch.where(torch.isfinite(action_value), action_value, torch.inf).argmin(-1)
+    labels = (teacher_action.reshape(-1)[usable].long() if teacher_action is not None
+              else torch.where(torch.isfinite(action_value), action_value, torch.inf).argmin(-1))
     if target == "soft":
         per_row = -(soft_targets(action_value, temperature) * torch.log_softmax(logits, -1)).sum(-1)
     else:
@@ -125,17 +128,13 @@ def student_logits(actor, batch: TensorDictBase) -> torch.Tensor:
     return out.get("logits")
 
 
-def agreement(logits: torch.Tensor, action_value: torch.Tensor) -> tuple[float, float]:
-    """The share of usable rows where the student's most likely action is one the teacher rates best (to 1e-6), and
-    the same over the rows where the teacher would not fly forward (its turns: a student that never turns agrees
-    on ~98% of a full-knowledge teacher's rows and on none of these); NaN where there are none."""
-    usable = torch.isfinite(action_value).any(-1)
-    if not bool(usable.any()):
-        return math.nan, math.nan
-    q = torch.where(torch.isfinite(action_value), action_value, torch.inf)[usable]
-    best = q <= q.amin(-1, keepdim=True) + 1e-6
-    hit = best.gather(-1, logits[usable].argmax(-1, keepdim=True)).squeeze(-1).float()
-    turns = ~best[:, 0]
+def agreement(logits: torch.Tensor, teacher_action: torch.Tensor) -> tuple[float, float]:
+    """The share of rows where the student's most likely action is the teacher's, and the same over the rows where
+    the teacher turned (a student that never turns agrees on ~97% of the rows and on none of these); NaN where
+    there are none."""
+    teacher_action = teacher_action.reshape(-1).long()
+    hit = (logits.argmax(-1) == teacher_action).float()
+    turns = teacher_action != 0
     return float(hit.mean()), float(hit[turns].mean()) if bool(turns.any()) else math.nan
 
 
@@ -183,19 +182,18 @@ def fit_round(actor, buffer, optimizer, updates: int, target: str, temperature: 
     fresh sample (over all rows, and over the teacher's turns: :func:`agreement`)."""
     weights = None
     if balance:
-        labels = buffer[:][LABEL_KEY]
-        usable = torch.isfinite(labels).any(-1)
-        choice = torch.where(torch.isfinite(labels), labels, torch.inf)[usable].argmin(-1)
-        weights = class_weights(choice, labels.shape[-1])
+        stored = buffer[:]
+        usable = torch.isfinite(stored[LABEL_KEY]).any(-1)
+        weights = class_weights(stored[TEACHER_ACTION_KEY].reshape(-1)[usable].long(), stored[LABEL_KEY].shape[-1])
     loss = torch.zeros(())
     for _ in range(updates):
         batch = buffer.sample()
         logits = student_logits(actor, batch)
-        loss = distillation_loss(logits, batch[LABEL_KEY], target, temperature, weights)
+        loss = distillation_loss(logits, batch[LABEL_KEY], target, temperature, weights, batch[TEACHER_ACTION_KEY])
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
     with torch.no_grad():
         batch = buffer.sample()
-        agree, turns = agreement(student_logits(actor, batch), batch[LABEL_KEY])
+        agree, turns = agreement(student_logits(actor, batch), batch[TEACHER_ACTION_KEY])
     return {"loss": float(loss.detach()), "agreement": agree, "turn_agreement": turns}

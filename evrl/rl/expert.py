@@ -8,10 +8,15 @@ what the task allows at that control rate, not what a controller manages. Two va
   inside the horizontal field of view and the view distance at some step, occlusion aside), the ceiling a camera
   policy can aspire to. It replans whenever a part comes into view.
 
-Beside ``"action"`` it writes ``("expert", "action_value")`` (``[3]``: the cost to the goal of forward, left and
-right; inf where the step collides or leads only to collisions; what a student can learn soft targets or the set
-of safe actions from) and ``("expert", "stuck")`` (no action is safe under what it knows: it then takes the one
-that keeps the most clearance). Ties go to forward, then left, then right, every time.
+Beside ``"action"`` it writes ``("expert", "action_value")`` (``[3]``: what forward, left and right each cost over
+the best of them, in steps: 0 for the best, inf where the step collides or leads only to collisions; what a student
+can learn soft targets or the set of safe actions from; relative, so float32 keeps the small differences that a
+cost to go of ~1000 steps would round away), ``("expert", "cost_to_go")`` (float64 ``[1]``: the best action's
+cost to the goal, inf when stuck) and ``("expert", "stuck")`` (no action is safe under what it knows: it then takes the one
+that keeps the most clearance). Actions within ``tie`` steps of the best count as tied (the planner's costs carry
+interpolation noise far below a step), and a tie goes to the tied action whose step ends farthest from every known
+part and wall (so a dodge starts as soon as it costs nothing more, the same way every time), then to forward, left,
+right in that order.
 
 Examples:
     >>> from evrl.envs import make_drone_env
@@ -64,10 +69,12 @@ class DroneExpert(TensorDictModuleBase):
         horizon: plan around the known parts at most this many metres ahead only (None: every known part): a
             teacher that reacts to what is near, as a camera policy must (a part 40 m ahead is a few pixels), and
             replans as parts come within reach. Its flights are shorter-sighted than the ceiling's.
+        tie: actions within this many steps of the best are tied (the module docstring).
     """
 
     def __init__(self, step: float, variant: str = "full", action_type: str = "discrete", margin: float = 0.05,
-                 clear: float = 1.0, weight: float = 0.5, sub: int = 2, horizon: float | None = None):
+                 clear: float = 1.0, weight: float = 0.5, sub: int = 2, horizon: float | None = None,
+                 tie: float = 1e-3):
         super().__init__()
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}.")
@@ -78,10 +85,11 @@ class DroneExpert(TensorDictModuleBase):
         if horizon is not None and not horizon > 0:
             raise ValueError(f"horizon must be a positive distance (m) or None, got {horizon!r}.")
         self.horizon = None if horizon is None else float(horizon)
+        self.tie = float(tie)
         self.step, self.variant, self.action_type = float(step), variant, action_type
         self.planner_kwargs = dict(margin=margin, clear=clear, weight=weight, sub=sub, drone_radius=DRONE_RADIUS)
         self.in_keys = list(PRIVILEGED_KEYS)
-        self.out_keys = ["action", ("expert", "action_value"), ("expert", "stuck")]
+        self.out_keys = ["action", ("expert", "action_value"), ("expert", "cost_to_go"), ("expert", "stuck")]
         self._plans: list[tuple[tuple[np.ndarray, np.ndarray], Plan] | None] = []
         self.replans = 0  # plans built so far (each a backward sweep over the lane ahead)
 
@@ -117,9 +125,11 @@ class DroneExpert(TensorDictModuleBase):
         known = known_obstacles(obstacles, mask, seen, position, self.variant, self.horizon)
         plan = self._plan(row, known, lane, position)
         q = plan.action_values(float(position[0]), float(position[1]))
-        if np.isfinite(q).any():
-            return int(np.argmin(q)), q, False
-        return _most_clearance(known, lane, position, self.step), q, True
+        if not np.isfinite(q).any():
+            return _most_clearance(known, lane, position, self.step), q, True
+        tied = np.flatnonzero(q <= q.min() + self.tie)
+        choice = int(tied[0]) if len(tied) == 1 else _most_clearance(known, lane, position, self.step, tied)
+        return choice, q, False
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size
@@ -129,13 +139,15 @@ class DroneExpert(TensorDictModuleBase):
         actions, values, stuck = np.zeros(n, dtype=np.int64), np.zeros((n, 3)), np.zeros((n, 1), dtype=bool)
         for i in range(n):
             actions[i], values[i], stuck[i, 0] = self.act(i, *(a[i] for a in arrays))
+        best = values.min(-1, keepdims=True)
+        relative = np.where(np.isfinite(best), values - np.where(np.isfinite(best), best, 0.0), np.inf)
         if self.action_type == "discrete":
             action = torch.from_numpy(actions)
         else:
             action = torch.tensor([[HEADINGS[a] / (math.pi / 4)] for a in actions], dtype=torch.float32)
         device = tensordict.device
-        out = {"action": action, ("expert", "action_value"): torch.from_numpy(values).float(),
-               ("expert", "stuck"): torch.from_numpy(stuck)}
+        out = {"action": action, ("expert", "action_value"): torch.from_numpy(relative).float(),
+               ("expert", "cost_to_go"): torch.from_numpy(best), ("expert", "stuck"): torch.from_numpy(stuck)}
         for key, value in out.items():
             value = value.reshape(*batch, *value.shape[1:]) if batch else value[0]
             tensordict.set(key, value.to(device) if device is not None else value)
@@ -160,16 +172,19 @@ def _first_course(env):
                     f"one), got {type(env).__name__}.")
 
 
-def _most_clearance(known: np.ndarray, lane: np.ndarray, position: np.ndarray, step: float) -> int:
-    """The heading whose step ends farthest from every known footprint and wall (the stuck expert's choice)."""
-    best, best_clear = 0, -math.inf
+def _most_clearance(known: np.ndarray, lane: np.ndarray, position: np.ndarray, step: float,
+                    candidates=(0, 1, 2)) -> int:
+    """The heading among ``candidates`` whose step ends farthest from every known footprint and wall (the first of
+    them on a tie): the stuck expert's choice, and its tie-break."""
+    best, best_clear = int(candidates[0]), -math.inf
     y_left, y_right = float(lane[0]), float(lane[1])  # the walls' dy
-    for a, theta in enumerate(HEADINGS):
+    for a in candidates:
+        theta = HEADINGS[a]
         dx, dy = step * math.cos(theta), step * math.sin(theta)
         clear = min(y_left - dy, dy - y_right)
         if len(known):
             rel = known[:, :2] - (position + np.array([dx, dy]))
             clear = min(clear, float(np.min(np.hypot(rel[:, 0], rel[:, 1]) - known[:, 2])))
-        if clear > best_clear:
-            best, best_clear = a, clear
+        if clear > best_clear + 1e-9:
+            best, best_clear = int(a), clear
     return best

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 from evrl.checkpoints import atomic_write_bytes, file_sha256
 from evrl.rl.comparison import results_page
 from evrl.rl.evaluation import variance_of_mean, wilson_interval
+from evrl.rl.statistics import Arm, Claim, claims_json, claims_table, judge
 
 log = logging.getLogger(__name__)
 
@@ -72,36 +73,72 @@ class Figure:
     claim: str
     group: str | None = None  # an env key whose values get panels of their own (4b: the course)
     xlabel: str = ""
+    claims: tuple[Claim, ...] = ()  # the claim as tests: arms named "{series}@{condition key}" (:func:`at`)
 
 
 def _sweep(key: str, values: Sequence, allow: tuple[str, ...] = (), extra: dict | None = None) -> tuple:
     return tuple(Condition({**(extra or {}), key: v}, allow) for v in values)
 
 
+def at(series: str, **env) -> str:
+    """The arm of ``series`` (a representation, or a sweep's label) under the condition ``env``: the name a
+    figure's claims compare (``"full@control_hz=400,course=poles"``)."""
+    return f"{series}@{Condition(env).key}"
+
+
+def _versus(text: str, better: str, worse: str, expects: str = "better", **env) -> Claim:
+    return Claim(text, at(better, **env), at(worse, **env), expects)
+
+
+def _holds(text: str, series: str, changed: dict, reference: dict) -> Claim:
+    """``series`` scores the same under ``changed`` as under ``reference`` (a robustness claim)."""
+    return Claim(text, at(series, **changed), at(series, **reference), "same")
+
+
+_UNSEEN = ("texture", "shape", "texture_shape", "moving_texture")
 FIGURES: dict[str, Figure] = {f.name: f for f in (
     Figure("4b", "control rate", "control_hz",
            _sweep("control_hz", [45.0, 100.0, 200.0, 300.0, 400.0], ("control_hz",), {"course": "poles"})
            + _sweep("control_hz", [45.0, 100.0, 200.0, 300.0, 400.0], ("control_hz",), {"course": "cones"}),
-           "BRP keeps its success at 400 Hz where EIP falls off", group="course", xlabel="control rate (Hz)"),
+           "BRP keeps its success at 400 Hz where EIP falls off", group="course", xlabel="control rate (Hz)",
+           claims=(_versus("BRP-full beats EIP at 400 Hz (poles)", "full", "eip", control_hz=400.0, course="poles"),
+                   _versus("BRP-xy beats EIP at 400 Hz (poles)", "xy_notime", "eip", control_hz=400.0, course="poles"),
+                   _holds("BRP-full keeps its 200 Hz success at 400 Hz (poles)", "full",
+                          {"control_hz": 400.0, "course": "poles"}, {"control_hz": 200.0, "course": "poles"}),
+                   Claim("EIP falls off from 200 to 400 Hz (poles)", at("eip", control_hz=200.0, course="poles"),
+                         at("eip", control_hz=400.0, course="poles")))),
     Figure("4c", "generalisation to unseen obstacles", "variant",
            _sweep("variant", ["train", "texture", "shape", "texture_shape", "moving_texture"]),
-           "BRPs beat EIP on unseen textures and shapes (and a moving texture)", xlabel="obstacle variant"),
+           "BRPs beat EIP on unseen textures and shapes (and a moving texture)", xlabel="obstacle variant",
+           claims=tuple(_versus(f"BRP-{name} beats EIP on {v}", rep, "eip", variant=v)
+                        for v in _UNSEEN for name, rep in (("full", "full"), ("xy", "xy_notime")))),
     Figure("4d", "event threshold", "threshold", _sweep("threshold", [0.1, 0.15, 0.2, 0.3, 0.4, 0.5], ("threshold",)),
-           "BRP holds up around the trained threshold (0.2)", xlabel="contrast threshold (log intensity)"),
+           "BRP holds up around the trained threshold (0.2)", xlabel="contrast threshold (log intensity)",
+           claims=tuple(_holds(f"BRP-{name} keeps its success at threshold {t:g} (trained at 0.2)", rep,
+                               {"threshold": t}, {"threshold": 0.2})
+                        for t in (0.15, 0.3) for name, rep in (("full", "full"), ("xy", "xy_notime")))),
     Figure("4e", "dead pixels", "dead_pixels",
            _sweep("dead_pixels", [0.0, 0.1, 0.2, 0.3, 0.4, 0.5], extra={"dead_pixel_redraw": "episode"})
            + _sweep("dead_pixels", [0.1, 0.3, 0.5], extra={"dead_pixel_redraw": "step"}),
            "BRP is robust to 50% dead pixels", group="dead_pixel_redraw",
            xlabel="fraction of dead pixels (episode: one mask per episode, a sensor's; step: a new mask every "
-                  "step, the paper code's)"),
+                  "step, the paper code's)",
+           claims=tuple(_holds(f"BRP-{name} keeps its success with 50% dead pixels ({redraw} masks)", rep,
+                               {"dead_pixel_redraw": redraw, "dead_pixels": 0.5},
+                               {"dead_pixel_redraw": "episode", "dead_pixels": 0.0})
+                        for redraw in ("episode", "step") for name, rep in (("full", "full"), ("xy", "xy_notime")))),
     Figure("4f", "background activity", "background_rate_hz",
            _sweep("background_rate_hz", [0.0, 1.0, 5.0, 10.0, 20.0, 50.0]),
-           "BRP-full is more sensitive to noise than BRP-xy", xlabel="background activity (events / pixel / s)"),
+           "BRP-full is more sensitive to noise than BRP-xy", xlabel="background activity (events / pixel / s)",
+           claims=tuple(_versus(f"BRP-xy beats BRP-full at {hz:g} noise events / pixel / s", "xy_notime", "full",
+                                background_rate_hz=hz) for hz in (20.0, 50.0))),
     # the paper code's noise axis: binomial per step, p = level * active pixels / 4096 (ActivityScaledNoise)
     Figure("4f_paper", "background noise on the paper code's axis", "background_per_active",
            _sweep("background_per_active", [0.0, 0.05, 0.1, 0.2, 0.5, 1.0]),
            "BRP-full is more sensitive to noise than BRP-xy",
-           xlabel="noise events per active pixel per step (the paper code's level)"),
+           xlabel="noise events per active pixel per step (the paper code's level)",
+           claims=tuple(_versus(f"BRP-xy beats BRP-full at the paper code's noise level {lv:g}", "xy_notime", "full",
+                                background_per_active=lv) for lv in (0.5, 1.0))),
 )}
 
 
@@ -219,12 +256,39 @@ def aggregate(rows: Sequence[dict], figure: Figure) -> dict[tuple[str, str | Non
     return {s: {x: p.summary() for x, p in xs.items()} for s, xs in points.items()}
 
 
+def condition_arms(rows: Sequence[dict]) -> dict[str, Arm]:
+    """Each (series, condition)'s runs as an :class:`~evrl.rl.statistics.Arm` named :func:`at`'s way (and under
+    their representation's name too, where one series label holds all of a representation's runs: the claims name
+    representations): their per-episode outcomes where every run kept them (paired by layout seed), else their
+    rates."""
+    groups: dict[str, list[dict]] = {}
+    series_of: dict[str, set[str]] = {}
+    for r in rows:
+        groups.setdefault(f"{_series(r)}@{r['key']}", []).append(r)
+        series_of.setdefault(r["representation"], set()).add(_series(r))
+    for r in rows:  # a representation flown under one series label is also its representation's arm
+        if len(series_of[r["representation"]]) == 1 and _series(r) != r["representation"]:
+            groups.setdefault(f"{r['representation']}@{r['key']}", []).append(r)
+    arms = {}
+    for name, runs in groups.items():
+        records = [r["checkpoint"] for r in runs]
+        if all("outcomes" in r for r in runs):
+            arms[name] = Arm.from_outcomes(name, [r["outcomes"] for r in runs], records=records)
+        else:
+            arms[name] = Arm.from_rates(name, [r["success_rate"] for r in runs], records=records)
+    return arms
+
+
 def write_figure(rows: Sequence[dict], figure: Figure, png: str | pathlib.Path, md: str | pathlib.Path,
-                 command: str = "") -> dict:
+                 command: str = "", margin: float = 0.05, reps: int = 10000) -> dict:
     """The figure (success rate with its interval, and distance, against the condition; one line per
     representation, panels per group) and its markdown page: a header (the title, the figure, the paper's claim),
     then the command and the tables (per representation and seed, and aggregated). A rerun rewrites what is below
-    the page's :func:`~evrl.rl.comparison.table_mark` and keeps the text above it (a reading of the figure)."""
+    the page's :func:`~evrl.rl.comparison.table_mark` and keeps the text above it (a reading of the figure).
+
+    The generated part opens with the figure's claims (:attr:`Figure.claims`) judged by
+    :func:`~evrl.rl.statistics.judge` on the runs' fresh-layout episodes under each condition; the page's JSON twin
+    (``md`` with ``.json``) holds them."""
     from evrl.plots import _plt
 
     agg = aggregate(rows, figure)
@@ -263,7 +327,18 @@ def write_figure(rows: Sequence[dict], figure: Figure, png: str | pathlib.Path, 
 
     head = (f"# Fig. {figure.name}: {figure.title}\n\n![fig{figure.name}]({pathlib.Path(png).name})\n\n"
             f"The paper's claim: {figure.claim}.")
+    arms = condition_arms(rows)
+    judged = judge(figure.claims, arms, margin=margin, reps=reps)
+    twin = claims_json(judged, {k: a for k, a in arms.items() if any(k in r["arms"] for r in judged)})
+    atomic_write_bytes((json.dumps({**twin, "margin": margin}, indent=1) + "\n").encode(),
+                       pathlib.Path(md).with_suffix(".json"))
+    rates_only = sorted({k for r in judged for k in r["arms"] if not arms[k].paired})
     lines = [f"Regenerate: `{command}`" if command else "", "",
+             f"## Claims (computed by evrl.rl.statistics; JSON twin [{pathlib.Path(md).stem}.json]"
+             f"({pathlib.Path(md).stem}.json))", "",
+             claims_table(judged, margin) if judged else "No claim of this figure has both its arms among these runs.",
+             *(["", f"Rates only (results without episodes; compared over seeds, unpaired): {', '.join(rates_only)}."]
+               if rates_only else []), "",
              "## Per representation (mean across seeds; success: Wilson 95% interval of the pooled episodes; "
              "distance: standard error across seeds, across episodes where there is one seed)", "",
              f"| representation | {figure.group or ''} | {figure.axis} | seeds | success | 95% CI | distance (m) |",
@@ -285,4 +360,5 @@ def write_figure(rows: Sequence[dict], figure: Figure, png: str | pathlib.Path, 
                      f"{r['mean_distance_se']:.1f} | {r['wall_s']:.0f} |")
     text = results_page("\n".join(lines), md, figure.title, png, "robustness.py", head=head)
     atomic_write_bytes(text.encode(), md)
-    return {"png": str(png), "md": str(md), "series": {f"{k[0]}|{k[1]}": v for k, v in agg.items()}}
+    return {"png": str(png), "md": str(md), "series": {f"{k[0]}|{k[1]}": v for k, v in agg.items()},
+            "claims": judged}

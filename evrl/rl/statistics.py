@@ -224,11 +224,31 @@ def seeds_needed(a_seed_means: Sequence[float], b_seed_means: Sequence[float], e
 
 @dataclass(frozen=True)
 class Claim:
-    """A claim of the paper: arm ``better`` scores above arm ``worse`` (``text`` says it in the paper's words)."""
+    """A claim of the paper about arms ``better`` and ``worse`` (``text`` says it in the paper's words): that the
+    first scores above the second (``expects="better"``), or that the two score the same (``expects="same"``: a
+    robustness claim, such as a policy keeping its success under a corruption). The verdict is always about
+    ``better - worse``; :func:`supports` reads it against what the paper expects."""
 
     text: str
     better: str
     worse: str
+    expects: str = "better"
+
+    def __post_init__(self):
+        if self.expects not in ("better", "same"):
+            raise ValueError(f"expects must be 'better' or 'same', got {self.expects!r}.")
+
+
+def supports(verdict: str, expects: str) -> str:
+    """Whether a verdict bears the paper out: ``"yes"``, ``"no"`` or ``"undecided"``.
+
+    Examples:
+        >>> supports("established", "better"), supports("equivalent", "better"), supports("equivalent", "same")
+        ('yes', 'no', 'yes')
+    """
+    if verdict == "undecided":
+        return "undecided"
+    return "yes" if verdict == ("established" if expects == "better" else "equivalent") else "no"
 
 
 def welch_p(a: np.ndarray, b: np.ndarray, margin: float = MARGIN) -> tuple[float, float]:
@@ -271,7 +291,8 @@ def judge(claims: Sequence[Claim], arms: Mapping[str, Arm], margin: float = MARG
             sa, sb = a.seed_means()[:, None], b.seed_means()[:, None]
         diff = paired_bootstrap(sa, sb, reps, seed, paired=paired)
         p_welch, p_tost_welch = welch_p(sa.mean(1), sb.mean(1), margin)
-        rows.append({"claim": claim.text, "arms": [claim.better, claim.worse], "estimate": diff["estimate"],
+        rows.append({"claim": claim.text, "arms": [claim.better, claim.worse], "expects": claim.expects,
+                     "estimate": diff["estimate"],
                      "ci95": diff["ci95"], "p": float(np.nanmax([diff["p"], p_welch])),
                      "p_tost": float(np.nanmax([tost(diff["samples"], margin), p_tost_welch])),
                      "paired": paired, "layouts": sb.shape[1] if paired else None,
@@ -289,30 +310,32 @@ def judge(claims: Sequence[Claim], arms: Mapping[str, Arm], margin: float = MARG
             row["verdict"] = "equivalent"
         else:
             row["verdict"] = "undecided"
+        row["supports_paper"] = supports(row["verdict"], row["expects"])
     return rows
 
 
 def claims_table(rows: Sequence[Mapping], margin: float = MARGIN) -> str:
     """Markdown: each judged claim with its estimate, interval, Holm-adjusted p and verdict."""
-    lines = ["| claim | arms | difference (95% CI) | p (Holm) | equivalence p (Holm, margin "
-             f"{margin:g}) | P(improvement) | seeds | pairing | verdict |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| claim | arms (paper expects) | difference (95% CI) | p (Holm) | equivalence p (Holm, margin "
+             f"{margin:g}) | P(improvement) | seeds | pairing | verdict | bears the paper out |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         verdict = f"**{r['verdict']}**"
         if r["verdict"] == "undecided":
             verdict += f" (needs ~{r['seeds_needed']} seeds per arm)" if r["seeds_needed"] else " (spread unknown)"
         pairing = f"paired, {r['layouts']} layouts" if r["paired"] else "rates only (seeds)"
-        lines.append(f"| {r['claim']} | {r['arms'][0]} vs {r['arms'][1]} | {r['estimate']:+.3f} "
+        sign = ">" if r["expects"] == "better" else "="
+        lines.append(f"| {r['claim']} | {r['arms'][0]} {sign} {r['arms'][1]} | {r['estimate']:+.3f} "
                      f"({r['ci95'][0]:+.3f} to {r['ci95'][1]:+.3f}) | {r['p_holm']:.4f} | {r['p_tost_holm']:.4f} | "
                      f"{r['probability_of_improvement']:.2f} | {r['seeds_per_arm'][0]} / {r['seeds_per_arm'][1]} | "
-                     f"{pairing} | {verdict} |")
+                     f"{pairing} | {verdict} | {r['supports_paper']} |")
     return "\n".join(lines)
 
 
 def claims_json(rows: Sequence[Mapping], arms: Mapping[str, Arm]) -> dict:
     """A page's JSON twin: ``{"claims": [...], "arms": {name: {"seeds", "episodes_per_seed", "records"}}}``."""
-    keep = ("claim", "arms", "estimate", "ci95", "p", "p_holm", "p_tost", "p_tost_holm", "paired", "layouts",
-            "probability_of_improvement", "verdict", "seeds_per_arm", "seeds_needed")
+    keep = ("claim", "arms", "expects", "estimate", "ci95", "p", "p_holm", "p_tost", "p_tost_holm", "paired",
+            "layouts", "probability_of_improvement", "verdict", "supports_paper", "seeds_per_arm", "seeds_needed")
     return {"claims": [{k: r[k] for k in keep} for r in rows],
             "arms": {k: {"seeds": a.seeds, "episodes_per_seed": a.episodes_per_seed, "records": a.records}
                      for k, a in arms.items()}}
