@@ -50,7 +50,8 @@ from evrl.rl import (
     untrained_baseline,
 )
 from evrl.rl.background_eval import InlineEvaluator, make_evaluator
-from evrl.rl.config import FRESH_TEST_SEED, register_configs
+from evrl.rl.config import FRESH_TEST_SEED, register_configs, value
+from evrl.rl.privileged_critic import actor_critic
 from evrl.rl.evaluation import result_name
 
 register_configs()
@@ -77,11 +78,14 @@ def main(composed: DictConfig) -> dict:
     elif cfg.representation.obs_norm_steps and rep.normalise:
         factory.obs_norm = factory.observation_stats(cfg.representation.obs_norm_steps, cfg.seed + 777,
                                                      cfg.env.num_envs)
-    make_train_env = functools.partial(factory.make, "train")  # built where the collector steps it (collector.kind)
-    probe = factory.make("train", cfg.seed, 1)
+    privileged = value(cfg.critic) == "privileged"  # the training envs also emit what only the critic reads
+    make_train_env = functools.partial(factory.make, "train", privileged=privileged)  # built where the collector is
+    probe = factory.make("train", cfg.seed, 1, privileged=privileged)
 
-    # 3. models: policy and value networks on the representation's observation
-    actor, critic = rep.make_models(cfg.representation, probe.observation_spec, probe.action_spec)
+    # 3. models: policy and value networks on the representation's observation (critic=privileged: the value
+    # network also reads the privileged entry, the policy never)
+    actor, critic = actor_critic(value(cfg.critic), rep, cfg.representation, probe.observation_spec,
+                                 probe.action_spec)
     actor(probe.reset())  # materialise parameters before the collector copies the policy
     max_steps = probe.base_env.gym_env.max_steps
     probe.close()

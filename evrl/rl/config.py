@@ -95,6 +95,11 @@ class ExpertVariant(str, enum.Enum):
     sensor = "sensor"      # only what the camera could have seen so far
 
 
+class CriticInput(str, enum.Enum):
+    observation = "observation"  # the value network reads what the policy reads
+    privileged = "privileged"    # it also reads the env's privileged entry (asymmetric actor-critic)
+
+
 class DistillTarget(str, enum.Enum):
     soft = "soft"          # the teacher's value of every action, as a distribution over its safe actions
     argmax = "argmax"      # the teacher's choice (plain DAgger)
@@ -383,6 +388,7 @@ class PPOBRPConfig:
     device: str = "cpu"
     threads: str = "auto"              # intra-op threads: auto (the idle cores, evrl.rl.threads) or a count
     resume: str | None = None           # a run's checkpoints/last.pt: continue it with its saved config
+    critic: CriticInput = CriticInput.observation  # privileged: the value network also reads the env's privileged entry
     env: EnvConfig = field(default_factory=EnvConfig)
     representation: RepresentationConfig = field(default_factory=RepresentationConfig)
     evae: EVAEConfig = field(default_factory=EVAEConfig)  # the pretraining when representation.evae is None
@@ -705,7 +711,7 @@ IMPLIED_BEFORE_KEY = {"evae.use_time": True, "evae.context_norm": True, "evae.re
                       "evae.target_mode": None, "evae.event_weight": 1.0, "evae.mixed_hz": [45.0, 400.0],
                       "evae.target_blur_px": 0.0, "evae.pool": "max", "evae.init": None, "evae.train_encoder": True,
                       "evae.collect_fresh_layouts": False,
-                      "evae_source": "pretrain", "representation.shared_cnn": False,
+                      "evae_source": "pretrain", "representation.shared_cnn": False, "critic": "observation",
                       "env.dead_pixel_redraw": "episode", "env.background_per_active": 0.0,
                       "eval.fresh_test_episodes": 0,
                       **{f"collector.{k}": v for k, v in as_dict(CollectorConfig()).items()},

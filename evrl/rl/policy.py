@@ -6,9 +6,10 @@ import pathlib
 from torchrl.envs import TransformedEnv
 from torchrl.modules import ProbabilisticActor
 
-from evrl.rl.config import PPOBRPConfig, from_dict
+from evrl.rl.config import PPOBRPConfig, from_dict, value
 from evrl.rl.env_factory import EnvFactory
 from evrl.rl.ppo import make_loss
+from evrl.rl.privileged_critic import actor_critic
 from evrl.rl.representations import REPRESENTATIONS
 from evrl.rl.runs import load_ppo_checkpoint
 
@@ -38,6 +39,6 @@ def load_policy(path: str | pathlib.Path, lane: str = "heldout", seed: int = 10_
     factory = EnvFactory(cfg.env, cfg.representation, ckpt["evae"], ckpt["obs_norm"], cfg.ppo.reward_scale,
                          allow_mismatch)
     env = factory.make(lane, seed=seed, num_envs=num_envs or cfg.env.num_envs)
-    actor, critic = rep.make_models(cfg.representation, env.observation_spec, env.action_spec)
+    actor, critic = actor_critic(value(cfg.critic), rep, cfg.representation, env.observation_spec, env.action_spec)
     make_loss(cfg.ppo, actor, critic).load_state_dict(ckpt["loss_module"])  # the loss module shares the weights
     return actor, env, cfg
