@@ -79,7 +79,7 @@ def main(composed: DictConfig) -> dict:
         xs, ys = series.get(label, ([], []))
         series[label] = (xs + [c["control_hz"]], ys + [c["success"]])
     curves({"expert success (flyable layouts)": series}, out.with_suffix(".png"), "control rate (Hz)",
-           f"the task's ceiling: the privileged expert on {cfg.episodes} fresh held-out layouts per cell",
+           f"the expert on {cfg.episodes} fresh held-out layouts per cell",
            ylim={"expert success (flyable layouts)": (-0.03, 1.03)})
     md = out.with_suffix(".md")
     atomic_write_bytes(results_page(text, md, "The task's ceiling", out.with_suffix(".png"), "ceiling.py").encode(), md)

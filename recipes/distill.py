@@ -49,6 +49,7 @@ from evrl.rl.distill import (LABEL_KEY, TEACHER_ACTION_KEY, beta_schedule, check
                              fit_round)
 from evrl.rl.evaluation import result_name
 from evrl.rl.expert import DroneExpert
+from evrl.rl.comparison import DISTILL_RECORD
 from evrl.rl.run_record import record_from_summary, write_record
 
 register_configs()
@@ -155,8 +156,8 @@ def main(composed: DictConfig) -> dict:
     atomic_write_bytes(json.dumps(summary, indent=2).encode(), out / "summary.json")
     record = record_from_summary(summary, fresh, source=str(out), env_id=ENV_ID,
                                  checkpoints={p.name: file_sha256(p) for p in (delivered, ckpts / "last.pt")})
-    record["config"] = config
-    write_record(record, out / "distill.run.json")
+    record.update(config=config, distill_history=history)
+    write_record(record, out / DISTILL_RECORD)
     curves({"validation success (fresh held-out layouts)": (history["labels"], history["success"]),
             "student agrees with the teacher": {"all steps": (history["labels"], history["agreement"]),
                                                 "the teacher's turns": (history["labels"],

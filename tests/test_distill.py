@@ -61,7 +61,7 @@ def test_dagger_learns_a_teachers_known_action_map():
         counts = collect_round(lambda seed: factory.make("train", seed, 4, privileged=True), student, LateralTeacher(),
                                beta, 100 + r, 2048, buffer, keys)
         assert counts["steps"] == 2048
-        fit = fit_round(student, buffer, optimizer, 300, "argmax", 0.1, balance=True)
+        fit = fit_round(student, buffer, optimizer, 300, "argmax", 0.1, balance=1.0)
     assert len(buffer) == 3 * 2048 and fit["agreement"] > 0.95
     # the learnt map on laterals it was never shown in this order: a grid across the lane
     from tensordict import TensorDict
@@ -103,7 +103,9 @@ def test_soft_targets_losses_and_weights():
     logits = torch.zeros(2, 3, requires_grad=True)
     loss = distillation_loss(logits, q, "soft", 0.1)  # the stuck row is left out: uniform logits give ln 3
     assert float(loss.detach()) == pytest.approx(torch.log(torch.tensor(3.0)).item())
-    assert class_weights(torch.tensor([0, 0, 0, 1]), 3).tolist() == pytest.approx([4 / 9, 4 / 3, 0.0])
+    # shares 3/4 and 1/4: weights 1/3 and 1 (x 2: a mean of 1 over the labels); power 0: all 1
+    assert class_weights(torch.tensor([0, 0, 0, 1]), 3).tolist() == pytest.approx([2 / 3, 2.0, 0.0])
+    assert class_weights(torch.tensor([0, 0, 0, 1]), 3, power=0.0).tolist() == pytest.approx([1.0, 1.0, 0.0])
     with pytest.raises(ValueError, match="target"):
         distillation_loss(logits, q, "median")
     with pytest.raises(ValueError, match="beta"):

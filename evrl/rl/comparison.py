@@ -22,6 +22,8 @@ import numpy as np
 from evrl.rl.evaluation import result_name, variance_of_mean
 from evrl.rl.statistics import Arm, Claim, interval_estimates
 
+DISTILL_RECORD = "distill.run.json"  # the record recipes/distill.py writes in its run directory
+
 #: the paper's Fig. 4a claims (Vemprala et al. 2021, section 5): each "better beats worse" on fresh held-out layouts
 FIG4A_CLAIMS = (
     Claim("BRP beats EIP (BRP-full)", "full", "eip"),
@@ -39,7 +41,8 @@ def expand_runs(paths: Sequence[str | pathlib.Path]) -> list[pathlib.Path]:
     """Runs from run directories, run records and directories of either (a Hydra multirun's ``out``, an archive
     of records), in the given order.
 
-    A path with ``checkpoints/last.pt`` is a run; a ``*.run.json`` file is a run record (:mod:`evrl.rl.run_record`);
+    A path with ``checkpoints/last.pt`` is a run (a ``distill.py`` run: its ``distill.run.json``); a ``*.run.json``
+    file is a run record (:mod:`evrl.rl.run_record`);
     any other directory stands for every run and record below it (sorted; a multirun's job directories,
     ``evrl.rl.sweeps``); a path that is none of these, or a directory with neither below it, is an error naming it.
     """
@@ -47,10 +50,14 @@ def expand_runs(paths: Sequence[str | pathlib.Path]) -> list[pathlib.Path]:
 
     runs = []
     for path in map(pathlib.Path, paths):
+        if (path / DISTILL_RECORD).is_file():  # a distill.py run: its record is what the comparisons read
+            runs.append(path / DISTILL_RECORD)
+            continue
         if (path / "checkpoints" / "last.pt").is_file() or (is_record(path) and path.is_file()):
             runs.append(path)
             continue
-        found = sorted([p.parent.parent for p in path.glob("**/checkpoints/last.pt")]
+        found = sorted([p.parent.parent for p in path.glob("**/checkpoints/last.pt")
+                        if not (p.parent.parent / DISTILL_RECORD).is_file()]
                        + list(path.glob(f"**/*{RECORD_SUFFIX}"))) if path.is_dir() else []
         if not found:
             raise FileNotFoundError(f"runs: {str(path)!r} is neither a ppo_brp.py run directory (with "
@@ -107,11 +114,15 @@ def mean_band(curves: Sequence[tuple[Sequence, Sequence]], points: int = 60):
 
 def group_by_representation(runs: Sequence[dict]) -> dict[str, list[dict]]:
     """Loaded runs keyed by their ``representation.name``, each group sorted by seed. Runs on more than one env
-    version are kept apart: each key then carries its env's version (``full (v1)``, ``full (v2)``)."""
+    version are kept apart: each key then carries its env's version (``full (v1)``, ``full (v2)``); so are runs of
+    more than one method (``full (ppo)``, ``full (distill)``)."""
     envs = {r.get("env_id") for r in runs}
+    methods = {(r.get("summary") or {}).get("method", "ppo") for r in runs}
     groups: dict[str, list[dict]] = {}
     for r in runs:
         name = r["config"]["representation"]["name"]
+        if len(methods) > 1:  # PPO's and distilled runs of one representation are arms of their own
+            name = f"{name} ({(r.get('summary') or {}).get('method', 'ppo')})"
         if len(envs) > 1:
             name = f"{name} ({str(r.get('env_id')).rsplit('-', 1)[-1]})"
         groups.setdefault(name, []).append(r)

@@ -543,7 +543,7 @@ class CompareRunsConfig:
 class DAggerConfig:
     """The distillation's rounds (evrl.rl.distill): collect with the mixed policy, label, fit the student."""
 
-    rounds: int = 8
+    rounds: int = 12
     frames_per_round: int = 16384       # env steps a round collects (over env.num_envs courses side by side)
     beta: float = 1.0                   # the teacher's share of round 0's steps (then linear to 0)
     beta_rampdown_rounds: int = 4       # rounds over which beta falls to 0 (0: beta for ever)
@@ -552,7 +552,7 @@ class DAggerConfig:
     target: DistillTarget = DistillTarget.argmax  # the teacher's choice carries its tie-break; soft targets split ties
     temperature: float = 0.1            # soft targets: softmax of -(cost to go - the best) / temperature (steps):
     # a needless 45-degree step costs ~0.29 steps of progress, so 0.1 gives it ~5% of the mass
-    balance: bool = False               # weight classes inversely to their share of the labels
+    balance: float = 1.0                # class weights: (share of the labels)^-balance (1: every class alike; 0: none)
     updates_per_round: int = 500        # optimiser steps after each round, on samples of every label so far
     batch_size: int = 512
     lr: float = 1e-3
@@ -567,6 +567,9 @@ class DAggerConfig:
         _positive("dagger.temperature", self.temperature)
         _positive("dagger.lr", self.lr)
         _positive("dagger.teacher_horizon", self.teacher_horizon, allow_none=True)
+        if not 0.0 <= self.balance <= 1.0:
+            raise ValueError(f"dagger.balance must be in [0, 1] (0: unweighted classes, 1: inversely to their share), "
+                             f"got {self.balance!r}.")
         if self.beta_rampdown_rounds < 0:
             raise ValueError(f"dagger.beta_rampdown_rounds must be >= 0, got {self.beta_rampdown_rounds!r}.")
 
@@ -575,7 +578,7 @@ class DAggerConfig:
 class DistillEvalConfig:
     """The distilled student's validation (selection) and test, each on fresh held-out layouts, flown alone."""
 
-    val_episodes: int = 24              # after every round, from seed 40000 + 1000 * seed (never the test's layouts)
+    val_episodes: int = 40              # after every round, from seed 40000 + 1000 * seed (never the test's layouts)
     test_episodes: int = 40             # the delivered student on fresh held-out layouts from FRESH_TEST_SEED
     select: Select = Select.validation  # validation: the round that flew its validation best; last: the last round
 
@@ -629,6 +632,24 @@ class CeilingConfig:
         _positive("episodes", self.episodes)
         _positive("num_envs", self.num_envs)
         _threads("threads", self.threads)
+
+
+@dataclass
+class DistillationReportConfig:
+    """``recipes/distillation_report.py``: the distilled arms' page, claims and ceiling."""
+
+    runs: list[str] = field(default_factory=list)  # distill.py run directories or their records (distill.run.json)
+    out: str = "docs/results/distillation"  # {out}.md, {out}.json, {out}.png
+    title: str | None = None
+    ceiling: str | None = "docs/results/ceiling.json"  # recipes/ceiling.py's twin (None: no ceiling beside)
+    margin: float = 0.05
+    reps: int = 10000
+
+    def __post_init__(self):
+        if not self.runs:
+            raise ValueError("runs must list distill.py run directories, e.g. runs=[runs/distill]; got [].")
+        _positive("margin", self.margin)
+        _positive("reps", self.reps)
 
 
 @dataclass
@@ -691,7 +712,7 @@ def register_configs() -> None:
                        ("evaluate_evae_schema", EvaluateEVAEConfig), ("robustness_schema", RobustnessConfig),
                        ("compare_representations_schema", CompareRepresentationsConfig),
                        ("archive_runs_schema", ArchiveRunsConfig), ("ceiling_schema", CeilingConfig),
-                       ("distill_schema", DistillConfig)):
+                       ("distill_schema", DistillConfig), ("distillation_report_schema", DistillationReportConfig)):
         cs.store(name=name, node=node)
 
 

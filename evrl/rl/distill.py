@@ -9,8 +9,9 @@ the student is fitted on samples of all of it (:func:`distillation_loss`).
 The student learns from the teacher's value of every action, not only its choice (``target="soft"``): the
 teacher's costs to go (in steps) become a distribution ``softmax(-(q - min q) / temperature)`` over its safe
 actions, so a step where turning and flying on are equally good teaches both, and an unsafe action gets no mass.
-``target="argmax"`` is the plain DAgger label; ``balance=True`` weights the classes inversely to their share of
-the labels (98% of a full-knowledge teacher's labels are "forward").
+``target="argmax"`` is the plain DAgger label; ``balance=1`` weights the classes inversely to their share of
+the labels (98% of a full-knowledge teacher's labels are "forward"; unweighted, the student learns to fly
+straight).
 
 Examples:
     >>> import torch
@@ -90,11 +91,13 @@ def soft_targets(action_value: torch.Tensor, temperature: float) -> torch.Tensor
     return torch.nan_to_num(probs, nan=0.0)
 
 
-def class_weights(labels: torch.Tensor, n_classes: int) -> torch.Tensor:
-    """Weights inversely proportional to each class's share of ``labels`` (mean 1 over the labels; a class that
-    never occurs gets weight 0)."""
+def class_weights(labels: torch.Tensor, n_classes: int, power: float = 1.0) -> torch.Tensor:
+    """Weights proportional to each class's share of ``labels`` to the ``-power`` (1: inversely proportional, every
+    class weighing the same in the loss; 0.5: the square root of that; 0: all 1), scaled to a mean of 1 over the
+    labels; a class that never occurs gets weight 0."""
     counts = torch.bincount(labels, minlength=n_classes).double()
-    w = torch.where(counts > 0, labels.numel() / (n_classes * counts.clamp(min=1)), 0.0)
+    w = torch.where(counts > 0, (counts.sum() / (n_classes * counts.clamp(min=1))) ** power, 0.0)
+    w = w * labels.numel() / (w * counts).sum()
     return w.float()
 
 
@@ -176,15 +179,16 @@ def collect_round(make_env, student, teacher, beta: float, seed: int, frames: in
     return counts
 
 
-def fit_round(actor, buffer, optimizer, updates: int, target: str, temperature: float, balance: bool) -> dict:
+def fit_round(actor, buffer, optimizer, updates: int, target: str, temperature: float, balance: float) -> dict:
     """``updates`` optimiser steps of :func:`distillation_loss` on samples of ``buffer`` (class weights from every
-    label in it when ``balance``); returns the last step's loss and the student's agreement with the teacher on a
+    label in it, :func:`class_weights` with ``power=balance``; 0: unweighted); returns the last step's loss and the student's agreement with the teacher on a
     fresh sample (over all rows, and over the teacher's turns: :func:`agreement`)."""
     weights = None
     if balance:
         stored = buffer[:]
         usable = torch.isfinite(stored[LABEL_KEY]).any(-1)
-        weights = class_weights(stored[TEACHER_ACTION_KEY].reshape(-1)[usable].long(), stored[LABEL_KEY].shape[-1])
+        weights = class_weights(stored[TEACHER_ACTION_KEY].reshape(-1)[usable].long(), stored[LABEL_KEY].shape[-1],
+                                balance)
     loss = torch.zeros(())
     for _ in range(updates):
         batch = buffer.sample()

@@ -35,7 +35,8 @@ from evrl.checkpoints import atomic_write_bytes, file_sha256
 RECORD_FORMAT = "evrl-run-record/1"
 RECORD_SUFFIX = ".run.json"
 # the fields of a loaded run (evrl.rl.comparison.load_run) that a record keeps
-FIELDS = ("config", "frames", "history", "summary", "eval_train", "eval_fresh", "checkpoints", "env_id")
+FIELDS = ("config", "frames", "history", "summary", "eval_train", "eval_fresh", "checkpoints", "env_id",
+          "distill_history")  # distill_history: recipes/distill.py's rounds (labels, validation success, ...)
 
 
 def is_record(path: str | pathlib.Path) -> bool:
