@@ -145,3 +145,40 @@ def test_a_resumed_distillation_equals_the_uninterrupted_run(tmp_path):
 def test_bad_keys_are_refused_before_any_work(tmp_path, bad):
     proc = _distill(bad, f"out={tmp_path / 'run'}", check=False)
     assert proc.returncode != 0 and not (tmp_path / "run").exists()
+
+
+def test_the_distillation_report_reads_records_and_judges_the_claims(tmp_path):
+    """Fixed distill records: BRP-full near the ceiling and the blind student far below, 3 seeds each on the same
+    40 layouts: the control claim is established; the twin lists every seed with its labels and wall time."""
+    import json
+
+    import numpy as np
+
+    from evrl.rl.run_record import record_from_summary, write_record
+
+    rng = np.random.default_rng(0)
+    for name, rate in (("full", 0.95), ("none", 0.1)):
+        for seed in range(3):
+            outcome = (rng.random(40) < rate).tolist()
+            fresh = {"success_rate": float(np.mean(outcome)), "episodes": 40,
+                     "outcomes": {"layout_seed": list(range(40)), "success": outcome}}
+            summary = {"representation": name, "seed": seed, "frames": 1000, "method": "distill", "labels": 1000,
+                       "wall_s": 60.0}
+            rec = record_from_summary(summary, fresh)
+            rec["config"]["env"] = {"course": "poles", "control_hz": 200.0}
+            rec["distill_history"] = {"labels": [500, 1000], "success": [rate / 2, rate]}
+            write_record(rec, tmp_path / "records" / f"{name}_s{seed}" / "distill.run.json")
+    ceiling = tmp_path / "ceiling.json"
+    ceiling.write_text(json.dumps({"cells": [{"course": "poles", "control_hz": 200.0, "variant": "sensor",
+                                              "success": 1.0, "success_ci95": [0.98, 1.0], "episodes": 200}]}))
+    out = tmp_path / "page" / "distillation"
+    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "distillation_report.py"),
+                           f"runs=[{tmp_path / 'records'}]", f"out={out}", f"ceiling={ceiling}", "reps=2000"],
+                          capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    twin = json.loads(out.with_suffix(".json").read_text())
+    assert sorted(twin["arms"]) == ["full", "none"] and len(twin["arms"]["full"]) == 3
+    assert set(twin["arms"]["full"][0]) == {"seed", "episodes", "success", "labels", "wall_s", "record"}
+    verdicts = {c["claim"]: c["verdict"] for c in twin["claims"]}
+    assert verdicts["a camera beats no camera (BRP-full vs blind; a control)"] == "established"
+    assert twin["ceiling"]["success"] == 1.0 and out.with_suffix(".png").is_file()
