@@ -6,13 +6,14 @@ installed, that lookup walks the import system's path finders on every call: ~0.
 and encoder output: 776 calls in PPO's update of a rollout, 2 per batched env step, ~30 s of a default BRP run
 (``benchmarks/bench_tensordict_fastpath.py``; 3.4% of the training process in a py-spy sample). For a ``torch.Tensor``
 (exactly that type) the function returns its argument whatever the other arguments; :func:`install` makes it do
-so before the checks, and leaves every other input to tensordict's own code. Installed by ``import evrl``;
-:func:`disabled` runs a block with tensordict's own function (the reference of ``benchmarks/profile_ppo.py``).
+so before the checks, and leaves every other input to tensordict's own code. Opt-in: the recipes install it
+(:func:`evrl.install_fast_paths`); :func:`disabled` runs a block with tensordict's own function (the reference of
+``benchmarks/profile_ppo.py``).
 
 Examples:
     >>> import torch
     >>> from tensordict import TensorDict
-    >>> import evrl  # installs the fast path
+    >>> install()
     >>> x = torch.zeros(3)
     >>> TensorDict.from_any(x) is x
     True

@@ -20,11 +20,13 @@ import pathlib
 import hydra
 from omegaconf import DictConfig
 
+from evrl import install_fast_paths
 from evrl.rl.comparison import expand_runs, load_run
 from evrl.rl.config import register_configs, to_config
 from evrl.rl.run_record import RECORD_SUFFIX, is_record, record_of, write_record
 
 register_configs()
+install_fast_paths()  # opt-in speed-ups (evrl.install_fast_paths, measured in benchmarks/)
 log = logging.getLogger(__name__)
 
 

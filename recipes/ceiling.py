@@ -25,6 +25,7 @@ import hydra
 from omegaconf import DictConfig
 from tqdm import tqdm
 
+from evrl import install_fast_paths
 from evrl.checkpoints import atomic_write_bytes
 from evrl.plots import curves
 from evrl.rl.ceiling import fly_cell
@@ -33,6 +34,7 @@ from evrl.rl.config import register_configs, to_config, value
 from evrl.rl.threads import set_threads
 
 register_configs()
+install_fast_paths()  # opt-in speed-ups (evrl.install_fast_paths, measured in benchmarks/)
 
 
 def table(cells: list[dict]) -> str:

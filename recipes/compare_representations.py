@@ -26,6 +26,7 @@ import pathlib
 import hydra
 from omegaconf import DictConfig
 
+from evrl import install_fast_paths
 from evrl.checkpoints import atomic_write_bytes
 from evrl.rl.comparison import (FIG4A_CLAIMS, arms_of, claims_figure, expand_runs, group_by_representation, load_run,
                                 representations_figure, representations_table, results_page)
@@ -33,6 +34,7 @@ from evrl.rl.config import register_configs, to_config
 from evrl.rl.statistics import claims_json, claims_table, judge
 
 register_configs()
+install_fast_paths()  # opt-in speed-ups (evrl.install_fast_paths, measured in benchmarks/)
 
 
 @hydra.main(version_base="1.3", config_path="config/compare_representations", config_name="config")

@@ -21,12 +21,14 @@ import pathlib
 import hydra
 from omegaconf import DictConfig
 
+from evrl import install_fast_paths
 from evrl.checkpoints import atomic_write_bytes
 from evrl.plots import curves
 from evrl.rl.comparison import expand_runs, load_run, results_page, running_mean
 from evrl.rl.config import register_configs, to_config
 
 register_configs()
+install_fast_paths()  # opt-in speed-ups (evrl.install_fast_paths, measured in benchmarks/)
 
 
 def _rate(v: float) -> str:

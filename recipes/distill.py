@@ -39,6 +39,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer
 
+from evrl import install_fast_paths
 from evrl.checkpoints import atomic_save, atomic_write_bytes, file_sha256, load_checkpoint
 from evrl.envs import ENV_ID
 from evrl.loggers import RunLoggers
@@ -53,6 +54,7 @@ from evrl.rl.comparison import DISTILL_RECORD
 from evrl.rl.run_record import record_from_summary, write_record
 
 register_configs()
+install_fast_paths()  # opt-in speed-ups (evrl.install_fast_paths, measured in benchmarks/)
 
 
 @hydra.main(version_base="1.3", config_path="config/ppo_brp", config_name="distill")

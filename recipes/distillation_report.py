@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
+from evrl import install_fast_paths
 from evrl.checkpoints import atomic_write_bytes
 from evrl.plots import curves
 from evrl.rl.comparison import (FIG4A_CLAIMS, arms_of, expand_runs, group_by_representation, load_run, mean_band,
@@ -31,6 +32,7 @@ from evrl.rl.evaluation import wilson_interval
 from evrl.rl.statistics import claims_json, claims_table, judge
 
 register_configs()
+install_fast_paths()  # opt-in speed-ups (evrl.install_fast_paths, measured in benchmarks/)
 
 
 def _history(run: dict) -> dict | None:

@@ -25,6 +25,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before torchrl / mujoco are importe
 import hydra
 from omegaconf import DictConfig
 
+from evrl import install_fast_paths
 from evrl.checkpoints import atomic_write_bytes
 from evrl.rl import evaluate, load_policy
 from evrl.rl.config import register_configs, to_config, value
@@ -32,6 +33,7 @@ from evrl.rl.evaluation import DEFAULT_LAYOUTS, result_name
 from evrl.rl.threads import set_threads
 
 register_configs()
+install_fast_paths()  # opt-in speed-ups (evrl.install_fast_paths, measured in benchmarks/)
 
 
 @hydra.main(version_base="1.3", config_path="config/evaluate_brp", config_name="config")

@@ -27,6 +27,7 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
+from evrl import install_fast_paths
 from evrl.checkpoints import atomic_write_bytes
 from evrl.modules import EventVAE
 from evrl.rl.config import as_dict, register_configs, to_config, value
@@ -34,6 +35,7 @@ from evrl.rl.evae_quality import evaluate_evae, heldout_dataset, write_quality_f
 from evrl.rl.threads import set_threads
 
 register_configs()
+install_fast_paths()  # opt-in speed-ups (evrl.install_fast_paths, measured in benchmarks/)
 
 
 @hydra.main(version_base="1.3", config_path="config/evaluate_evae", config_name="config")

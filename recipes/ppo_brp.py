@@ -35,6 +35,7 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from evrl import install_fast_paths
 from evrl.checkpoints import atomic_write_bytes
 from evrl.envs import ENV_ID
 from evrl.plots import curves
@@ -55,6 +56,7 @@ from evrl.rl.privileged_critic import actor_critic
 from evrl.rl.evaluation import result_name
 
 register_configs()
+install_fast_paths()  # opt-in speed-ups (evrl.install_fast_paths, measured in benchmarks/)
 # what summary.json keeps of the fresh-layout test (its file keeps the rest)
 FRESH_KEYS = ("success_rate", "success_ci95", "mean_distance", "mean_distance_se", "episodes", "near_wall_fraction",
               "mean_abs_lateral")

@@ -29,6 +29,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before torchrl / mujoco are importe
 import hydra
 from omegaconf import DictConfig
 
+from evrl import install_fast_paths
 from evrl.rl.comparison import command_line, expand_runs
 from evrl.rl.config import register_configs, to_config
 from evrl.rl.robustness import FIGURES, SweptPolicy, run_sweep, write_figure
@@ -36,6 +37,7 @@ from evrl.rl.run_record import is_record, read_record
 from evrl.rl.threads import set_threads
 
 register_configs()
+install_fast_paths()  # opt-in speed-ups (evrl.install_fast_paths, measured in benchmarks/)
 
 
 @hydra.main(version_base="1.3", config_path="config/robustness", config_name="config")

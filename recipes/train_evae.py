@@ -24,12 +24,14 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from evrl import install_fast_paths
 from evrl.rl.config import register_configs
 from evrl.rl.evae_training import train_evae
 from evrl.rl.runs import resolve_train_evae_config
 from evrl.rl.threads import set_threads
 
 register_configs()
+install_fast_paths()  # opt-in speed-ups (evrl.install_fast_paths, measured in benchmarks/)
 
 
 @hydra.main(version_base="1.3", config_path="config/train_evae", config_name="config")

@@ -9,8 +9,10 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 
-import evrl  # noqa: F401  (installs the fast path)
+import evrl
 from evrl import _tensordict_fastpath
+
+evrl.install_fast_paths()  # opt-in: what the recipes do first (import evrl alone changes nothing, tested below)
 
 
 def test_a_tensor_skips_the_lookups(monkeypatch):
@@ -67,3 +69,19 @@ def test_disabled_runs_tensordicts_own_function(monkeypatch):
     assert "pandas" in looked
     looked.clear()
     assert TensorDict.from_any(x) is x and not looked  # installed again after the block
+
+
+def test_import_evrl_changes_nothing_outside_evrl():
+    """A fresh interpreter: ``import evrl`` leaves the process environment and tensordict as they were; the fast
+    paths are the recipes' explicit choice."""
+    import subprocess
+    import sys
+
+    code = ("import os; from tensordict import TensorDictBase; env = dict(os.environ); "
+            "f = TensorDictBase.__dict__['from_any']; import evrl; "
+            "assert dict(os.environ) == env, set(os.environ.items()) ^ set(env.items()); "
+            "assert TensorDictBase.__dict__['from_any'] is f; "
+            "evrl.install_fast_paths(); assert TensorDictBase.__dict__['from_any'] is not f; print('ok')")
+    env = {k: v for k, v in __import__("os").environ.items() if k not in ("MUJOCO_GL", "LP_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]

@@ -1,7 +1,13 @@
-"""Imports MuJoCo, turning a missing or broken OpenGL backend into an error that says what to do."""
+"""Imports MuJoCo, turning a missing or broken OpenGL backend into an error that says what to do.
+
+The drone envs render headless: where ``MUJOCO_GL`` is unset when MuJoCo is first imported here, it is set to
+``egl`` (Mesa's EGL, which needs no display). MuJoCo reads it once, at its first import, so the default only helps
+when nothing imported MuJoCo before (``torchrl.envs`` does): export ``MUJOCO_GL`` to be sure.
+"""
 from __future__ import annotations
 
 import os
+import sys
 
 GL_HELP = (
     "Try MUJOCO_GL=egl (Debian: apt-get install libegl1 libgl1-mesa-dri) or MUJOCO_GL=osmesa "
@@ -16,6 +22,8 @@ def gl_error(exc: BaseException) -> RuntimeError:
     return RuntimeError(f"could not set up OpenGL for MuJoCo rendering (MUJOCO_GL={backend}): {exc}. {GL_HELP}")
 
 
+if "mujoco" not in sys.modules:
+    os.environ.setdefault("MUJOCO_GL", "egl")
 try:
     import mujoco  # noqa: E402  (mujoco loads its GL backend at import time)
 except (RuntimeError, AttributeError, ImportError, OSError) as exc:  # what the GL backends raise
