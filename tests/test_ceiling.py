@@ -48,7 +48,13 @@ def test_the_recipe_writes_the_table_and_resumes_from_its_cells(tmp_path):
 
 
 def test_bad_keys_are_refused_before_any_work(tmp_path):
-    for bad in ("variants=[oracle]", "episodes=0", "courses=[]"):
-        proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "ceiling.py"), bad, f"out={tmp_path / 'c'}"],
-                              capture_output=True, text=True, cwd=ROOT, timeout=120)
-        assert proc.returncode != 0 and not (tmp_path / "c_cells").exists(), bad
+    import pytest
+
+    from evrl.rl.config import CeilingConfig
+
+    for bad in ({"episodes": 0}, {"courses": []}, {"control_hz": [-45.0]}):
+        with pytest.raises(ValueError):
+            CeilingConfig(**bad)
+    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "ceiling.py"), "variants=[oracle]",
+                           f"out={tmp_path / 'c'}"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert proc.returncode != 0 and "oracle" in proc.stderr + proc.stdout and not (tmp_path / "c_cells").exists()

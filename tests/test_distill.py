@@ -120,7 +120,8 @@ def _distill(*args, check=True):
     return proc
 
 
-TINY = ("representation=none", "env.num_envs=2", "dagger.frames_per_round=256", "dagger.updates_per_round=20",
+TINY = ("representation=none", "representation.obs_norm_steps=100", "env.num_envs=2", "dagger.frames_per_round=256",
+        "dagger.updates_per_round=20",
         "dagger.batch_size=64", "eval.val_episodes=2", "eval.test_episodes=2", "logger.wandb_mode=disabled",
         "threads=1", "env.control_hz=45")
 
@@ -141,10 +142,17 @@ def test_a_resumed_distillation_equals_the_uninterrupted_run(tmp_path):
     assert '"representation": "none"' in rec and '"outcomes"' in rec
 
 
-@pytest.mark.parametrize("bad", ["representation=foo", "dagger.beta=2", "dagger.teacher=oracle", "dagger.rounds=0"])
-def test_bad_keys_are_refused_before_any_work(tmp_path, bad):
-    proc = _distill(bad, f"out={tmp_path / 'run'}", check=False)
-    assert proc.returncode != 0 and not (tmp_path / "run").exists()
+def test_bad_keys_are_refused_before_any_work(tmp_path):
+    from evrl.rl.config import DAggerConfig, RepresentationConfig
+
+    for bad in ({"beta": 2.0}, {"rounds": 0}, {"balance": 1.5}, {"temperature": 0.0}):
+        with pytest.raises(ValueError, match=f"dagger.{next(iter(bad))}"):
+            DAggerConfig(**bad)
+    with pytest.raises(ValueError, match="representation.name"):
+        RepresentationConfig(name="foo")
+    for bad in ("representation=foo", "dagger.teacher=oracle"):  # a group option and an enum, from the command line
+        proc = _distill(bad, f"out={tmp_path / 'run'}", check=False)
+        assert proc.returncode != 0 and not (tmp_path / "run").exists(), bad
 
 
 def test_the_distillation_report_reads_records_and_judges_the_claims(tmp_path):
