@@ -26,7 +26,7 @@ import hydra
 from omegaconf import DictConfig
 
 from evrl import install_fast_paths
-from evrl.checkpoints import atomic_write_bytes
+from evrl.checkpoints import atomic_write_bytes, file_sha256
 from evrl.rl import evaluate, load_policy
 from evrl.rl.config import register_configs, to_config, value
 from evrl.rl.evaluation import DEFAULT_LAYOUTS, result_name
@@ -52,7 +52,7 @@ def main(composed: DictConfig) -> dict:
     result = evaluate(env, actor, cfg.episodes, cfg.seed, policy=policy)
     env.close()
     result.update(lane=lane, layouts=layouts, policy=policy, seed=cfg.seed, checkpoint=str(ckpt),
-                  wall_s=time.perf_counter() - t0)
+                  checkpoint_sha256=file_sha256(ckpt), wall_s=time.perf_counter() - t0)
     out = pathlib.Path(cfg.out) if cfg.out else ckpt.parent.parent
     path = out / result_name(lane, layouts, ckpt, policy)
     atomic_write_bytes(json.dumps(result, indent=2).encode(), path)

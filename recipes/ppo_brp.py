@@ -36,7 +36,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from evrl import install_fast_paths
-from evrl.checkpoints import atomic_write_bytes
+from evrl.checkpoints import atomic_write_bytes, file_sha256
 from evrl.envs import ENV_ID
 from evrl.plots import curves
 from evrl.rl import (
@@ -126,7 +126,8 @@ def main(composed: DictConfig) -> dict:
     for flier in {trainer.evaluator, fresh_flier or trainer.evaluator, selected_flier or trainer.evaluator}:
         flier.close()
     if fresh:
-        fresh.update(lane="heldout", layouts="fresh", policy="greedy", seed=FRESH_TEST_SEED, checkpoint=str(selected))
+        fresh.update(lane="heldout", layouts="fresh", policy="greedy", seed=FRESH_TEST_SEED, checkpoint=str(selected),
+                     checkpoint_sha256=file_sha256(selected))
         atomic_write_bytes(json.dumps(fresh, indent=2).encode(), out / result_name("heldout", "fresh", selected))
 
     # 6. report: curves, scalars, summary.json (what recipes/compare_runs.py tabulates)
