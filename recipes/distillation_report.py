@@ -8,7 +8,9 @@ its rounds (validation success against expert labels) and its test on fresh held
 time, and the validation success against labels (mean across seeds with a standard-error band:
 ``{out}.png``, the distillation analogue of Fig. 4a's learning curves); (3) the paper's Fig. 4a claims judged on the
 distilled arms (evrl.rl.statistics; paired by layout: the runs fly the same fresh-layout test), and each arm against
-the ``sensor`` ceiling (``ceiling`` key: its success on the same course and rate, from ceiling.json); (4) the page
+the ``sensor`` ceiling (``ceiling`` key: its success on the same course and rate, from ceiling.json; its episodes,
+on the first layouts of the same test, make it an arm each distilled arm is compared with, expecting the same);
+(4) the page
 ``{out}.md`` and its JSON twin ``{out}.json``: ``{"arms": {representation: [{"seed", "episodes", "success", "labels",
 "wall_s", "record"}, ...]}, "claims": [...]}``.
 """
@@ -29,9 +31,10 @@ from evrl.rl.comparison import (FIG4A_CLAIMS, arms_of, expand_runs, group_by_rep
                                 results_page)
 from evrl.rl.config import register_configs, to_config
 from evrl.rl.evaluation import wilson_interval
-from evrl.rl.statistics import claims_json, claims_table, judge
+from evrl.rl.statistics import Arm, Claim, claims_json, claims_table, judge
 
 register_configs()
+CEILING_ARM = "sensor ceiling"  # the expert's episodes on the same course and rate, as an arm
 install_fast_paths()  # opt-in speed-ups (evrl.install_fast_paths, measured in benchmarks/)
 
 
@@ -75,15 +78,24 @@ def main(composed: DictConfig) -> dict:
             grid, mean, _ = mean_band([(h["labels"], h["success"]) for h in histories])
             series[f"{name} ({len(histories)} seeds)"] = (grid.tolist(), mean.tolist())
 
-    # 3. the claims on the distilled arms, and the ceiling beside them
+    # 3. the claims on the distilled arms, and the ceiling beside them (an arm of its own where its episodes are
+    # here: the expert flew the first layouts of the same test, so the two pair by layout)
     arms = arms_of(groups)
-    judged = judge(FIG4A_CLAIMS, arms, margin=cfg.margin, reps=cfg.reps)
-    ceiling = None
+    ceiling, claims = None, list(FIG4A_CLAIMS)
     if cfg.ceiling and pathlib.Path(cfg.ceiling).is_file():
         first = runs[0]["config"]["env"]
-        cells = json.loads(pathlib.Path(cfg.ceiling).read_text())["cells"]
-        ceiling = next((c for c in cells if c["course"] == first["course"] and c["variant"] == "sensor"
+        twin_path = pathlib.Path(cfg.ceiling)
+        ceiling_twin = json.loads(twin_path.read_text())
+        ceiling = next((c for c in ceiling_twin["cells"] if c["course"] == first["course"] and c["variant"] == "sensor"
                         and c["control_hz"] == float(first["control_hz"])), None)
+        cell_file = ceiling and pathlib.Path(ceiling_twin.get("episodes", {}).get(
+            f"{ceiling['course']}_{ceiling['control_hz']:g}_sensor", ""))
+        if cell_file and cell_file.is_file():
+            outcomes = json.loads(cell_file.read_text())["outcomes"]
+            arms[CEILING_ARM] = Arm.from_outcomes(CEILING_ARM, [outcomes], records=[str(cell_file)])
+            claims += [Claim(f"distilled {name} reaches the sensor ceiling (within the margin)", name, CEILING_ARM,
+                             "same") for name in groups]
+    judged = judge(claims, arms, margin=cfg.margin, reps=cfg.reps)
     if ceiling and series:
         top = max(x for xs, _ in series.values() for x in xs)
         series["the sensor ceiling"] = ([0, top], [ceiling["success"]] * 2)

@@ -27,15 +27,18 @@ def _arm(name, rates, seeds, layouts, rng):
 
 
 def test_iqm_and_its_interval_are_rliables():
+    """The point estimates are rliable's; the interval is its stratified bootstrap, seeded here (rliable 1.2's own
+    ignores its random_state): the two agree within Monte-Carlo error, and ours repeats exactly."""
     from rliable import library as rly
     from rliable import metrics
 
     scores = np.array([[0.1], [0.5], [0.6], [0.7], [0.9], [0.95], [0.3], [0.8]])
-    est = interval_estimates({"a": scores}, reps=1000, seed=3)
+    est = interval_estimates({"a": scores}, reps=20000, seed=3)
     assert est["a"]["iqm"] == pytest.approx(sps.trim_mean(scores[:, 0], 0.25))  # IQM: the middle half's mean
-    _, ci = rly.get_interval_estimates({"a": scores}, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=1000,
-                                       random_state=np.random.RandomState(3))
-    assert est["a"]["iqm_ci95"] == pytest.approx(ci["a"][:, 0].tolist())
+    assert est["a"]["iqm"] == pytest.approx(metrics.aggregate_iqm(scores))
+    _, ci = rly.get_interval_estimates({"a": scores}, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=20000)
+    assert est["a"]["iqm_ci95"] == pytest.approx(ci["a"][:, 0].tolist(), abs=0.03)
+    assert interval_estimates({"a": scores}, reps=500, seed=1) == interval_estimates({"a": scores}, reps=500, seed=1)
     # P(X > Y) counts pairs of seeds: 3 of 4 pairs above, none tied
     assert probability_of_improvement(np.array([[1.0], [3.0]]), np.array([[0.0], [2.0]])) == pytest.approx(0.75)
 

@@ -75,7 +75,9 @@ def episode_conditions(env) -> dict:
     drone env, and the event camera's threshold, dead-pixel fraction and noise rates where its transforms have them
     (0 where a corruption is absent)."""
     base = env.base_env if isinstance(env, TransformedEnv) else env
-    gym_env = getattr(base, "gym_env", None) or (getattr(base, "gym_envs", None) or [None])[0]
+    gym_env = getattr(base, "gym_env", None) or getattr(base, "gym_envs", None)
+    if isinstance(gym_env, (list, tuple)):  # a DroneBatchEnv's courses, or a SerialEnv's envs' (it forwards)
+        gym_env = gym_env[0] if gym_env else None
     out = {}
     if gym_env is not None:
         cs = gym_env.course_spec

@@ -271,7 +271,7 @@ def condition_arms(rows: Sequence[dict]) -> dict[str, Arm]:
             groups.setdefault(f"{r['representation']}@{r['key']}", []).append(r)
     arms = {}
     for name, runs in groups.items():
-        records = [r["checkpoint"] for r in runs]
+        records = [str(r.get("checkpoint")) for r in runs]
         if all("outcomes" in r for r in runs):
             arms[name] = Arm.from_outcomes(name, [r["outcomes"] for r in runs], records=records)
         else:

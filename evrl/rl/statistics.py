@@ -100,24 +100,34 @@ class Arm:
 
 
 def interval_estimates(arms: Mapping[str, np.ndarray], reps: int = 2000, seed: int = 0) -> dict[str, dict]:
-    """rliable's IQM and mean with 95% stratified-bootstrap intervals, per arm (``[runs, tasks]`` scores: here
-    each seed's success rate, one task).
+    """rliable's IQM and mean (``rliable.metrics``) with 95% stratified-bootstrap percentile intervals, per arm
+    (``[runs, tasks]`` scores: here each seed's success rate, one task).
+
+    The resampling is rliable's (runs drawn with replacement within each task, the aggregate recomputed) drawn here
+    from ``numpy.random.default_rng(seed)``: rliable 1.2 hands its ``random_state`` to arch, which ignores it, so
+    its own intervals change from call to call (tests/test_statistics.py compares the two within Monte-Carlo error).
 
     Examples:
         >>> est = interval_estimates({"a": np.array([[0.2], [0.4], [0.6], [0.8]])}, reps=500)
         >>> round(est["a"]["iqm"], 3), round(est["a"]["mean"], 3)
         (0.5, 0.5)
     """
-    from rliable import library as rly
     from rliable import metrics
 
-    def aggregate(scores):
-        return np.array([metrics.aggregate_iqm(scores), metrics.aggregate_mean(scores)])
-
-    point, interval = rly.get_interval_estimates(dict(arms), aggregate, reps=reps,
-                                                 random_state=np.random.RandomState(seed))
-    return {k: {"iqm": float(point[k][0]), "iqm_ci95": [float(v) for v in interval[k][:, 0]],
-                "mean": float(point[k][1]), "mean_ci95": [float(v) for v in interval[k][:, 1]]} for k in arms}
+    rng = np.random.default_rng(seed)
+    out = {}
+    for name, scores in arms.items():
+        scores = np.asarray(scores, dtype=np.float64)
+        runs, tasks = scores.shape
+        draws = rng.integers(0, runs, size=(reps, runs, tasks))  # per task, its runs resampled
+        resampled = np.take_along_axis(scores[None].repeat(reps, 0), draws, axis=1)
+        iqm = np.array([metrics.aggregate_iqm(r) for r in resampled])
+        mean = resampled.mean(axis=(1, 2))
+        out[name] = {"iqm": float(metrics.aggregate_iqm(scores)),
+                     "iqm_ci95": [float(v) for v in np.percentile(iqm, [2.5, 97.5])],
+                     "mean": float(metrics.aggregate_mean(scores)),
+                     "mean_ci95": [float(v) for v in np.percentile(mean, [2.5, 97.5])]}
+    return out
 
 
 def probability_of_improvement(a: np.ndarray, b: np.ndarray) -> float:
@@ -240,7 +250,7 @@ class Claim:
 
 
 def supports(verdict: str, expects: str) -> str:
-    """Whether a verdict bears the paper out: ``"yes"``, ``"no"`` or ``"undecided"``.
+    """Whether a verdict bears the claim out (what it ``expects``): ``"yes"``, ``"no"`` or ``"undecided"``.
 
     Examples:
         >>> supports("established", "better"), supports("equivalent", "better"), supports("equivalent", "same")
@@ -310,14 +320,14 @@ def judge(claims: Sequence[Claim], arms: Mapping[str, Arm], margin: float = MARG
             row["verdict"] = "equivalent"
         else:
             row["verdict"] = "undecided"
-        row["supports_paper"] = supports(row["verdict"], row["expects"])
+        row["bears_out"] = supports(row["verdict"], row["expects"])
     return rows
 
 
 def claims_table(rows: Sequence[Mapping], margin: float = MARGIN) -> str:
     """Markdown: each judged claim with its estimate, interval, Holm-adjusted p and verdict."""
     lines = ["| claim | arms (paper expects) | difference (95% CI) | p (Holm) | equivalence p (Holm, margin "
-             f"{margin:g}) | P(improvement) | seeds | pairing | verdict | bears the paper out |",
+             f"{margin:g}) | P(improvement) | seeds | pairing | verdict | bears the claim out |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         verdict = f"**{r['verdict']}**"
@@ -328,14 +338,14 @@ def claims_table(rows: Sequence[Mapping], margin: float = MARGIN) -> str:
         lines.append(f"| {r['claim']} | {r['arms'][0]} {sign} {r['arms'][1]} | {r['estimate']:+.3f} "
                      f"({r['ci95'][0]:+.3f} to {r['ci95'][1]:+.3f}) | {r['p_holm']:.4f} | {r['p_tost_holm']:.4f} | "
                      f"{r['probability_of_improvement']:.2f} | {r['seeds_per_arm'][0]} / {r['seeds_per_arm'][1]} | "
-                     f"{pairing} | {verdict} | {r['supports_paper']} |")
+                     f"{pairing} | {verdict} | {r['bears_out']} |")
     return "\n".join(lines)
 
 
 def claims_json(rows: Sequence[Mapping], arms: Mapping[str, Arm]) -> dict:
     """A page's JSON twin: ``{"claims": [...], "arms": {name: {"seeds", "episodes_per_seed", "records"}}}``."""
     keep = ("claim", "arms", "expects", "estimate", "ci95", "p", "p_holm", "p_tost", "p_tost_holm", "paired",
-            "layouts", "probability_of_improvement", "verdict", "supports_paper", "seeds_per_arm", "seeds_needed")
+            "layouts", "probability_of_improvement", "verdict", "bears_out", "seeds_per_arm", "seeds_needed")
     return {"claims": [{k: r[k] for k in keep} for r in rows],
             "arms": {k: {"seeds": a.seeds, "episodes_per_seed": a.episodes_per_seed, "records": a.records}
                      for k, a in arms.items()}}
