@@ -190,3 +190,21 @@ def test_the_distillation_report_reads_records_and_judges_the_claims(tmp_path):
     verdicts = {c["claim"]: c["verdict"] for c in twin["claims"]}
     assert verdicts["a camera beats no camera (BRP-full vs blind; a control)"] == "established"
     assert twin["ceiling"]["success"] == 1.0 and out.with_suffix(".png").is_file()
+
+
+def test_the_mixed_policy_flies_the_teacher_with_probability_beta():
+    """beta 1: the teacher's action every step; 0: the student's most likely one; the teacher labels every step."""
+    factory = _blind_factory()
+    env = factory.make("train", 0, 4, privileged=True)
+    student, _ = REPRESENTATIONS["none"].make_models(RepresentationConfig(name="none"), env.observation_spec,
+                                                     env.action_spec)
+    td = env.reset()
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        greedy = student(td.clone())["action"]
+    td["lateral"] = torch.tensor([[-0.5], [0.5], [0.0], [-0.9]])
+    for beta, expected in ((1.0, LateralTeacher.choice(td["lateral"])), (0.0, greedy)):
+        out = MixedPolicy(student, LateralTeacher(), beta, torch.Generator().manual_seed(0))(td.clone())
+        assert torch.equal(out["action"], expected) and torch.equal(out[TEACHER_ACTION_KEY],
+                                                                     LateralTeacher.choice(td["lateral"]))
+    env.close()

@@ -72,11 +72,12 @@ class MixedPolicy(TensorDictModuleBase):
         if self.beta < 1.0:
             with set_exploration_type(ExplorationType.DETERMINISTIC):
                 self.student(tensordict)
-        n = tensordict.batch_size.numel()
-        coin = torch.rand(n, generator=self.generator) < self.beta
+        batch = tensordict.batch_size
+        coin = torch.rand(batch.numel(), generator=self.generator) < self.beta
         student_action = tensordict.get("action")
-        mixed = torch.where(coin.reshape(teacher_action.shape[:len(tensordict.batch_size)]), teacher_action,
-                            student_action)
+        # one coin per env, broadcast over the action's own dims (a continuous action's [1])
+        coin = coin.reshape(*batch, *([1] * (teacher_action.dim() - len(batch))))
+        mixed = torch.where(coin, teacher_action, student_action)
         tensordict.set("action", mixed)
         return tensordict
 
