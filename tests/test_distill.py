@@ -46,11 +46,17 @@ def _blind_factory() -> EnvFactory:
     return EnvFactory(EnvConfig(num_envs=4), RepresentationConfig(name="none", obs_norm_steps=0))
 
 
+def _blind_student(num_envs: int):
+    """The blind control's training env (with the privileged entry) and ppo_brp.py's policy network for it."""
+    env = _blind_factory().make("train", 0, num_envs, privileged=True)
+    student, _ = REPRESENTATIONS["none"].make_models(RepresentationConfig(name="none"), env.observation_spec,
+                                                     env.action_spec)
+    return env, student
+
+
 def test_dagger_learns_a_teachers_known_action_map():
     factory = _blind_factory()
-    probe = factory.make("train", 0, 4, privileged=True)
-    student, _ = REPRESENTATIONS["none"].make_models(RepresentationConfig(name="none"), probe.observation_spec,
-                                                     probe.action_spec)
+    probe, student = _blind_student(4)
     student(probe.reset())
     probe.close()
     buffer = ReplayBuffer(storage=LazyTensorStorage(20_000), batch_size=256)
@@ -75,10 +81,7 @@ def test_dagger_learns_a_teachers_known_action_map():
 
 def test_the_student_never_reads_the_privileged_entry():
     """Its in_keys leave it out, and changing every privileged value leaves its action unchanged."""
-    factory = _blind_factory()
-    env = factory.make("train", 0, 2, privileged=True)
-    student, _ = REPRESENTATIONS["none"].make_models(RepresentationConfig(name="none"), env.observation_spec,
-                                                     env.action_spec)
+    env, student = _blind_student(2)
     td = env.reset()
     check_student_inputs(student)
     assert not any("privileged" in (k if isinstance(k, tuple) else (k,)) for k in student.in_keys)
@@ -194,10 +197,7 @@ def test_the_distillation_report_reads_records_and_judges_the_claims(tmp_path):
 
 def test_the_mixed_policy_flies_the_teacher_with_probability_beta():
     """beta 1: the teacher's action every step; 0: the student's most likely one; the teacher labels every step."""
-    factory = _blind_factory()
-    env = factory.make("train", 0, 4, privileged=True)
-    student, _ = REPRESENTATIONS["none"].make_models(RepresentationConfig(name="none"), env.observation_spec,
-                                                     env.action_spec)
+    env, student = _blind_student(4)
     td = env.reset()
     from torchrl.envs.utils import ExplorationType, set_exploration_type
     with set_exploration_type(ExplorationType.DETERMINISTIC):
