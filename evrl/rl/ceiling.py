@@ -34,7 +34,8 @@ def fly_cell(course: str, control_hz: float, variant: str, episodes: int, seed: 
     env = make_drone_env(course=course, lane=lane, control_hz=control_hz, speed=speed, camera=False,
                          privileged=True, randomize_layout=True, num_envs=num_envs, course_kwargs=course_kwargs)
     expert = DroneExpert.for_env(env, variant)
-    judge = DroneExpert.for_env(env, "full")
+    # a full expert judges each start; the full variant is its own judge (its plan, cached, then flies the episode)
+    judge = expert if variant == "full" else DroneExpert.for_env(env, "full")
 
     def flyable(td):
         judge(td)

@@ -167,7 +167,7 @@ def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None,
     n = env.batch_size.numel() if env.batch_size else 1
     base = env.base_env if isinstance(env, TransformedEnv) else env
     hold = base.hold if isinstance(base, DroneBatchEnv) else None
-    success, distance, abs_lateral, near_wall = [], [], [], []
+    abs_lateral, near_wall = [], []
     outcomes: dict[str, list] = {k: [] for k in OUTCOME_COLUMNS}
     sampled = policy == "sampled"  # greedy episodes draw nothing from torch's RNG: a training run's stays as it was
     with torch.random.fork_rng(enabled=sampled), set_exploration_type(EVAL_POLICIES[policy]):
@@ -181,8 +181,8 @@ def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None,
                     outcomes.setdefault(key, []).extend(values)
             finished = torch.zeros(n, dtype=torch.bool)
             ok, dist = torch.zeros(n, dtype=torch.bool), torch.zeros(n)
-            lat_sum, wall_steps, steps = torch.zeros(n, dtype=torch.float64), torch.zeros(n), torch.zeros(n)
-            flown = torch.zeros(n, dtype=torch.int64)
+            lat_sum, wall_steps = torch.zeros(n, dtype=torch.float64), torch.zeros(n)
+            flown = torch.zeros(n, dtype=torch.int64)  # each kept episode's steps
             hit_obstacle, hit_kind = torch.full((n,), -1), torch.zeros(n, dtype=torch.int64)
             lateral = "lateral" in td.keys()
             for _ in range(max_steps) if max_steps else itertools.count():
@@ -191,7 +191,6 @@ def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None,
                     live = ~finished
                     lat_sum += torch.where(live, lat, 0.0)
                     wall_steps += (live & (lat >= NEAR_WALL)).float()
-                    steps += live.float()
                 td, td_next = env.step_and_maybe_reset(actor(td))
                 flown += (~finished).long()
                 done = td["next", "done"].reshape(n)
@@ -207,8 +206,6 @@ def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None,
                 if hold is not None and bool(new.any()):
                     hold(finished)  # their next episode (just auto-reset) would be thrown away: park them
                 td = td_next
-            success += ok.tolist()
-            distance += dist.tolist()
             outcomes["layout_seed"] += layout_seeds(seed + r * n, n)
             outcomes["success"] += ok.tolist()
             outcomes["distance"] += dist.tolist()
@@ -216,9 +213,9 @@ def evaluate(env, actor, episodes: int, seed: int, max_steps: int | None = None,
             outcomes["hit_obstacle"] += hit_obstacle.tolist()
             outcomes["hit"] += [OBSTACLE_KINDS[k] for k in hit_kind.tolist()]
             if lateral:
-                abs_lateral += (lat_sum / steps.clamp(min=1)).tolist()
-                near_wall += (wall_steps / steps.clamp(min=1)).tolist()
-    result = summarize(success[:episodes], distance[:episodes])
+                abs_lateral += (lat_sum / flown.clamp(min=1)).tolist()
+                near_wall += (wall_steps / flown.clamp(min=1)).tolist()
+    result = summarize(outcomes["success"][:episodes], outcomes["distance"][:episodes])
     result.update(episode_conditions(env), policy_sha256=policy_sha256(actor),
                   outcomes={k: v[:episodes] for k, v in outcomes.items()})
     if abs_lateral:
